@@ -1,0 +1,27 @@
+"""kornia-lk: robust dense image alignment over any feature pyramid."""
+
+from __future__ import annotations
+
+from kornia_lk.align import align
+from kornia_lk.lk import LucasKanade
+from kornia_lk.pyramids import ImagePyramid, PyramidLevel
+from kornia_lk.result import AlignmentResult
+from kornia_lk.solver import SolverOptions, Status
+from kornia_lk.warps import Affine, Homography, Rotation, Translation, Warp
+
+__all__ = [
+    "Affine",
+    "AlignmentResult",
+    "Homography",
+    "ImagePyramid",
+    "LucasKanade",
+    "PyramidLevel",
+    "Rotation",
+    "SolverOptions",
+    "Status",
+    "Translation",
+    "Warp",
+    "align",
+]
+
+__version__ = "0.1.0"

@@ -1,0 +1,114 @@
+"""Small pixel-geometry helpers shared by warps, pyramids and the LK solver.
+
+Conventions used throughout kornia-lk:
+
+- Pixel coordinates: ``x`` is the column, ``y`` the row, and the *centre* of pixel ``(row i, column j)`` is at
+  ``(x, y) = (j, i)``. This is OpenCV's convention and the one of the Oxford/HPatches ground-truth homographies.
+- A 3x3 "pixel matrix" ``M`` maps homogeneous template pixels to reference pixels: ``x_r ~ M x_t``.
+- A "frame" matrix ``F`` (3x3) maps the coordinates of some working frame (a pyramid level, or the solver's
+  normalised coordinates) to input-image pixels: ``x_input = F u``.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+__all__ = [
+    "apply_matrix",
+    "corner_error",
+    "image_corners",
+    "normalization_frame",
+    "pixel_grid",
+    "scale_frame",
+]
+
+
+def apply_matrix(matrix: Tensor, points: Tensor, eps: float = 1e-12) -> Tensor:
+    """Apply 3x3 projective matrices to 2-D points.
+
+    Args:
+        matrix: ``(B, 3, 3)`` or ``(3, 3)``.
+        points: ``(B, N, 2)`` or ``(N, 2)`` points ``(x, y)``.
+        eps: smallest magnitude allowed for the homogeneous coordinate (its sign is kept).
+
+    Returns:
+        ``(B, N, 2)`` mapped points (``(N, 2)`` if both inputs are unbatched).
+
+    Example:
+        >>> m = torch.tensor([[1.0, 0.0, 2.0], [0.0, 1.0, -1.0], [0.0, 0.0, 1.0]])
+        >>> apply_matrix(m, torch.tensor([[0.0, 0.0]]))
+        tensor([[ 2., -1.]])
+    """
+    ones = torch.ones_like(points[..., :1])
+    homogeneous = torch.cat([points, ones], dim=-1)
+    mapped = homogeneous @ matrix.transpose(-1, -2)
+    w = mapped[..., 2:]
+    w = torch.where(w.abs() < eps, torch.full_like(w, eps) * torch.where(w < 0, -1.0, 1.0), w)
+    return mapped[..., :2] / w
+
+
+def pixel_grid(height: int, width: int, device: torch.device | None = None, dtype: torch.dtype | None = None) -> Tensor:
+    """Pixel-centre coordinates of an image, row-major.
+
+    Returns:
+        ``(height * width, 2)`` points ``(x, y)`` with ``x`` in ``[0, width - 1]``.
+    """
+    ys, xs = torch.meshgrid(
+        torch.arange(height, device=device, dtype=dtype), torch.arange(width, device=device, dtype=dtype), indexing="ij"
+    )
+    return torch.stack([xs.reshape(-1), ys.reshape(-1)], dim=-1)
+
+
+def image_corners(
+    height: int, width: int, device: torch.device | None = None, dtype: torch.dtype | None = None
+) -> Tensor:
+    """The four outer pixel corners ``(-0.5, -0.5) ... (width - 0.5, height - 0.5)`` of an image, ``(4, 2)``."""
+    return torch.tensor(
+        [[-0.5, -0.5], [width - 0.5, -0.5], [width - 0.5, height - 0.5], [-0.5, height - 0.5]],
+        device=device,
+        dtype=dtype,
+    )
+
+
+def corner_error(estimate: Tensor, target: Tensor, height: int, width: int) -> Tensor:
+    """Mean distance, in pixels, between the image corners mapped by two pixel matrices.
+
+    Args:
+        estimate: ``(B, 3, 3)`` pixel matrices (template -> reference).
+        target: ``(B, 3, 3)`` or ``(3, 3)`` ground-truth pixel matrices.
+        height: template height in pixels.
+        width: template width in pixels.
+
+    Returns:
+        ``(B,)`` mean corner error in reference pixels.
+    """
+    corners = image_corners(height, width, device=estimate.device, dtype=estimate.dtype)
+    a = apply_matrix(estimate, corners)
+    b = apply_matrix(target.to(estimate), corners)
+    return (a - b).norm(dim=-1).mean(dim=-1)
+
+
+def scale_frame(stride: tuple[float, float], offset: tuple[float, float], like: Tensor) -> Tensor:
+    """Frame matrix of a pyramid level: ``x_input = stride * u + offset`` per axis.
+
+    Returns:
+        ``(3, 3)`` matrix with the dtype/device of ``like``.
+    """
+    (sx, sy), (ox, oy) = stride, offset
+    return torch.tensor([[sx, 0.0, ox], [0.0, sy, oy], [0.0, 0.0, 1.0]], device=like.device, dtype=like.dtype)
+
+
+def normalization_frame(height: int, width: int, like: Tensor) -> Tensor:
+    """Frame matrix from the solver's normalised coordinates to pixel coordinates of an image.
+
+    The normalised coordinates are those of :func:`torch.nn.functional.grid_sample` with ``align_corners=True``:
+    pixel centre ``x = 0`` is ``-1`` and ``x = width - 1`` is ``+1``. Working in them keeps the Gauss-Newton system
+    well conditioned whatever the image size.
+
+    Returns:
+        ``(3, 3)`` matrix ``N^-1`` with ``x_pixel = N^-1 u_normalised``.
+    """
+    hx = max(width - 1, 1) / 2.0
+    hy = max(height - 1, 1) / 2.0
+    return torch.tensor([[hx, 0.0, hx], [0.0, hy, hy], [0.0, 0.0, 1.0]], device=like.device, dtype=like.dtype)

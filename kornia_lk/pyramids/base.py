@@ -1,0 +1,89 @@
+"""The feature-pyramid interface: what every backbone hands to the LK layer."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+from torch import Tensor
+
+from kornia_lk.geometry import scale_frame
+
+__all__ = ["PyramidLevel", "as_levels", "compose_geometry"]
+
+
+@dataclass
+class PyramidLevel:
+    """One pyramid level: a feature map and where its pixels sit in the input image.
+
+    A level pixel ``u`` (pixel-centre convention) lies at input pixel ``x = stride * u + offset``, per axis
+    ``(x, y)``. A stride-2 average of pixels ``2u`` and ``2u + 1`` has offset ``0.5``; a pyramid built with
+    ``align_corners=False`` resizing by a factor ``s`` has offset ``(s - 1) / 2``.
+
+    Attributes:
+        features: ``(B, C, H, W)`` feature map.
+        stride: ``(sx, sy)`` input pixels per level pixel.
+        offset: ``(ox, oy)`` input-pixel position of level pixel ``(0, 0)``.
+        name: optional label (e.g. ``"relu4_3"``).
+    """
+
+    features: Tensor
+    stride: tuple[float, float] = (1.0, 1.0)
+    offset: tuple[float, float] = (0.0, 0.0)
+    name: str = ""
+
+    def __post_init__(self) -> None:
+        if isinstance(self.stride, (int, float)):
+            self.stride = (float(self.stride), float(self.stride))
+        if isinstance(self.offset, (int, float)):
+            self.offset = (float(self.offset), float(self.offset))
+        self.stride = (float(self.stride[0]), float(self.stride[1]))
+        self.offset = (float(self.offset[0]), float(self.offset[1]))
+
+    def frame(self) -> Tensor:
+        """``(3, 3)`` matrix mapping level pixels to input pixels, dtype/device of the features."""
+        return scale_frame(self.stride, self.offset, self.features)
+
+    def with_features(self, features: Tensor) -> PyramidLevel:
+        """The same geometry with other features (e.g. a channel subset)."""
+        return PyramidLevel(features, self.stride, self.offset, self.name)
+
+
+def compose_geometry(
+    outer: tuple[tuple[float, float], tuple[float, float]], inner: tuple[tuple[float, float], tuple[float, float]]
+) -> tuple[tuple[float, float], tuple[float, float]]:
+    """Compose two ``(stride, offset)`` maps: ``outer(inner(u))``.
+
+    Example:
+        >>> compose_geometry(((2.0, 2.0), (0.5, 0.5)), ((2.0, 2.0), (0.5, 0.5)))
+        ((4.0, 4.0), (1.5, 1.5))
+    """
+    (s1, o1), (s2, o2) = outer, inner
+    stride = (s1[0] * s2[0], s1[1] * s2[1])
+    offset = (s1[0] * o2[0] + o1[0], s1[1] * o2[1] + o1[1])
+    return stride, offset
+
+
+def as_levels(outputs: Sequence[Tensor | PyramidLevel], height: int, width: int) -> list[PyramidLevel]:
+    """Wrap plain feature maps as :class:`PyramidLevel` objects, inferring their geometry from their size.
+
+    A map of size ``(h, w)`` computed from an ``(height, width)`` image is taken to have stride
+    ``(width / w, height / h)`` and offset ``(stride - 1) / 2`` (resizing with ``align_corners=False``, strided
+    convolutions and poolings centred on their window). Pass :class:`PyramidLevel` objects where that is not so.
+
+    Args:
+        outputs: ``(B, C_l, H_l, W_l)`` tensors or levels, finest first.
+        height: input image height.
+        width: input image width.
+    """
+    levels = []
+    for index, item in enumerate(outputs):
+        if isinstance(item, PyramidLevel):
+            levels.append(item)
+            continue
+        if not isinstance(item, Tensor) or item.ndim != 4:
+            shape = tuple(item.shape) if isinstance(item, Tensor) else type(item).__name__
+            raise ValueError(f"pyramid level {index} must be a (B, C, H, W) tensor or a PyramidLevel, got {shape}")
+        sx, sy = width / item.shape[-1], height / item.shape[-2]
+        levels.append(PyramidLevel(item, (sx, sy), ((sx - 1) / 2, (sy - 1) / 2)))
+    return levels

@@ -1,0 +1,65 @@
+"""Gaussian image pyramid (gray or RGB) on kornia's ``pyrdown``."""
+
+from __future__ import annotations
+
+from kornia.color import rgb_to_grayscale
+from kornia.geometry.transform import pyrdown
+from torch import Tensor, nn
+
+from kornia_lk.pyramids.base import PyramidLevel, compose_geometry
+
+__all__ = ["ImagePyramid"]
+
+
+class ImagePyramid(nn.Module):
+    """Classic coarse-to-fine pyramid: the image, then repeated 5x5 Gaussian blur and 2x downsampling.
+
+    Level 1 (index 0) is the input image itself (stride 1); each next level halves the size (odd sides round
+    down, and the stride is then ``in / out`` exactly). Levels stop early when a side would drop below
+    ``min_size``.
+
+    Args:
+        num_levels: number of levels, at least 1 (the paper's baseline uses 5).
+        mode: ``"rgb"`` keeps the channels, ``"gray"`` converts 3-channel images to one luminance channel.
+        min_size: smallest side a level may have.
+
+    Shape:
+        - Input: ``(B, C, H, W)``, ``C = 3`` for ``"gray"`` conversion (1-channel input is used as is).
+        - Output: list of :class:`PyramidLevel`, finest first, features ``(B, C', H_l, W_l)``.
+
+    Example:
+        >>> levels = ImagePyramid(3)(torch.rand(1, 3, 32, 48))
+        >>> [tuple(level.features.shape[-2:]) for level in levels], levels[2].stride, levels[2].offset
+        ([(32, 48), (16, 24), (8, 12)], (4.0, 4.0), (1.5, 1.5))
+    """
+
+    def __init__(self, num_levels: int = 5, mode: str = "rgb", min_size: int = 8) -> None:
+        super().__init__()
+        if num_levels < 1:
+            raise ValueError(f"num_levels must be >= 1, got {num_levels}")
+        if mode not in ("rgb", "gray"):
+            raise ValueError(f"mode must be 'rgb' or 'gray', got {mode!r}")
+        self.num_levels = num_levels
+        self.mode = mode
+        self.min_size = min_size
+
+    def forward(self, images: Tensor) -> list[PyramidLevel]:
+        if images.ndim != 4:
+            raise ValueError(f"images must be (B, C, H, W), got {tuple(images.shape)}")
+        x = images
+        if self.mode == "gray" and x.shape[1] == 3:
+            x = rgb_to_grayscale(x)
+        geometry = ((1.0, 1.0), (0.0, 0.0))
+        levels = [PyramidLevel(x, *geometry, name="level1")]
+        for index in range(1, self.num_levels):
+            height, width = x.shape[-2:]
+            if min(height // 2, width // 2) < self.min_size:
+                break
+            x = pyrdown(x)
+            sx, sy = width / x.shape[-1], height / x.shape[-2]
+            geometry = compose_geometry(geometry, ((sx, sy), ((sx - 1) / 2, (sy - 1) / 2)))
+            levels.append(PyramidLevel(x, *geometry, name=f"level{index + 1}"))
+        return levels
+
+    def extra_repr(self) -> str:
+        return f"num_levels={self.num_levels}, mode={self.mode!r}, min_size={self.min_size}"

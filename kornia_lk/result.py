@@ -1,0 +1,46 @@
+"""The result object of an alignment."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from torch import Tensor
+
+from kornia_lk.warps.base import Warp
+
+__all__ = ["AlignmentResult"]
+
+
+@dataclass
+class AlignmentResult:
+    """What an alignment returns; it never raises on non-convergence.
+
+    Attributes:
+        matrix: ``(B, 3, 3)`` pixel homography mapping **template** pixels to **reference** pixels,
+            ``x_r ~ M x_t``, in the input images' own pixel coordinates (pixel centres at integers).
+        params: ``(B, P)`` warp parameters of ``warp`` (axis-angle radians for :class:`~kornia_lk.warps.Rotation`).
+        converged: ``(B,)`` bool: the step fell below the tolerance on the finest level that ran.
+        cost: ``(B,)`` mean robust cost per valid template pixel on the finest level that ran.
+        iterations: ``(B, L)`` iterations run on each pyramid level (finest first).
+        status: ``(B, L)`` per-level :class:`~kornia_lk.solver.Status` codes (0 iteration cap, 1 converged,
+            2 degenerate Hessian, 3 warp left the image, 4 non-finite values).
+        overlap: ``(B,)`` weighted fraction of template pixels inside the reference on the finest level that ran.
+        warp: the warp model the parameters belong to.
+    """
+
+    matrix: Tensor
+    params: Tensor
+    converged: Tensor
+    cost: Tensor
+    iterations: Tensor
+    status: Tensor
+    overlap: Tensor
+    warp: Warp
+
+    @property
+    def batch_size(self) -> int:
+        return self.matrix.shape[0]
+
+    def error(self, target: Tensor, height: int, width: int) -> Tensor:
+        """``warp.error`` against a ground truth: ``(B,)`` corner error in pixels (radians for rotations)."""
+        return self.warp.error(self.params, target, height, width)

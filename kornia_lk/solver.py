@@ -1,0 +1,350 @@
+"""Inverse-compositional Gauss-Newton on one pyramid level, batched, with per-sample stopping.
+
+The solver works in the level's *normalised* coordinates (those of ``grid_sample`` with ``align_corners=True``),
+so the Gauss-Newton system is well conditioned whatever the level size. Channels are reduced first: per pixel the
+2x2 structure tensor ``T_x = sum_c g g^T`` and the 2-vector ``q_x = sum_c g e`` (``g`` the template gradient,
+``e`` the residual), so one iteration is one pass over the feature volumes and the P-dimensional algebra is per
+pixel, never per pixel and channel:
+
+- ``H = sum_x w_x D_x^T T_x D_x`` (``D_x = dW/dp`` at the identity, ``w_x`` validity times IRLS weight),
+- ``b = sum_x w_x D_x^T q_x``, ``dp = H^-1 b``, ``W(p) <- W(p) o W(dp)^-1``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from enum import IntEnum
+
+import torch
+import torch.nn.functional as F
+from kornia.filters import spatial_gradient
+from torch import Tensor
+
+from kornia_lk.geometry import apply_matrix
+from kornia_lk.robust import L2, RobustLoss
+from kornia_lk.warps.base import Warp
+
+__all__ = ["LevelOutcome", "LevelSolver", "SolverOptions", "Status"]
+
+
+class Status(IntEnum):
+    """Why a sample stopped on a level."""
+
+    #: Still iterating when the level's iteration budget ran out.
+    MAX_ITERATIONS = 0
+    #: The update fell below the step tolerance.
+    CONVERGED = 1
+    #: The Hessian was singular or ill-conditioned (no texture): the warp was left where it was.
+    DEGENERATE = 2
+    #: The warped template overlapped the reference too little (the warp left the image).
+    LEFT_IMAGE = 3
+    #: Residuals or parameters became non-finite (e.g. NaN features): the warp was left at its last finite value.
+    NON_FINITE = 4
+
+
+@dataclass
+class SolverOptions:
+    """Settings of the per-level solver (one place lists the defaults).
+
+    Attributes:
+        tol: step tolerance, in level pixels: a sample stops when its update moves no corner of the level by more.
+        damping: ``None`` for Gauss-Newton; a float ``lambda_0 > 0`` for Levenberg-Marquardt with Marquardt's
+            diagonal scaling, ``lambda`` divided by 10 after a step that lowers the cost and multiplied by 10 (and
+            the step undone) after one that raises it.
+        robust: the M-estimator for IRLS (:mod:`kornia_lk.robust`).
+        border: width in level pixels of the soft ramp that weights reference samples near the image edge
+            (0 gives a hard 0/1 mask, which can make the iteration oscillate).
+        min_overlap: a sample whose weighted overlap (fraction of template pixels) falls below this stops with
+            :attr:`Status.LEFT_IMAGE`.
+        min_eigenvalue: smallest eigenvalue allowed for the Jacobi-scaled (unit-diagonal) Hessian; below it the
+            sample stops with :attr:`Status.DEGENERATE`.
+        gradient: ``"sobel"`` or ``"diff"`` (central differences) for the template gradients.
+        check_every: iterations between the checks that end the loop when every sample has stopped and drop
+            stopped samples from the batch (each check synchronises with the device once).
+    """
+
+    tol: float = 1e-3
+    damping: float | None = None
+    robust: RobustLoss = field(default_factory=L2)
+    border: float = 1.0
+    min_overlap: float = 0.1
+    min_eigenvalue: float = 1e-7
+    gradient: str = "sobel"
+    check_every: int = 4
+
+    def __post_init__(self) -> None:
+        if not self.tol >= 0:
+            raise ValueError(f"tol must be >= 0, got {self.tol}")
+        if self.damping is not None and not self.damping > 0:
+            raise ValueError(f"damping must be None (Gauss-Newton) or > 0, got {self.damping}")
+        if not self.border >= 0:
+            raise ValueError(f"border must be >= 0, got {self.border}")
+        if not 0 <= self.min_overlap < 1:
+            raise ValueError(f"min_overlap must be in [0, 1), got {self.min_overlap}")
+        if self.gradient not in ("sobel", "diff"):
+            raise ValueError(f"gradient must be 'sobel' or 'diff', got {self.gradient!r}")
+        if self.check_every < 1:
+            raise ValueError(f"check_every must be >= 1, got {self.check_every}")
+
+
+@dataclass
+class LevelOutcome:
+    """Per-sample result of one level, in the level's normalised frame.
+
+    Attributes:
+        params: ``(B, P)`` final parameters.
+        status: ``(B,)`` :class:`Status` codes (int64).
+        iterations: ``(B,)`` iterations run.
+        cost: ``(B,)`` mean robust cost per valid template pixel at the last evaluated warp.
+        overlap: ``(B,)`` weighted fraction of template pixels inside the reference at the last evaluation.
+    """
+
+    params: Tensor
+    status: Tensor
+    iterations: Tensor
+    cost: Tensor
+    overlap: Tensor
+
+
+def _select(tensor: Tensor, index: Tensor | None) -> Tensor:
+    """Rows ``index`` of a batched tensor; batch-1 tensors broadcast and are returned as they are."""
+    if index is None or tensor.shape[0] == 1:
+        return tensor
+    return tensor.index_select(0, index)
+
+
+class LevelSolver:
+    """Precomputes the template side of one level and runs the batched inverse-compositional iterations.
+
+    Args:
+        warp: the warp model expressed in this level's normalised frame.
+        template: ``(B, C, H, W)`` or ``(1, C, H, W)`` template features.
+        reference: ``(B, C, H, W)`` reference features (same ``C, H, W``).
+        options: :class:`SolverOptions`.
+    """
+
+    def __init__(self, warp: Warp, template: Tensor, reference: Tensor, options: SolverOptions) -> None:
+        self.warp = warp
+        self.options = options
+        self.reference = reference
+        height, width = template.shape[-2:]
+        self.height, self.width = height, width
+        self.half = (max(width - 1, 1) / 2.0, max(height - 1, 1) / 2.0)
+
+        finite = torch.isfinite(template).all(dim=1)  # (Bt, H, W)
+        template = torch.nan_to_num(template, nan=0.0, posinf=0.0, neginf=0.0)
+        self.template = template
+        gradient = spatial_gradient(template, mode=options.gradient)  # (Bt, C, 2, H, W), per level pixel
+        scale = torch.tensor(self.half, device=template.device, dtype=template.dtype).view(1, 1, 2, 1, 1)
+        self.gradient = gradient * scale  # per normalised unit
+        self.template_valid = finite.reshape(finite.shape[0], -1).to(template.dtype)  # (Bt, N)
+
+        ys = torch.linspace(-1.0, 1.0, height, device=template.device, dtype=template.dtype) if height > 1 else None
+        xs = torch.linspace(-1.0, 1.0, width, device=template.device, dtype=template.dtype) if width > 1 else None
+        ys = ys if ys is not None else torch.zeros(1, device=template.device, dtype=template.dtype)
+        xs = xs if xs is not None else torch.zeros(1, device=template.device, dtype=template.dtype)
+        grid_y, grid_x = torch.meshgrid(ys, xs, indexing="ij")
+        self.points = torch.stack([grid_x.reshape(-1), grid_y.reshape(-1)], dim=-1)  # (N, 2)
+        self.corners = torch.tensor(
+            [[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]], device=template.device, dtype=template.dtype
+        )
+
+        self.jacobian = warp.jacobian(self.points)  # (Bk, N, 2, P)
+        g = self.gradient.flatten(3)  # (Bt, C, 2, N)
+        txx = (g[:, :, 0] * g[:, :, 0]).sum(1)
+        txy = (g[:, :, 0] * g[:, :, 1]).sum(1)
+        tyy = (g[:, :, 1] * g[:, :, 1]).sum(1)  # (Bt, N)
+        dx, dy = self.jacobian[:, :, 0, :], self.jacobian[:, :, 1, :]  # (Bk, N, P)
+        outer_xx = dx.unsqueeze(-1) * dx.unsqueeze(-2)
+        outer_xy = dx.unsqueeze(-1) * dy.unsqueeze(-2)
+        outer_xy = outer_xy + outer_xy.transpose(-1, -2)
+        outer_yy = dy.unsqueeze(-1) * dy.unsqueeze(-2)
+        per_pixel = (
+            outer_xx * txx[..., None, None] + outer_xy * txy[..., None, None] + outer_yy * tyy[..., None, None]
+        )  # (Ba, N, P, P)
+        self.per_pixel_hessian = per_pixel.flatten(2)  # (Ba, N, P * P)
+
+    # -- one evaluation -------------------------------------------------------------------------------------------
+    def evaluate(self, params: Tensor, index: Tensor | None) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """Cost, Hessian, gradient vector and overlap of the warps ``params`` for the samples ``index``.
+
+        Returns:
+            ``cost (b,)``, ``hessian (b, P, P)``, ``vector (b, P)``, ``overlap (b,)``.
+        """
+        b, num_params = params.shape
+        n = self.points.shape[0]
+        grid = apply_matrix(self.warp.matrix(params), self.points)  # (b, N, 2)
+        finite_grid = torch.isfinite(grid).all(dim=-1)
+        grid = torch.where(finite_grid[..., None], grid, torch.full_like(grid, -4.0))
+        reference = _select(self.reference, index)
+        sampled = F.grid_sample(
+            reference,
+            grid.view(b, self.height, self.width, 2),
+            mode="bilinear",
+            padding_mode="zeros",
+            align_corners=True,
+        )
+        residual = sampled - _select(self.template, index)  # (b, C, H, W)
+        squared = (residual * residual).sum(1).flatten(1)  # (b, N)
+        vector_px = torch.einsum("bchw,bckhw->bkhw", residual, _select(self.gradient, index)).flatten(2)  # (b, 2, N)
+
+        mask = self._border_weight(grid) * finite_grid.to(grid.dtype) * _select(self.template_valid, index)
+        finite = torch.isfinite(squared) & torch.isfinite(vector_px).all(dim=1)
+        mask = torch.where(finite, mask, torch.zeros_like(mask))
+        squared = torch.where(finite, squared, torch.zeros_like(squared))
+        vector_px = torch.where(finite[:, None], vector_px, torch.zeros_like(vector_px))
+
+        rho, weight = self.options.robust(squared, mask)
+        total = mask.sum(1)
+        cost = (mask * rho).sum(1) / total.clamp_min(1e-12)
+        omega = mask * weight  # (b, N)
+
+        per_pixel = _select(self.per_pixel_hessian, index)
+        if per_pixel.shape[0] == 1:
+            hessian = omega @ per_pixel[0]
+        else:
+            hessian = torch.bmm(omega.unsqueeze(1), per_pixel).squeeze(1)
+        hessian = hessian.view(b, num_params, num_params)
+        weighted = (omega.unsqueeze(1) * vector_px).transpose(1, 2).reshape(b, 2 * n)  # (b, 2N), pixel-major
+        jacobian = _select(self.jacobian, index).reshape(-1, 2 * n, num_params)
+        if jacobian.shape[0] == 1:
+            vector = weighted @ jacobian[0]
+        else:
+            vector = torch.bmm(weighted.unsqueeze(1), jacobian).squeeze(1)
+        return cost, hessian, vector, total / n
+
+    def _border_weight(self, grid: Tensor) -> Tensor:
+        """Soft validity of reference samples: 1 inside, a ramp of ``border`` pixels to 0 at the outermost centres."""
+        x = (grid[..., 0] + 1.0) * self.half[0]
+        y = (grid[..., 1] + 1.0) * self.half[1]
+        dist_x = torch.minimum(x, (self.reference.shape[-1] - 1) - x)
+        dist_y = torch.minimum(y, (self.reference.shape[-2] - 1) - y)
+        border = self.options.border
+        if border == 0:
+            return ((dist_x >= 0) & (dist_y >= 0)).to(grid.dtype)
+        return (dist_x / border).clamp(0.0, 1.0) * (dist_y / border).clamp(0.0, 1.0)
+
+    def _solve(self, hessian: Tensor, vector: Tensor, damping: Tensor | None) -> tuple[Tensor, Tensor]:
+        """Jacobi-scaled, optionally damped Cholesky solve; returns ``(dp, degenerate)``."""
+        num_params = hessian.shape[-1]
+        eye = torch.eye(num_params, device=hessian.device, dtype=hessian.dtype)
+        finite = torch.isfinite(hessian).flatten(1).all(1) & torch.isfinite(vector).all(1)
+        hessian = torch.where(finite[:, None, None], hessian, eye)
+        vector = torch.where(finite[:, None], vector, torch.zeros_like(vector))
+        diagonal = hessian.diagonal(dim1=-2, dim2=-1)
+        scale = diagonal.clamp_min(torch.finfo(hessian.dtype).tiny).sqrt()
+        scaled = hessian / (scale[:, :, None] * scale[:, None, :])
+        with torch.no_grad():
+            smallest = torch.linalg.eigvalsh(scaled).amin(dim=-1)
+            tiny = diagonal.amax(-1).clamp_min(1e-30) * 1e-12
+            degenerate = (~finite) | (smallest < self.options.min_eigenvalue) | (diagonal.amin(-1) <= tiny)
+        scaled = torch.where(degenerate[:, None, None], eye, scaled)
+        if damping is not None:
+            scaled = scaled + damping[:, None, None] * eye
+        rhs = torch.where(degenerate[:, None], torch.zeros_like(vector), vector / scale)
+        chol, _ = torch.linalg.cholesky_ex(scaled)
+        delta = torch.cholesky_solve(rhs.unsqueeze(-1), chol).squeeze(-1) / scale
+        delta = torch.where(degenerate[:, None], torch.zeros_like(delta), delta)
+        return delta, degenerate
+
+    def _step_size(self, delta: Tensor) -> Tensor:
+        """Largest displacement, in level pixels, of the level's corners under the update ``W(dp)``."""
+        moved = apply_matrix(self.warp.matrix(delta), self.corners) - self.corners
+        half = torch.tensor(self.half, device=delta.device, dtype=delta.dtype)
+        return (moved * half).norm(dim=-1).amax(dim=-1)
+
+    # -- the loop -------------------------------------------------------------------------------------------------
+    def run(self, params: Tensor, iterations: int) -> LevelOutcome:
+        """Iterate from ``params`` ``(B, P)`` (normalised frame) for at most ``iterations`` steps per sample."""
+        opts = self.options
+        batch = params.shape[0]
+        device, dtype = params.device, params.dtype
+        lm = opts.damping is not None
+        state = {
+            "trial": params,
+            "accepted": params,
+            "cost_acc": torch.full((batch,), math.inf, device=device, dtype=dtype),
+            "hessian": torch.zeros(batch, params.shape[1], params.shape[1], device=device, dtype=dtype),
+            "vector": torch.zeros_like(params),
+            "lam": torch.full((batch,), opts.damping if lm else 0.0, device=device, dtype=dtype),
+            "cost": torch.full((batch,), math.nan, device=device, dtype=dtype),
+            "overlap": torch.zeros(batch, device=device, dtype=dtype),
+            "status": torch.zeros(batch, device=device, dtype=torch.long),
+            "done": torch.zeros(batch, device=device, dtype=torch.bool),
+            "iterations": torch.zeros(batch, device=device, dtype=torch.long),
+        }
+        full = dict(state)
+        index: Tensor | None = None  # None: all samples, in order
+        for it in range(iterations):
+            if it > 0 and it % opts.check_every == 0:
+                running = ~state["done"]
+                count = int(running.sum())
+                if count == 0:
+                    break
+                if count <= 0.75 * running.shape[0]:
+                    full = self._scatter(full, state, index)
+                    keep = running.nonzero().squeeze(1)
+                    index = keep if index is None else index.index_select(0, keep)
+                    state = {key: value.index_select(0, keep) for key, value in state.items()}
+            state = self._iterate(state, index, lm)
+        full = self._scatter(full, state, index)
+        converged = full["status"] == Status.CONVERGED
+        params_out = full["trial"] if not lm else torch.where(converged[:, None], full["trial"], full["accepted"])
+        return LevelOutcome(params_out, full["status"], full["iterations"], full["cost"], full["overlap"])
+
+    @staticmethod
+    def _scatter(full: dict[str, Tensor], state: dict[str, Tensor], index: Tensor | None) -> dict[str, Tensor]:
+        if index is None:
+            return dict(state)
+        return {key: full[key].index_copy(0, index, state[key]) for key in full}
+
+    def _iterate(self, s: dict[str, Tensor], index: Tensor | None, lm: bool) -> dict[str, Tensor]:
+        opts = self.options
+        done = s["done"]
+        cost, hessian, vector, overlap = self.evaluate(s["trial"], index)
+        left = overlap < opts.min_overlap
+        bad = ~torch.isfinite(cost) & ~left
+        failed = (left | bad) & ~done
+
+        if lm:
+            accept = (cost <= s["cost_acc"]) & ~failed
+            lam = torch.where(accept, s["lam"] * 0.1, s["lam"] * 10.0).clamp(1e-10, 1e10)
+        else:
+            accept = ~failed
+            lam = s["lam"]
+        accept = accept & ~done
+        accepted = torch.where(accept[:, None], s["trial"], s["accepted"])
+        hessian = torch.where(accept[:, None, None], hessian, s["hessian"])
+        vector = torch.where(accept[:, None], vector, s["vector"])
+        cost_acc = torch.where(accept, cost, s["cost_acc"])
+        lam = torch.where(done, s["lam"], lam)
+
+        delta, degenerate = self._solve(hessian, vector, lam if lm else None)
+        trial = self.warp.compose_inverse(accepted, delta)
+        finite = torch.isfinite(trial).all(dim=1)
+        trial = torch.where(finite[:, None], trial, accepted)
+        converged = (self._step_size(delta) <= opts.tol) & ~degenerate & finite
+
+        status = s["status"]
+        status = torch.where(converged, torch.full_like(status, Status.CONVERGED), status)
+        status = torch.where(degenerate, torch.full_like(status, Status.DEGENERATE), status)
+        status = torch.where(~finite | bad, torch.full_like(status, Status.NON_FINITE), status)
+        status = torch.where(left, torch.full_like(status, Status.LEFT_IMAGE), status)
+        status = torch.where(done, s["status"], status)
+        stop = converged | degenerate | ~finite | failed
+
+        keep = done[:, None]
+        return {
+            "trial": torch.where(keep, s["trial"], torch.where(failed[:, None], s["accepted"], trial)),
+            "accepted": torch.where(keep, s["accepted"], accepted),
+            "cost_acc": cost_acc,
+            "hessian": hessian,
+            "vector": vector,
+            "lam": lam,
+            "cost": torch.where(done, s["cost"], cost),
+            "overlap": torch.where(done, s["overlap"], overlap),
+            "status": status,
+            "done": done | stop,
+            "iterations": s["iterations"] + (~done).long(),
+        }

@@ -1,0 +1,47 @@
+"""Affine warp: ``x' = A x + t``, 6 parameters."""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from kornia_lk.warps.base import Warp
+
+__all__ = ["Affine"]
+
+
+class Affine(Warp):
+    """Affine warp with matrix ``[[1 + p0, p1, p2], [p3, 1 + p4, p5], [0, 0, 1]]``.
+
+    Example:
+        >>> Affine().matrix(torch.zeros(1, 6))
+        tensor([[[1., 0., 0.],
+                 [0., 1., 0.],
+                 [0., 0., 1.]]])
+    """
+
+    name = "affine"
+
+    @property
+    def num_params(self) -> int:
+        return 6
+
+    def identity(self, batch_size: int, device: torch.device | None = None, dtype: torch.dtype | None = None) -> Tensor:
+        return torch.zeros(batch_size, 6, device=device, dtype=dtype)
+
+    def matrix(self, params: Tensor) -> Tensor:
+        top = params.reshape(-1, 2, 3) + torch.eye(2, 3, device=params.device, dtype=params.dtype)
+        bottom = torch.tensor([0.0, 0.0, 1.0], device=params.device, dtype=params.dtype).expand(params.shape[0], 1, 3)
+        return torch.cat([top, bottom], dim=1)
+
+    def from_matrix(self, matrix: Tensor) -> Tensor:
+        normalized = matrix / matrix[:, 2:, 2:]
+        eye = torch.eye(2, 3, device=matrix.device, dtype=matrix.dtype)
+        return (normalized[:, :2, :] - eye).reshape(-1, 6)
+
+    def jacobian(self, points: Tensor) -> Tensor:
+        x, y = points[:, 0], points[:, 1]
+        one, zero = torch.ones_like(x), torch.zeros_like(x)
+        du = torch.stack([x, y, one, zero, zero, zero], dim=-1)
+        dv = torch.stack([zero, zero, zero, x, y, one], dim=-1)
+        return torch.stack([du, dv], dim=-2).unsqueeze(0)

@@ -1,0 +1,129 @@
+"""The warp-model interface used by the inverse-compositional solver."""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+
+import torch
+from torch import Tensor
+
+from kornia_lk.geometry import apply_matrix, corner_error
+
+__all__ = ["Warp"]
+
+
+class Warp(ABC):
+    """A parametric warp ``W(x; p)`` whose action on pixels is a 3x3 projective matrix.
+
+    Parameters ``p`` are ``(B, P)`` tensors. ``matrix(p)`` maps template pixels to reference pixels
+    (``x_r ~ M x_t``) in the coordinates of the frame the model is expressed in: the input image's pixels for a
+    model built by the user, a pyramid level's normalised coordinates for the models the solver derives with
+    :meth:`in_frame`.
+
+    To add a warp model, implement :attr:`num_params`, :meth:`identity`, :meth:`matrix`, :meth:`from_matrix` and
+    :meth:`jacobian`. The defaults of :meth:`compose_inverse`, :meth:`in_frame`, :meth:`params_to_frame`,
+    :meth:`params_from_frame` and :meth:`error` then work through matrices; override them where the model has a
+    cheaper or exact closed form (as :class:`~kornia_lk.warps.Rotation` does).
+    """
+
+    #: Name used by the functional API and the command line.
+    name: str = "warp"
+
+    @property
+    @abstractmethod
+    def num_params(self) -> int:
+        """Number of parameters ``P``."""
+
+    @abstractmethod
+    def identity(self, batch_size: int, device: torch.device | None = None, dtype: torch.dtype | None = None) -> Tensor:
+        """Parameters of the identity warp, ``(B, P)``."""
+
+    @abstractmethod
+    def matrix(self, params: Tensor) -> Tensor:
+        """Pixel matrices ``(B, 3, 3)`` of parameters ``(B, P)``."""
+
+    @abstractmethod
+    def from_matrix(self, matrix: Tensor) -> Tensor:
+        """Parameters ``(B, P)`` of pixel matrices ``(B, 3, 3)`` (projected onto the model where it is smaller)."""
+
+    @abstractmethod
+    def jacobian(self, points: Tensor) -> Tensor:
+        """Analytic Jacobian ``dW/dp`` at the identity.
+
+        Args:
+            points: ``(N, 2)`` points ``(x, y)``.
+
+        Returns:
+            ``(B, N, 2, P)``, with ``B = 1`` unless the model itself is batched (a batch of intrinsics).
+        """
+
+    def compose_inverse(self, params: Tensor, delta: Tensor) -> Tensor:
+        """Inverse-compositional update ``W(x; p) <- W(x; p) o W(x; dp)^-1``.
+
+        Args:
+            params: ``(B, P)`` current parameters.
+            delta: ``(B, P)`` update parameters.
+
+        Returns:
+            ``(B, P)`` parameters of ``M(p) @ M(dp)^-1``.
+        """
+        return self.from_matrix(self.matrix(params) @ torch.linalg.inv(self.matrix(delta)))
+
+    def in_frame(self, frame: Tensor) -> Warp:
+        """The same model expressed in another frame (``x_input = F u``); matrix models are frame independent.
+
+        Args:
+            frame: ``(3, 3)`` frame matrix ``F``.
+        """
+        return self
+
+    def params_to_frame(self, params: Tensor, frame: Tensor) -> Tensor:
+        """Re-express parameters of this model in the frame ``F``: the matrix becomes ``F^-1 M F``.
+
+        Args:
+            params: ``(B, P)`` parameters in this model's frame.
+            frame: ``(3, 3)`` frame matrix.
+
+        Returns:
+            ``(B, P)`` parameters of ``self.in_frame(frame)``.
+        """
+        return self.in_frame(frame).from_matrix(torch.linalg.inv(frame) @ self.matrix(params) @ frame)
+
+    def params_from_frame(self, params: Tensor, frame: Tensor) -> Tensor:
+        """Inverse of :meth:`params_to_frame`: ``F M_frame F^-1`` back in this model's frame."""
+        framed = self.in_frame(frame)
+        return self.from_matrix(frame @ framed.matrix(params) @ torch.linalg.inv(frame))
+
+    def apply(self, params: Tensor, points: Tensor) -> Tensor:
+        """Warp points: ``(B, P)`` parameters and ``(N, 2)`` or ``(B, N, 2)`` points -> ``(B, N, 2)``."""
+        return apply_matrix(self.matrix(params), points)
+
+    def error(self, params: Tensor, target: Tensor, height: int, width: int) -> Tensor:
+        """Distance to a ground truth: mean corner error in pixels.
+
+        Args:
+            params: ``(B, P)`` estimated parameters.
+            target: ``(B, P)`` parameters or ``(B, 3, 3)`` / ``(3, 3)`` pixel matrices.
+            height: template height in pixels.
+            width: template width in pixels.
+
+        Returns:
+            ``(B,)`` errors (pixels; :class:`~kornia_lk.warps.Rotation` returns radians).
+        """
+        target_matrix = target if target.shape[-2:] == (3, 3) else self.matrix(target)
+        return corner_error(self.matrix(params), target_matrix, height, width)
+
+    def check_params(self, params: Tensor, name: str = "params") -> None:
+        """Raise a ``ValueError`` naming ``name`` unless ``params`` is a floating ``(B, P)`` tensor."""
+        if not isinstance(params, Tensor) or params.ndim != 2 or params.shape[-1] != self.num_params:
+            shape = tuple(params.shape) if isinstance(params, Tensor) else type(params).__name__
+            raise ValueError(f"{name} must be a (B, {self.num_params}) tensor for the {self.name} warp, got {shape}")
+        if not params.is_floating_point():
+            raise ValueError(f"{name} must be a floating-point tensor, got {params.dtype}")
+
+    def to(self, device: torch.device | str | None = None, dtype: torch.dtype | None = None) -> Warp:
+        """Move any tensors the model holds (intrinsics) to a device/dtype; parameter-free models return ``self``."""
+        return self
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}()"

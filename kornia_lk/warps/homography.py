@@ -1,0 +1,48 @@
+"""Homography warp, 8 parameters."""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from kornia_lk.warps.base import Warp
+
+__all__ = ["Homography"]
+
+
+class Homography(Warp):
+    """Projective warp with matrix ``[[1 + p0, p1, p2], [p3, 1 + p4, p5], [p6, p7, 1]]``.
+
+    ``from_matrix`` normalises ``M[2, 2]`` to 1.
+
+    Example:
+        >>> w = Homography()
+        >>> m = torch.tensor([[[2.0, 0.0, 1.0], [0.0, 2.0, 0.0], [0.0, 0.0, 2.0]]])
+        >>> w.from_matrix(m)
+        tensor([[0.0000, 0.0000, 0.5000, 0.0000, 0.0000, 0.0000, 0.0000, 0.0000]])
+    """
+
+    name = "homography"
+
+    @property
+    def num_params(self) -> int:
+        return 8
+
+    def identity(self, batch_size: int, device: torch.device | None = None, dtype: torch.dtype | None = None) -> Tensor:
+        return torch.zeros(batch_size, 8, device=device, dtype=dtype)
+
+    def matrix(self, params: Tensor) -> Tensor:
+        flat = torch.cat([params, torch.zeros_like(params[:, :1])], dim=-1)
+        return flat.reshape(-1, 3, 3) + torch.eye(3, device=params.device, dtype=params.dtype)
+
+    def from_matrix(self, matrix: Tensor) -> Tensor:
+        normalized = matrix / matrix[:, 2:, 2:]
+        eye = torch.eye(3, device=matrix.device, dtype=matrix.dtype)
+        return (normalized - eye).reshape(-1, 9)[:, :8]
+
+    def jacobian(self, points: Tensor) -> Tensor:
+        x, y = points[:, 0], points[:, 1]
+        one, zero = torch.ones_like(x), torch.zeros_like(x)
+        du = torch.stack([x, y, one, zero, zero, zero, -x * x, -x * y], dim=-1)
+        dv = torch.stack([zero, zero, zero, x, y, one, -x * y, -y * y], dim=-1)
+        return torch.stack([du, dv], dim=-2).unsqueeze(0)

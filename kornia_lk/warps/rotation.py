@@ -1,0 +1,157 @@
+"""Pure camera rotation warp ``x' ~ K R(w) K^-1 x``, 3 parameters (axis-angle)."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from kornia.geometry.liegroup import So3
+from torch import Tensor
+
+from kornia_lk.warps.base import Warp
+
+__all__ = ["Rotation", "intrinsics_from_fov"]
+
+
+def intrinsics_from_fov(
+    fov_degrees: float, height: int, width: int, device: torch.device | None = None, dtype: torch.dtype | None = None
+) -> Tensor:
+    """Pinhole intrinsics with a horizontal field of view, square pixels and the principal point at the centre.
+
+    The centre is ``((width - 1) / 2, (height - 1) / 2)`` in kornia-lk's pixel-centre convention.
+
+    Returns:
+        ``(3, 3)`` matrix ``K``.
+
+    Example:
+        >>> intrinsics_from_fov(90.0, 3, 5)
+        tensor([[2.5000, 0.0000, 2.0000],
+                [0.0000, 2.5000, 1.0000],
+                [0.0000, 0.0000, 1.0000]])
+    """
+    if not 0.0 < fov_degrees < 180.0:
+        raise ValueError(f"fov_degrees must be in (0, 180), got {fov_degrees}")
+    focal = 0.5 * width / math.tan(math.radians(fov_degrees) / 2.0)
+    return torch.tensor(
+        [[focal, 0.0, (width - 1) / 2.0], [0.0, focal, (height - 1) / 2.0], [0.0, 0.0, 1.0]], device=device, dtype=dtype
+    )
+
+
+def _project_to_rotation(matrix: Tensor) -> Tensor:
+    """Nearest rotation (Frobenius) to each of ``(B, 3, 3)`` matrices known up to a positive scale."""
+    u, _, vh = torch.linalg.svd(matrix)
+    det = torch.det(u @ vh)
+    fix = torch.ones_like(matrix[:, 0])
+    fix[:, 2] = torch.sign(det) + (det == 0).to(det.dtype)
+    return u @ torch.diag_embed(fix) @ vh
+
+
+class Rotation(Warp):
+    """Camera rotating about its centre: ``x_r ~ K R(w) K^-1 x_t`` with ``R(w) = exp([w]_x)``.
+
+    ``R`` maps rays of the template camera to rays of the reference camera (``r_ref = R r_tpl``); ``w`` is its
+    axis-angle vector in radians. ``K`` is ``(3, 3)`` or ``(B, 3, 3)``, in pixels of the images being aligned.
+    :meth:`error` returns the rotation angle (radians) between the estimate and a target given as axis-angle
+    ``(B, 3)`` or as a rotation matrix ``R`` ``(B, 3, 3)`` / ``(3, 3)`` (not a pixel matrix).
+
+    Example:
+        >>> w = Rotation(intrinsics_from_fov(60.0, 224, 224))
+        >>> w.matrix(w.identity(1)).allclose(torch.eye(3))
+        True
+    """
+
+    name = "rotation"
+
+    def __init__(self, K: Tensor) -> None:
+        if not isinstance(K, Tensor) or K.shape[-2:] != (3, 3) or K.ndim not in (2, 3):
+            shape = tuple(K.shape) if isinstance(K, Tensor) else type(K).__name__
+            raise ValueError(f"K must be a (3, 3) or (B, 3, 3) intrinsics tensor, got {shape}")
+        if not K.is_floating_point():
+            raise ValueError(f"K must be a floating-point tensor, got {K.dtype}")
+        if not torch.isfinite(K).all() or (torch.det(K.reshape(-1, 3, 3)).abs() < 1e-12).any():
+            raise ValueError("K must be finite and invertible")
+        self.K = K
+
+    @classmethod
+    def from_fov(cls, fov_degrees: float, height: int, width: int, **kwargs) -> Rotation:
+        """Rotation warp with :func:`intrinsics_from_fov` intrinsics."""
+        return cls(intrinsics_from_fov(fov_degrees, height, width, **kwargs))
+
+    @property
+    def num_params(self) -> int:
+        return 3
+
+    def _k(self, like: Tensor) -> Tensor:
+        return self.K.to(device=like.device, dtype=like.dtype).reshape(-1, 3, 3)
+
+    def identity(self, batch_size: int, device: torch.device | None = None, dtype: torch.dtype | None = None) -> Tensor:
+        return torch.zeros(batch_size, 3, device=device, dtype=dtype)
+
+    def rotation_matrix(self, params: Tensor) -> Tensor:
+        """Rotation matrices ``R(w)`` ``(B, 3, 3)`` of axis-angle parameters ``(B, 3)``."""
+        return So3.exp(params).matrix()
+
+    def matrix(self, params: Tensor) -> Tensor:
+        k = self._k(params)
+        return k @ self.rotation_matrix(params) @ torch.linalg.inv(k)
+
+    def from_rotation_matrix(self, rotation: Tensor) -> Tensor:
+        """Axis-angle ``(B, 3)`` of rotation matrices ``(B, 3, 3)`` (projected onto SO(3) first)."""
+        return So3.from_matrix(_project_to_rotation(rotation)).log()
+
+    def from_matrix(self, matrix: Tensor) -> Tensor:
+        k = self._k(matrix)
+        ray_matrix = torch.linalg.inv(k) @ matrix @ k
+        scale = torch.det(ray_matrix).sign() * torch.det(ray_matrix).abs().clamp_min(1e-30) ** (1.0 / 3.0)
+        return self.from_rotation_matrix(ray_matrix / scale[:, None, None])
+
+    def jacobian(self, points: Tensor) -> Tensor:
+        k = self._k(points)  # (Bk, 3, 3)
+        homogeneous = torch.cat([points, torch.ones_like(points[:, :1])], dim=-1)  # (N, 3)
+        rays = homogeneous @ torch.linalg.inv(k).transpose(-1, -2)  # (Bk, N, 3), last coordinate 1
+        rays = rays / rays[..., 2:]
+        a, b = rays[..., 0], rays[..., 1]
+        zero, one = torch.zeros_like(a), torch.ones_like(a)
+        # d(ray')/dw = -[r]_x at the identity, r = (a, b, 1).
+        neg_hat = torch.stack(
+            [
+                torch.stack([zero, one, -b], dim=-1),
+                torch.stack([-one, zero, a], dim=-1),
+                torch.stack([b, -a, zero], dim=-1),
+            ],
+            dim=-2,
+        )  # (Bk, N, 3, 3)
+        # d(pixel)/d(ray') at r' = r (third coordinate 1): K[:2, :] - x e3^T.
+        x = points.expand(k.shape[0], -1, -1)
+        e3 = torch.zeros(3, device=points.device, dtype=points.dtype)
+        e3[2] = 1.0
+        projection = k[:, None, :2, :] - x[..., :, None] * e3
+        return projection @ neg_hat
+
+    def compose_inverse(self, params: Tensor, delta: Tensor) -> Tensor:
+        return (So3.exp(params) * So3.exp(delta).inverse()).log()
+
+    def in_frame(self, frame: Tensor) -> Rotation:
+        return Rotation(torch.linalg.inv(frame).to(self.K) @ self.K)
+
+    def params_to_frame(self, params: Tensor, frame: Tensor) -> Tensor:
+        return params
+
+    def params_from_frame(self, params: Tensor, frame: Tensor) -> Tensor:
+        return params
+
+    def error(self, params: Tensor, target: Tensor, height: int = 0, width: int = 0) -> Tensor:
+        """Rotation angle (radians) between estimates ``(B, 3)`` and targets (axis-angle or ``R``)."""
+        target_rotation = target if target.shape[-2:] == (3, 3) else self.rotation_matrix(target)
+        relative = self.rotation_matrix(params) @ target_rotation.to(params).transpose(-1, -2)
+        cos = ((relative.diagonal(dim1=-2, dim2=-1).sum(-1) - 1.0) / 2.0).clamp(-1.0, 1.0)
+        # atan2 of |vee(R - R^T)| / 2 and cos keeps precision for small angles where acos does not.
+        skew = relative - relative.transpose(-1, -2)
+        sin = torch.stack([skew[..., 2, 1], skew[..., 0, 2], skew[..., 1, 0]], dim=-1).norm(dim=-1) / 2.0
+        return torch.atan2(sin, cos)
+
+    def to(self, device: torch.device | str | None = None, dtype: torch.dtype | None = None) -> Rotation:
+        return Rotation(self.K.to(device=device, dtype=dtype))
+
+    def __repr__(self) -> str:
+        return f"Rotation(K={self.K.tolist()})"
