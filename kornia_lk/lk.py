@@ -66,7 +66,7 @@ class LucasKanade(nn.Module):
         warp: str | Warp = "homography",
         pyramid: str | Pyramid | None = "rgb",
         iterations: int | Sequence[int] = 50,
-        tol: float = 1e-3,
+        tol: float = 1e-2,
         damping: float | None = None,
         robust: str | RobustLoss | None = "l2",
         robust_scale: float | None = None,
@@ -197,7 +197,10 @@ class LucasKanade(nn.Module):
                 level_warp = warp.in_frame(frame)
                 solver = LevelSolver(level_warp, tpl, ref, self.options)
                 outcome = solver.run(warp.params_to_frame(params, frame), schedule[level])
-                params = warp.params_from_frame(outcome.params, frame)
+                # A sample whose warp left the image (or became non-finite) on this level keeps the warp it
+                # entered the level with, so a failed coarse level does not hand a runaway warp to the finer ones.
+                failed = (outcome.status == Status.LEFT_IMAGE) | (outcome.status == Status.NON_FINITE)
+                params = torch.where(failed[:, None], params, warp.params_from_frame(outcome.params, frame))
                 status[:, level] = outcome.status
                 iterations[:, level] = outcome.iterations
                 cost, overlap = outcome.cost, outcome.overlap

@@ -4,7 +4,8 @@ Each loss takes the per-pixel squared residual norm ``s = ||e_x||^2`` (summed ov
 ``rho(s)`` and the IRLS weight ``rho'(s)`` together. The scale ``c`` is given in residual units; with
 ``scale=None`` it is re-estimated at every iteration from the median absolute residual of each sample
 (``c = k * 1.4826 * median(||e_x||)``, with the usual tuning constant ``k`` of the loss), so the same setting works
-for images in ``[0, 1]`` and for CNN features of any magnitude.
+for images in ``[0, 1]`` and for CNN features of any magnitude. The automatic scale is treated as a constant
+when back-propagating (the median has no useful gradient); pass a fixed ``scale`` for exact gradients.
 """
 
 from __future__ import annotations
@@ -13,6 +14,9 @@ from abc import ABC, abstractmethod
 
 import torch
 from torch import Tensor
+
+#: Pixels used (evenly strided) by the automatic scale estimate.
+MEDIAN_SAMPLES = 16384
 
 __all__ = ["L2", "ROBUST_NAMES", "Cauchy", "Huber", "RobustLoss", "Tukey", "make_robust"]
 
@@ -38,7 +42,11 @@ class RobustLoss(ABC):
         """
         if self.scale is not None:
             return squared.new_full((squared.shape[0], 1), self.scale**2)
-        norms = torch.where(mask > 0, squared.detach().sqrt(), torch.full_like(squared, float("nan")))
+        # The median of an evenly strided subset of at most MEDIAN_SAMPLES pixels: a scale estimate needs no more,
+        # and a full median of every pixel costs more than the rest of an iteration.
+        stride = max(1, squared.shape[1] // MEDIAN_SAMPLES)
+        squared, mask = squared.detach()[:, ::stride], mask.detach()[:, ::stride]
+        norms = torch.where(mask > 0, squared.sqrt(), torch.full_like(squared, float("nan")))
         sigma = 1.4826 * torch.nanmedian(norms, dim=1, keepdim=True).values
         sigma = torch.nan_to_num(sigma, nan=1.0).clamp_min(1e-12)
         return (self.tuning * sigma) ** 2

@@ -64,7 +64,7 @@ class SolverOptions:
             stopped samples from the batch (each check synchronises with the device once).
     """
 
-    tol: float = 1e-3
+    tol: float = 1e-2
     damping: float | None = None
     robust: RobustLoss = field(default_factory=L2)
     border: float = 1.0
@@ -126,6 +126,7 @@ class LevelSolver:
 
     def __init__(self, warp: Warp, template: Tensor, reference: Tensor, options: SolverOptions) -> None:
         self.warp = warp
+        self.active_warp = warp  # the model for the samples being iterated (a subset after compaction)
         self.options = options
         self.reference = reference
         height, width = template.shape[-2:]
@@ -174,7 +175,7 @@ class LevelSolver:
         """
         b, num_params = params.shape
         n = self.points.shape[0]
-        grid = apply_matrix(self.warp.matrix(params), self.points)  # (b, N, 2)
+        grid = apply_matrix(self.active_warp.matrix(params), self.points)  # (b, N, 2)
         finite_grid = torch.isfinite(grid).all(dim=-1)
         grid = torch.where(finite_grid[..., None], grid, torch.full_like(grid, -4.0))
         reference = _select(self.reference, index)
@@ -250,7 +251,7 @@ class LevelSolver:
 
     def _step_size(self, delta: Tensor) -> Tensor:
         """Largest displacement, in level pixels, of the level's corners under the update ``W(dp)``."""
-        moved = apply_matrix(self.warp.matrix(delta), self.corners) - self.corners
+        moved = apply_matrix(self.active_warp.matrix(delta), self.corners) - self.corners
         half = torch.tensor(self.half, device=delta.device, dtype=delta.dtype)
         return (moved * half).norm(dim=-1).amax(dim=-1)
 
@@ -287,8 +288,10 @@ class LevelSolver:
                     keep = running.nonzero().squeeze(1)
                     index = keep if index is None else index.index_select(0, keep)
                     state = {key: value.index_select(0, keep) for key, value in state.items()}
+                    self.active_warp = self.warp.select(index)
             state = self._iterate(state, index, lm)
         full = self._scatter(full, state, index)
+        self.active_warp = self.warp
         converged = full["status"] == Status.CONVERGED
         params_out = full["trial"] if not lm else torch.where(converged[:, None], full["trial"], full["accepted"])
         return LevelOutcome(params_out, full["status"], full["iterations"], full["cost"], full["overlap"])
@@ -321,7 +324,7 @@ class LevelSolver:
         lam = torch.where(done, s["lam"], lam)
 
         delta, degenerate = self._solve(hessian, vector, lam if lm else None)
-        trial = self.warp.compose_inverse(accepted, delta)
+        trial = self.active_warp.compose_inverse(accepted, delta)
         finite = torch.isfinite(trial).all(dim=1)
         trial = torch.where(finite[:, None], trial, accepted)
         converged = (self._step_size(delta) <= opts.tol) & ~degenerate & finite

@@ -121,6 +121,10 @@ class Warp(ABC):
         if not params.is_floating_point():
             raise ValueError(f"{name} must be a floating-point tensor, got {params.dtype}")
 
+    def select(self, index: Tensor) -> Warp:
+        """The model for a subset ``index`` of the batch; models that hold no per-sample tensors return ``self``."""
+        return self
+
     def to(self, device: torch.device | str | None = None, dtype: torch.dtype | None = None) -> Warp:
         """Move any tensors the model holds (intrinsics) to a device/dtype; parameter-free models return ``self``."""
         return self

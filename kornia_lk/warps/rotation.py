@@ -150,6 +150,11 @@ class Rotation(Warp):
         sin = torch.stack([skew[..., 2, 1], skew[..., 0, 2], skew[..., 1, 0]], dim=-1).norm(dim=-1) / 2.0
         return torch.atan2(sin, cos)
 
+    def select(self, index: Tensor) -> Rotation:
+        if self.K.ndim == 2 or self.K.shape[0] == 1:
+            return self
+        return Rotation(self.K.index_select(0, index.to(self.K.device)))
+
     def to(self, device: torch.device | str | None = None, dtype: torch.dtype | None = None) -> Rotation:
         return Rotation(self.K.to(device=device, dtype=dtype))
 

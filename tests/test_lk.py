@@ -1,0 +1,355 @@
+"""The LK layer: recovery of known warps on real images, batching, gradients, degenerate cases, bad input."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from helpers import bundled_image, perturbed_corners, render
+from torch import nn
+
+import kornia_lk as kl
+from kornia_lk.geometry import corner_error
+from kornia_lk.pyramids import ImagePyramid, PyramidLevel
+from kornia_lk.solver import Status
+from kornia_lk.warps import intrinsics_from_fov
+
+
+@pytest.fixture(scope="module")
+def image() -> torch.Tensor:
+    """A real 256x320 image (graf), cropped to 200x240 to keep the tests quick."""
+    return bundled_image("graf1.jpg")[..., 20:220, 40:280].contiguous()
+
+
+def crop_margin(image: torch.Tensor, margin: int) -> torch.Tensor:
+    return image[..., margin:-margin, margin:-margin]
+
+
+class TestRecovery:
+    """Known warps rendered from a real image are recovered (template = image, reference = rendering)."""
+
+    def test_homography(self, image):
+        height, width = image.shape[-2:]
+        truth = perturbed_corners(torch.eye(3)[None].expand(3, 3, 3), height, width, pixels=10.0, seed=1)
+        reference = render(image, truth)
+        result = kl.align(image, reference, warp="homography", pyramid="rgb")
+        error = corner_error(result.matrix, truth, height, width)
+        assert result.converged.all()
+        assert error.max() < 0.05, error
+
+    def test_affine(self, image):
+        height, width = image.shape[-2:]
+        truth = torch.tensor([[[1.03, 0.04, -4.0], [-0.03, 0.98, 3.0], [0.0, 0.0, 1.0]]])
+        result = kl.align(image, render(image, truth), warp="affine", pyramid="gray")
+        assert result.converged.all()
+        assert corner_error(result.matrix, truth, height, width).max() < 0.05
+        assert result.params.shape == (1, 6)
+
+    def test_translation(self, image):
+        height, width = image.shape[-2:]
+        shift = torch.tensor([[6.3, -4.7]])
+        truth = kl.Translation().matrix(shift)
+        result = kl.align(image, render(image, truth), warp="translation", pyramid="rgb")
+        assert result.converged.all()
+        torch.testing.assert_close(result.params, shift, atol=0.02, rtol=0.0)
+        assert corner_error(result.matrix, truth, height, width).max() < 0.05
+
+    def test_rotation(self, image):
+        height, width = image.shape[-2:]
+        K = intrinsics_from_fov(60.0, height, width)
+        warp = kl.Rotation(K)
+        truth = torch.tensor([[0.01, -0.03, 0.02], [-0.02, 0.02, -0.01]])
+        reference = render(image, warp.matrix(truth))
+        result = kl.align(image, reference, warp=warp, pyramid="rgb")
+        error = warp.error(result.params, truth)
+        assert result.converged.all()
+        assert error.max() < 1e-3, error
+
+    def test_rotation_by_fov_and_init_matrix(self, image):
+        height, width = image.shape[-2:]
+        warp = kl.Rotation.from_fov(50.0, height, width)
+        truth = torch.tensor([[0.0, 0.05, 0.0]])
+        reference = render(image, warp.matrix(truth))
+        init = warp.matrix(torch.tensor([[0.0, 0.04, 0.0]]))
+        result = kl.align(image, reference, warp="rotation", fov=50.0, init=init)
+        assert warp.error(result.params, truth).item() < 1e-3
+
+    def test_max_size_reports_input_pixels(self, image):
+        height, width = image.shape[-2:]
+        truth = perturbed_corners(torch.eye(3)[None], height, width, pixels=6.0, seed=3)
+        reference = render(image, truth)
+        result = kl.align(image, reference, warp="homography", max_size=120)
+        assert corner_error(result.matrix, truth, height, width).item() < 0.25
+
+    def test_identical_images_converge_immediately(self, image):
+        result = kl.align(image, image, warp="homography")
+        assert result.converged.all()
+        torch.testing.assert_close(result.matrix, torch.eye(3)[None], atol=1e-4, rtol=0)
+        assert (result.iterations <= 2).all()
+
+
+class TestBatching:
+    def test_batch_equals_single(self, image):
+        height, width = image.shape[-2:]
+        truth = perturbed_corners(torch.eye(3)[None].expand(3, 3, 3), height, width, pixels=8.0, seed=7)
+        references = render(image, truth)
+        batched = kl.align(image, references, warp="homography")
+        for b in range(3):
+            single = kl.align(image, references[b : b + 1], warp="homography")
+            torch.testing.assert_close(batched.matrix[b : b + 1], single.matrix, atol=2e-4, rtol=1e-4)
+            assert torch.equal(batched.iterations[b], single.iterations[0])
+            assert torch.equal(batched.status[b], single.status[0])
+
+    def test_per_sample_stopping(self, image):
+        height, width = image.shape[-2:]
+        truth = torch.cat([torch.eye(3)[None], perturbed_corners(torch.eye(3)[None], height, width, 10.0, seed=2)])
+        result = kl.align(image, render(image, truth), warp="homography", iterations=40)
+        # The identical pair stops at once on every level; the warped one keeps going.
+        assert result.iterations[0].sum() < result.iterations[1].sum()
+        assert result.converged.all()
+
+    def test_template_batch_broadcasts(self, image):
+        height, width = image.shape[-2:]
+        truth = perturbed_corners(torch.eye(3)[None].expand(2, 3, 3), height, width, pixels=5.0, seed=4)
+        references = render(image, truth)
+        broadcast = kl.align(image, references, warp="homography")
+        repeated = kl.align(image.expand(2, -1, -1, -1), references, warp="homography")
+        torch.testing.assert_close(broadcast.matrix, repeated.matrix, atol=1e-5, rtol=1e-5)
+
+    def test_batched_intrinsics(self, image):
+        height, width = image.shape[-2:]
+        K = torch.stack([intrinsics_from_fov(fov, height, width) for fov in (50.0, 70.0)])
+        warp = kl.Rotation(K)
+        truth = torch.tensor([[0.02, 0.0, 0.0], [0.0, -0.02, 0.01]])
+        references = torch.cat([render(image, kl.Rotation(K[b]).matrix(truth[b : b + 1])) for b in range(2)])
+        result = kl.align(image, references, warp=warp)
+        assert warp.error(result.params, truth).max() < 1e-3
+
+
+class TestSchedule:
+    def test_iterations_per_level_and_skipping(self, image):
+        height, width = image.shape[-2:]
+        truth = perturbed_corners(torch.eye(3)[None], height, width, pixels=4.0, seed=5)
+        lk = kl.LucasKanade("homography", pyramid=ImagePyramid(3), iterations=[30, 0, 30])
+        result = lk(image, render(image, truth))
+        assert result.iterations.shape == (1, 3)
+        assert result.iterations[0, 1] == 0
+        assert result.iterations[0, 0] > 0 and result.iterations[0, 2] > 0
+        assert corner_error(result.matrix, truth, height, width).item() < 0.05
+
+    def test_iteration_cap_is_reported(self, image):
+        height, width = image.shape[-2:]
+        truth = perturbed_corners(torch.eye(3)[None], height, width, pixels=8.0, seed=6)
+        result = kl.align(image, render(image, truth), warp="homography", iterations=1, tol=0.0)
+        assert (result.iterations == 1).all()
+        assert (result.status == Status.MAX_ITERATIONS).all()
+        assert not result.converged.any()
+
+    def test_levenberg_marquardt(self, image):
+        height, width = image.shape[-2:]
+        truth = perturbed_corners(torch.eye(3)[None], height, width, pixels=8.0, seed=8)
+        result = kl.align(image, render(image, truth), warp="homography", damping=1e-3, iterations=100)
+        assert result.converged.all()
+        assert corner_error(result.matrix, truth, height, width).item() < 0.05
+
+    def test_channel_subsets(self, image):
+        height, width = image.shape[-2:]
+        truth = perturbed_corners(torch.eye(3)[None], height, width, pixels=4.0, seed=9)
+        channels = [torch.tensor([1]), None, torch.tensor([0, 2])]
+        lk = kl.LucasKanade("homography", pyramid=ImagePyramid(3), channels=channels)
+        result = lk(image, render(image, truth))
+        assert corner_error(result.matrix, truth, height, width).item() < 0.05
+
+
+class TestRobust:
+    @pytest.mark.parametrize("robust", ["huber", "cauchy", "tukey"])
+    def test_robust_beats_l2_with_outliers(self, image, robust):
+        height, width = image.shape[-2:]
+        truth = perturbed_corners(torch.eye(3)[None], height, width, pixels=3.0, seed=10)
+        reference = render(image, truth).clone()
+        generator = torch.Generator().manual_seed(0)
+        reference[..., 30:130, 20:110] = torch.rand(1, 3, 100, 90, generator=generator)  # an occluder
+        l2 = kl.align(image, reference, warp="homography")
+        robust_result = kl.align(image, reference, warp="homography", robust=robust)
+        error_l2 = corner_error(l2.matrix, truth, height, width).item()
+        error_robust = corner_error(robust_result.matrix, truth, height, width).item()
+        assert error_robust < 0.5 * error_l2, (error_robust, error_l2)
+        assert error_robust < 0.3
+
+
+class TestDegenerate:
+    def test_no_texture_is_not_converged_and_finite(self):
+        flat = torch.full((2, 3, 40, 50), 0.5)
+        result = kl.align(flat, flat, warp="homography")
+        assert not result.converged.any()
+        assert torch.isfinite(result.matrix).all()
+        assert (result.status == Status.DEGENERATE).any(dim=1).all()
+
+    def test_texture_in_one_direction_only_is_degenerate_for_translation(self):
+        ramp = torch.linspace(0, 1, 50).expand(1, 3, 40, 50).contiguous()  # varies along x only
+        result = kl.align(ramp, ramp, warp="translation", pyramid="gray")
+        assert not result.converged.any()
+        assert torch.isfinite(result.params).all()
+
+    def test_warp_leaving_the_image(self, image):
+        _, width = image.shape[-2:]
+        init = kl.Translation().matrix(torch.tensor([[3.0 * width, 0.0]]))
+        result = kl.align(image, image, warp="translation", init=init)
+        assert not result.converged.any()
+        assert (result.status[:, -1] == Status.LEFT_IMAGE).all()
+        torch.testing.assert_close(result.params, torch.tensor([[3.0 * width, 0.0]]))
+
+    def test_nan_reference_gives_defined_result(self, image):
+        reference = image.clone()
+        reference[..., 50:60, 50:60] = float("nan")
+        result = kl.align(image, reference, warp="homography")
+        assert torch.isfinite(result.matrix).all()
+        assert result.converged.all()  # the NaN pixels are ignored
+        allnan = torch.full_like(image, float("nan"))
+        result = kl.align(image, allnan, warp="homography")
+        assert torch.isfinite(result.matrix).all()
+        assert not result.converged.any()
+        assert torch.isfinite(result.cost).all()
+
+
+def smooth_features(batch: int, channels: int, height: int, width: int, seed: int) -> torch.Tensor:
+    generator = torch.Generator().manual_seed(seed)
+    noise = torch.rand(batch, channels, height, width, generator=generator, dtype=torch.float64)
+    import kornia
+
+    return kornia.filters.gaussian_blur2d(noise, (7, 7), (1.5, 1.5))
+
+
+class TestGradients:
+    @pytest.mark.parametrize("warp", ["affine", "homography", "rotation"])
+    def test_gradcheck_through_iterations(self, warp):
+        template = smooth_features(1, 2, 12, 14, seed=0)
+        shift = torch.tensor([[0.3, -0.2]], dtype=torch.float64)
+        reference = template.roll(1, dims=-1) * 0.9 + 0.05
+        template.requires_grad_()
+        reference = reference.detach().requires_grad_()
+        K = intrinsics_from_fov(60.0, 12, 14, dtype=torch.float64)
+        lk = kl.LucasKanade(warp, pyramid=None, iterations=3, tol=0.0, K=K)
+
+        def final_params(t, r):
+            return lk.align_levels([PyramidLevel(t)], [PyramidLevel(r)]).params
+
+        assert torch.isfinite(final_params(template, reference)).all()
+        assert torch.autograd.gradcheck(final_params, (template, reference), eps=1e-6, atol=1e-5)
+        del shift
+
+    def test_gradcheck_two_levels_robust_damped(self):
+        template = smooth_features(1, 2, 16, 16, seed=1)
+        reference = smooth_features(1, 2, 16, 16, seed=1).roll(1, dims=-2).requires_grad_()
+        template.requires_grad_()
+        # A fixed robust scale: the automatic (median) scale is a constant for backpropagation.
+        lk = kl.LucasKanade(
+            "homography", pyramid=None, iterations=2, tol=0.0, robust="huber", robust_scale=0.05, damping=1e-2
+        )
+
+        def final_matrix(t, r):
+            fine = [PyramidLevel(t), PyramidLevel(r)]
+            coarse = [PyramidLevel(torch.nn.functional.avg_pool2d(x, 2), 2.0, 0.5) for x in (t, r)]
+            return lk.align_levels([fine[0], coarse[0]], [fine[1], coarse[1]]).matrix
+
+        assert torch.autograd.gradcheck(final_matrix, (template, reference), eps=1e-6, atol=1e-5)
+
+    def test_gradients_reach_a_trainable_pyramid(self, image):
+        class ConvPyramid(nn.Module):
+            def __init__(self):
+                super().__init__()
+                self.conv = nn.Conv2d(3, 4, 3, padding=1)
+
+            def forward(self, x):
+                features = torch.relu(self.conv(x))
+                return [features, nn.functional.avg_pool2d(features, 2)]
+
+        pyramid = ConvPyramid()
+        height, width = image.shape[-2:]
+        truth = perturbed_corners(torch.eye(3)[None], height, width, pixels=4.0, seed=11)
+        lk = kl.LucasKanade("homography", pyramid=pyramid, iterations=5)
+        result = lk(image, render(image, truth))
+        loss = corner_error(result.matrix, truth, height, width).sum()
+        loss.backward()
+        grad = pyramid.conv.weight.grad
+        assert grad is not None and torch.isfinite(grad).all() and grad.abs().sum() > 0
+
+    def test_detach_builds_no_graph(self, image):
+        pyramid = nn.Conv2d(3, 2, 3, padding=1)
+        lk = kl.LucasKanade("translation", pyramid=lambda x: [pyramid(x)], iterations=3, detach=True)
+        result = lk(image, image)
+        assert not result.matrix.requires_grad
+
+
+class TestDtypeDevice:
+    def test_float64(self, image):
+        height, width = image.shape[-2:]
+        truth = perturbed_corners(torch.eye(3)[None], height, width, pixels=5.0, seed=12).double()
+        result = kl.align(image.double(), render(image.double(), truth), warp="homography")
+        assert result.matrix.dtype == torch.float64
+        assert corner_error(result.matrix, truth, height, width).item() < 0.05
+
+    @pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
+    def test_cuda(self, image):
+        height, width = image.shape[-2:]
+        truth = perturbed_corners(torch.eye(3)[None], height, width, pixels=5.0, seed=13)
+        reference = render(image, truth)
+        result = kl.align(image.cuda(), reference.cuda(), warp="homography")
+        assert result.matrix.device.type == "cuda"
+        assert corner_error(result.matrix.cpu(), truth, height, width).item() < 0.05
+
+
+class TestBadInput:
+    def test_not_four_dimensional(self, image):
+        with pytest.raises(ValueError, match=r"template must be a \(B, C, H, W\) tensor"):
+            kl.align(image[0], image)
+
+    def test_integer_images(self, image):
+        with pytest.raises(ValueError, match="reference must be a floating-point"):
+            kl.align(image, (image * 255).to(torch.uint8))
+
+    def test_range(self, image):
+        with pytest.raises(ValueError, match=r"template values must lie in \[0, 1\]"):
+            kl.align(image * 255, image)
+
+    def test_size_mismatch(self, image):
+        with pytest.raises(ValueError, match="same height and width"):
+            kl.align(image, image[..., :-1])
+
+    def test_batch_mismatch(self, image):
+        with pytest.raises(ValueError, match="batch size"):
+            kl.LucasKanade("translation")(image.expand(2, -1, -1, -1), image.expand(3, -1, -1, -1))
+
+    def test_init_shape(self, image):
+        with pytest.raises(ValueError, match=r"init must be \(B, 8\) parameters or \(B, 3, 3\)"):
+            kl.align(image, image, init=torch.zeros(1, 6))
+
+    def test_init_not_finite(self, image):
+        with pytest.raises(ValueError, match="init must be finite"):
+            kl.align(image, image, warp="translation", init=torch.tensor([[math.nan, 0.0]]))
+
+    def test_schedule_length(self, image):
+        with pytest.raises(ValueError, match="iterations has 2 entries"):
+            kl.LucasKanade("translation", pyramid=ImagePyramid(3), iterations=[1, 2])(image, image)
+
+    def test_channel_index_out_of_range(self, image):
+        lk = kl.LucasKanade("translation", pyramid=ImagePyramid(1), channels=[torch.tensor([5])])
+        with pytest.raises(ValueError, match=r"channels\[0\]"):
+            lk(image, image)
+
+    def test_rotation_without_intrinsics(self, image):
+        with pytest.raises(ValueError, match="needs intrinsics"):
+            kl.align(image, image, warp="rotation")
+
+    @pytest.mark.parametrize(
+        ("option", "value", "message"),
+        [("tol", -1.0, "tol"), ("damping", 0.0, "damping"), ("border", -1.0, "border"), ("robust", "l1", "robust")],
+    )
+    def test_bad_options(self, image, option, value, message):
+        with pytest.raises(ValueError, match=message):
+            kl.align(image, image, **{option: value})
+
+    def test_unknown_pyramid(self, image):
+        with pytest.raises(ValueError, match="pyramid must be one of"):
+            kl.align(image, image, pyramid="hog")

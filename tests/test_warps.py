@@ -1,0 +1,175 @@
+"""Warp models: analytic Jacobians against autograd, composition, frames, errors, bad input."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from kornia_lk.geometry import apply_matrix, corner_error
+from kornia_lk.warps import Affine, Homography, Rotation, Translation, intrinsics_from_fov, make_warp
+
+
+def rotation_warp(batch: int | None = None, dtype=torch.float64) -> Rotation:
+    K = intrinsics_from_fov(60.0, 30, 40, dtype=dtype)
+    if batch is not None:
+        scales = torch.linspace(0.8, 1.2, batch, dtype=dtype)
+        K = K.expand(batch, 3, 3).clone()
+        K[:, 0, 0] *= scales
+        K[:, 1, 1] *= scales
+    return Rotation(K)
+
+
+WARPS = {
+    "translation": lambda: Translation(),
+    "affine": lambda: Affine(),
+    "homography": lambda: Homography(),
+    "rotation": lambda: rotation_warp(),
+}
+
+
+@pytest.fixture(params=sorted(WARPS))
+def warp(request):
+    return WARPS[request.param]()
+
+
+def random_params(warp, batch: int, scale: float, seed: int = 0) -> torch.Tensor:
+    generator = torch.Generator().manual_seed(seed)
+    params = torch.randn(batch, warp.num_params, generator=generator, dtype=torch.float64) * scale
+    if warp.name == "homography":
+        params[:, 6:] *= 1e-3
+    return params
+
+
+class TestJacobian:
+    def test_against_autograd(self, warp):
+        points = torch.rand(7, 2, dtype=torch.float64) * torch.tensor([40.0, 30.0], dtype=torch.float64)
+        analytic = warp.jacobian(points)
+        identity = warp.identity(1, dtype=torch.float64)
+        numeric = torch.autograd.functional.jacobian(lambda p: warp.apply(p, points).reshape(-1), identity)
+        numeric = numeric.reshape(7, 2, warp.num_params)
+        assert analytic.shape == (1, 7, 2, warp.num_params)
+        torch.testing.assert_close(analytic[0], numeric, atol=1e-10, rtol=1e-10)
+
+    def test_batched_intrinsics(self):
+        warp = rotation_warp(batch=3)
+        points = torch.rand(5, 2, dtype=torch.float64) * 30
+        analytic = warp.jacobian(points)
+        assert analytic.shape == (3, 5, 2, 3)
+        for b in range(3):
+            single = Rotation(warp.K[b])
+            numeric = torch.autograd.functional.jacobian(
+                lambda p, single=single: single.apply(p, points).reshape(-1), single.identity(1, dtype=torch.float64)
+            )
+            torch.testing.assert_close(analytic[b], numeric.reshape(5, 2, 3), atol=1e-10, rtol=1e-10)
+
+
+class TestParameters:
+    def test_identity_is_identity_matrix(self, warp):
+        matrix = warp.matrix(warp.identity(2, dtype=torch.float64))
+        torch.testing.assert_close(matrix, torch.eye(3, dtype=torch.float64).expand(2, 3, 3))
+
+    def test_matrix_roundtrip(self, warp):
+        params = random_params(warp, 4, 0.1)
+        torch.testing.assert_close(warp.from_matrix(warp.matrix(params)), params, atol=1e-10, rtol=1e-10)
+
+    def test_matrix_roundtrip_up_to_scale(self, warp):
+        params = random_params(warp, 3, 0.1)
+        torch.testing.assert_close(warp.from_matrix(2.5 * warp.matrix(params)), params, atol=1e-10, rtol=1e-10)
+
+    def test_compose_inverse(self, warp):
+        params, delta = random_params(warp, 4, 0.1, seed=1), random_params(warp, 4, 0.05, seed=2)
+        expected = warp.matrix(params) @ torch.linalg.inv(warp.matrix(delta))
+        got = warp.matrix(warp.compose_inverse(params, delta))
+        torch.testing.assert_close(got / got[:, 2:, 2:], expected / expected[:, 2:, 2:], atol=1e-10, rtol=1e-10)
+
+    def test_compose_inverse_of_itself_is_identity(self, warp):
+        params = random_params(warp, 3, 0.2)
+        torch.testing.assert_close(warp.compose_inverse(params, params), warp.identity(3, dtype=torch.float64))
+
+    def test_frame_roundtrip_and_conjugation(self, warp):
+        frame = torch.tensor([[4.0, 0.0, 1.5], [0.0, 2.0, 0.5], [0.0, 0.0, 1.0]], dtype=torch.float64)
+        params = random_params(warp, 3, 0.05)
+        framed = warp.params_to_frame(params, frame)
+        torch.testing.assert_close(warp.params_from_frame(framed, frame), params, atol=1e-10, rtol=1e-10)
+        # The framed model acts on frame coordinates: F^-1 M F.
+        expected = torch.linalg.inv(frame) @ warp.matrix(params) @ frame
+        got = warp.in_frame(frame).matrix(framed)
+        torch.testing.assert_close(got / got[:, 2:, 2:], expected / expected[:, 2:, 2:], atol=1e-9, rtol=1e-9)
+
+    def test_jacobian_in_frame_matches_autograd(self, warp):
+        frame = torch.tensor([[8.0, 0.0, 3.5], [0.0, 8.0, 3.5], [0.0, 0.0, 1.0]], dtype=torch.float64)
+        framed = warp.in_frame(frame)
+        points = torch.rand(4, 2, dtype=torch.float64) * 3
+        numeric = torch.autograd.functional.jacobian(
+            lambda p: framed.apply(p, points).reshape(-1), framed.identity(1, dtype=torch.float64)
+        )
+        torch.testing.assert_close(framed.jacobian(points)[0], numeric.reshape(4, 2, -1), atol=1e-10, rtol=1e-10)
+
+    def test_dtype_follows_params(self, warp):
+        params = random_params(warp, 2, 0.05).float()
+        assert warp.matrix(params).dtype == torch.float32
+        assert warp.compose_inverse(params, params).dtype == torch.float32
+
+
+class TestErrors:
+    def test_corner_error_of_translation(self):
+        warp = Translation()
+        shift = torch.tensor([[3.0, 4.0]])
+        assert warp.error(shift, warp.identity(1), 10, 20).item() == pytest.approx(5.0)
+        assert warp.error(shift, warp.matrix(shift), 10, 20).item() == pytest.approx(0.0)
+
+    def test_corner_error_is_mean_over_corners(self):
+        scale = torch.diag(torch.tensor([2.0, 2.0, 1.0]))[None]
+        corners = torch.tensor([[-0.5, -0.5], [9.5, -0.5], [9.5, 4.5], [-0.5, 4.5]])
+        expected = corners.norm(dim=-1).mean()
+        assert corner_error(scale, torch.eye(3)[None], 5, 10).item() == pytest.approx(expected.item())
+
+    def test_rotation_angle(self):
+        warp = rotation_warp()
+        axis = torch.tensor([[0.3, -0.4, 0.5]], dtype=torch.float64)
+        axis = axis / axis.norm() * 0.25
+        assert warp.error(axis, warp.identity(1, dtype=torch.float64)).item() == pytest.approx(0.25, abs=1e-12)
+        rotation = warp.rotation_matrix(axis)
+        assert warp.error(axis, rotation).item() == pytest.approx(0.0, abs=1e-7)
+        tiny = torch.tensor([[1e-6, 0.0, 0.0]], dtype=torch.float64)
+        assert warp.error(tiny, warp.identity(1, dtype=torch.float64)).item() == pytest.approx(1e-6, rel=1e-6)
+
+    def test_rotation_matrix_is_k_r_kinv(self):
+        warp = rotation_warp()
+        axis = torch.tensor([[0.0, 0.1, 0.0]], dtype=torch.float64)  # pan about the camera's y axis
+        matrix = warp.matrix(axis)
+        centre = warp.K[:2, 2].reshape(1, 2)
+        moved = apply_matrix(matrix, centre)[0, 0]
+        # Rays turn by +0.1 rad about y: the image centre moves right by f tan(0.1).
+        assert moved[0].item() == pytest.approx(centre[0, 0].item() + warp.K[0, 0].item() * math.tan(0.1))
+        assert moved[1].item() == pytest.approx(centre[0, 1].item())
+
+    def test_rotation_from_pixel_matrix(self):
+        warp = rotation_warp()
+        axis = torch.tensor([[0.05, -0.02, 0.1]], dtype=torch.float64)
+        torch.testing.assert_close(warp.from_matrix(3.0 * warp.matrix(axis)), axis)
+
+
+class TestBadInput:
+    @pytest.mark.parametrize("K", [torch.eye(4), torch.zeros(3, 3), torch.eye(3, dtype=torch.long), "K"])
+    def test_rotation_rejects_bad_intrinsics(self, K):
+        with pytest.raises(ValueError, match="K must"):
+            Rotation(K)
+
+    def test_rotation_needs_intrinsics_by_name(self):
+        with pytest.raises(ValueError, match="rotation"):
+            make_warp("rotation")
+
+    def test_unknown_name(self):
+        with pytest.raises(ValueError, match="warp must be one of"):
+            make_warp("similarity")
+
+    def test_fov_range(self):
+        with pytest.raises(ValueError, match="fov_degrees"):
+            intrinsics_from_fov(180.0, 10, 10)
+
+    def test_check_params(self):
+        with pytest.raises(ValueError, match=r"\(B, 8\)"):
+            Homography().check_params(torch.zeros(2, 6))
