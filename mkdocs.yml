@@ -40,6 +40,8 @@ nav:
       - kornia_lk.pyramids: api/pyramids.md
       - kornia_lk.robust: api/robust.md
       - kornia_lk.solver: api/solver.md
+      - kornia_lk.normal_equations: api/normal_equations.md
+      - kornia_lk.gradients: api/gradients.md
       - kornia_lk.geometry: api/geometry.md
       - kornia_lk.io: api/io.md
       - kornia_lk.cli: api/cli.md

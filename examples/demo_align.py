@@ -7,7 +7,7 @@ Writes ``report.json`` (corner errors against the ground truth, convergence, ite
 (template, reference, and the reference warped back into the template frame as a checkerboard with the template,
 before and after the alignment), and prints a table.
 
-Run: ``python examples/demo_align.py --out out/demo [--pyramids rgb,gray]``.
+Run: ``python examples/demo_align.py --out out/demo [--pyramids rgb,gray,rgb-normalised]``.
 """
 
 from __future__ import annotations
@@ -28,6 +28,7 @@ from tqdm import tqdm
 import kornia_lk
 from kornia_lk.geometry import apply_matrix, corner_error, image_corners
 from kornia_lk.io import load_image, load_matrix
+from kornia_lk.pyramids import ImagePyramid
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
@@ -56,6 +57,7 @@ PAIRS = (
 PYRAMIDS: dict[str, Callable[[], Any]] = {
     "rgb": lambda: "rgb",
     "gray": lambda: "gray",
+    "rgb-normalised": lambda: ImagePyramid(mode="rgb", normalize=True),
 }
 
 
@@ -293,7 +295,10 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, default=Path("out/demo"), help="output folder (default: out/demo)")
     parser.add_argument(
-        "--pyramids", type=_pyramid_list, default=["rgb", "gray"], help="comma-separated pyramids (default: rgb,gray)"
+        "--pyramids",
+        type=_pyramid_list,
+        default=["rgb", "gray", "rgb-normalised"],
+        help="comma-separated pyramids (default: rgb,gray,rgb-normalised)",
     )
     parser.add_argument("--perturbation", type=float, default=8.0, help="starting corner error in px (default: 8)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the perturbation (default: 0)")

@@ -25,11 +25,12 @@ def resolve_warp(warp: str | Warp, height: int, width: int, K: Tensor | None = N
 
 
 def _check_unit_range(images: Tensor, name: str) -> None:
-    finite = images[torch.isfinite(images)]
-    if finite.numel() and (finite.min() < -1e-3 or finite.max() > 1.0 + 1e-3):
+    finite = torch.isfinite(images)
+    low = torch.where(finite, images, torch.ones_like(images)).amin()
+    high = torch.where(finite, images, torch.zeros_like(images)).amax()
+    if low < -1e-3 or high > 1.0 + 1e-3:
         raise ValueError(
-            f"{name} values must lie in [0, 1] (float images), got range [{float(finite.min()):.3g}, "
-            f"{float(finite.max()):.3g}]"
+            f"{name} values must lie in [0, 1] (float images), got range [{float(low):.3g}, {float(high):.3g}]"
         )
 
 

@@ -143,6 +143,11 @@ def _add_align_parser(subparsers: argparse._SubParsersAction) -> None:
         "--levels", metavar="N", type=_int_at_least(1), default=5, help="number of pyramid levels (default: 5)"
     )
     parser.add_argument(
+        "--normalize",
+        action="store_true",
+        help="standardise each pyramid level per image and channel (invariance to global gain and bias)",
+    )
+    parser.add_argument(
         "--damping",
         metavar="LAMBDA",
         type=_positive_float,
@@ -318,7 +323,7 @@ def run_align(args: argparse.Namespace) -> int:
     K = _intrinsics(args, height, width)
     init = _initial_warp(args, K)
 
-    pyramid = ImagePyramid(num_levels=args.levels, mode=args.pyramid)
+    pyramid = ImagePyramid(num_levels=args.levels, mode=args.pyramid, normalize=args.normalize)
     template, reference = template.to(device), reference.to(device)
     if init is not None:
         init = init.to(device=device, dtype=template.dtype)

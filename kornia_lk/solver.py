@@ -18,14 +18,18 @@ from enum import IntEnum
 
 import torch
 import torch.nn.functional as F
-from kornia.filters import spatial_gradient
 from torch import Tensor
 
 from kornia_lk.geometry import apply_matrix
+from kornia_lk.gradients import image_gradient
+from kornia_lk.normal_equations import make_assembler
 from kornia_lk.robust import L2, RobustLoss
 from kornia_lk.warps.base import Warp
 
-__all__ = ["LevelOutcome", "LevelSolver", "SolverOptions", "Status"]
+__all__ = ["CPU_BLOCK_ELEMENTS", "LevelOutcome", "LevelSolver", "SolverOptions", "Status"]
+
+#: Values per channel block in the CPU residual pass (see ``LevelSolver._residual_reductions``).
+CPU_BLOCK_ELEMENTS = 1 << 19
 
 
 class Status(IntEnum):
@@ -61,7 +65,8 @@ class SolverOptions:
             sample stops with :attr:`Status.DEGENERATE`.
         gradient: ``"sobel"`` or ``"diff"`` (central differences) for the template gradients.
         check_every: iterations between the checks that end the loop when every sample has stopped and drop
-            stopped samples from the batch (each check synchronises with the device once).
+            stopped samples from the batch (each check synchronises with the device once); ``None`` checks every
+            iteration on the CPU, where a check costs nothing, and every 4 iterations on accelerators.
     """
 
     tol: float = 1e-2
@@ -71,7 +76,7 @@ class SolverOptions:
     min_overlap: float = 0.1
     min_eigenvalue: float = 1e-7
     gradient: str = "sobel"
-    check_every: int = 4
+    check_every: int | None = None
 
     def __post_init__(self) -> None:
         if not self.tol >= 0:
@@ -84,7 +89,7 @@ class SolverOptions:
             raise ValueError(f"min_overlap must be in [0, 1), got {self.min_overlap}")
         if self.gradient not in ("sobel", "diff"):
             raise ValueError(f"gradient must be 'sobel' or 'diff', got {self.gradient!r}")
-        if self.check_every < 1:
+        if self.check_every is not None and self.check_every < 1:
             raise ValueError(f"check_every must be >= 1, got {self.check_every}")
 
 
@@ -133,65 +138,88 @@ class LevelSolver:
         self.height, self.width = height, width
         self.half = (max(width - 1, 1) / 2.0, max(height - 1, 1) / 2.0)
 
-        finite = torch.isfinite(template).all(dim=1)  # (Bt, H, W)
+        finite = torch.isfinite(template).all(dim=1).flatten(1)  # (Bt, N)
+        self.template_valid = None if bool(finite.all()) else finite.to(template.dtype)
         template = torch.nan_to_num(template, nan=0.0, posinf=0.0, neginf=0.0)
         self.template = template
-        gradient = spatial_gradient(template, mode=options.gradient)  # (Bt, C, 2, H, W), per level pixel
-        scale = torch.tensor(self.half, device=template.device, dtype=template.dtype).view(1, 1, 2, 1, 1)
-        self.gradient = gradient * scale  # per normalised unit
-        self.template_valid = finite.reshape(finite.shape[0], -1).to(template.dtype)  # (Bt, N)
+        scale = torch.tensor(self.half, device=template.device, dtype=template.dtype).view(1, 2, 1, 1, 1)
+        self.gradient = image_gradient(template, options.gradient) * scale  # (Bt, 2, C, H, W), normalised units
 
-        ys = torch.linspace(-1.0, 1.0, height, device=template.device, dtype=template.dtype) if height > 1 else None
-        xs = torch.linspace(-1.0, 1.0, width, device=template.device, dtype=template.dtype) if width > 1 else None
-        ys = ys if ys is not None else torch.zeros(1, device=template.device, dtype=template.dtype)
-        xs = xs if xs is not None else torch.zeros(1, device=template.device, dtype=template.dtype)
+        like = dict(device=template.device, dtype=template.dtype)
+        ys = torch.linspace(-1.0, 1.0, height, **like) if height > 1 else torch.zeros(1, **like)
+        xs = torch.linspace(-1.0, 1.0, width, **like) if width > 1 else torch.zeros(1, **like)
         grid_y, grid_x = torch.meshgrid(ys, xs, indexing="ij")
         self.points = torch.stack([grid_x.reshape(-1), grid_y.reshape(-1)], dim=-1)  # (N, 2)
-        self.corners = torch.tensor(
-            [[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]], device=template.device, dtype=template.dtype
-        )
+        self.homogeneous = torch.cat([self.points.T, torch.ones_like(self.points[:, :1]).T])  # (3, N)
+        self.corners = torch.tensor([[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]], **like)
 
-        self.jacobian = warp.jacobian(self.points)  # (Bk, N, 2, P)
-        g = self.gradient.flatten(3)  # (Bt, C, 2, N)
-        txx = (g[:, :, 0] * g[:, :, 0]).sum(1)
-        txy = (g[:, :, 0] * g[:, :, 1]).sum(1)
-        tyy = (g[:, :, 1] * g[:, :, 1]).sum(1)  # (Bt, N)
-        dx, dy = self.jacobian[:, :, 0, :], self.jacobian[:, :, 1, :]  # (Bk, N, P)
-        outer_xx = dx.unsqueeze(-1) * dx.unsqueeze(-2)
-        outer_xy = dx.unsqueeze(-1) * dy.unsqueeze(-2)
-        outer_xy = outer_xy + outer_xy.transpose(-1, -2)
-        outer_yy = dy.unsqueeze(-1) * dy.unsqueeze(-2)
-        per_pixel = (
-            outer_xx * txx[..., None, None] + outer_xy * txy[..., None, None] + outer_yy * tyy[..., None, None]
-        )  # (Ba, N, P, P)
-        self.per_pixel_hessian = per_pixel.flatten(2)  # (Ba, N, P * P)
+        self.assembler = make_assembler(warp, self.points, xs, ys)
+        g = self.gradient.flatten(3)  # (Bt, 2, C, N)
+        self.structure = torch.stack(
+            [(g[:, 0] * g[:, 0]).sum(1), (g[:, 0] * g[:, 1]).sum(1), (g[:, 1] * g[:, 1]).sum(1)], dim=1
+        )  # (Bt, 3, N): txx, txy, tyy
 
     # -- one evaluation -------------------------------------------------------------------------------------------
+    def _sample(self, reference: Tensor, grid: Tensor) -> Tensor:
+        """Bilinear samples of ``(b, C, H', W')`` features at a ``(b, H, W, 2)`` normalised grid."""
+        b, channels = reference.shape[:2]
+        if b == 1 and reference.device.type == "cpu" and channels > 1:
+            # Channels as the batch, the grid broadcast (a view): each channel plane is then gathered on its own,
+            # which keeps the CPU sampler in cache (2-3x faster for many channels).
+            planes = reference.reshape(channels, 1, *reference.shape[-2:])
+            sampled = F.grid_sample(
+                planes, grid.expand(channels, -1, -1, -1), mode="bilinear", padding_mode="zeros", align_corners=True
+            )
+            return sampled.view(1, channels, self.height, self.width)
+        return F.grid_sample(reference, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
+
+    def _residual_reductions(
+        self, reference: Tensor, template: Tensor, gradient: Tensor, grid: Tensor
+    ) -> tuple[Tensor, Tensor]:
+        """``sum_c e^2`` ``(b, N)`` and ``sum_c g e`` ``(b, 2, N)`` of the residual ``e = V_r(W(x)) - V_t(x)``.
+
+        On the CPU the channels are processed in blocks of about ``CPU_BLOCK_ELEMENTS`` values, so that every
+        temporary stays in cache and the allocator reuses it (one pass over whole volumes allocates and
+        page-faults tens of megabytes per iteration); on accelerators all channels go at once.
+        """
+        b, channels = reference.shape[:2]
+        n = self.height * self.width
+        block = channels if reference.device.type != "cpu" else max(1, CPU_BLOCK_ELEMENTS // (b * n))
+        squared = vector = None
+        for start in range(0, channels, block):
+            part = slice(start, start + block)
+            residual = self._sample(reference[:, part], grid) - template[:, part]
+            squared_part = (residual * residual).sum(1)
+            vector_part = (gradient[:, :, part] * residual.unsqueeze(1)).sum(2)
+            squared = squared_part if squared is None else squared + squared_part
+            vector = vector_part if vector is None else vector + vector_part
+        return squared.flatten(1), vector.flatten(2)
+
     def evaluate(self, params: Tensor, index: Tensor | None) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         """Cost, Hessian, gradient vector and overlap of the warps ``params`` for the samples ``index``.
 
         Returns:
             ``cost (b,)``, ``hessian (b, P, P)``, ``vector (b, P)``, ``overlap (b,)``.
         """
-        b, num_params = params.shape
+        b = params.shape[0]
         n = self.points.shape[0]
-        grid = apply_matrix(self.active_warp.matrix(params), self.points)  # (b, N, 2)
-        finite_grid = torch.isfinite(grid).all(dim=-1)
-        grid = torch.where(finite_grid[..., None], grid, torch.full_like(grid, -4.0))
-        reference = _select(self.reference, index)
-        sampled = F.grid_sample(
-            reference,
-            grid.view(b, self.height, self.width, 2),
-            mode="bilinear",
-            padding_mode="zeros",
-            align_corners=True,
-        )
-        residual = sampled - _select(self.template, index)  # (b, C, H, W)
-        squared = (residual * residual).sum(1).flatten(1)  # (b, N)
-        vector_px = torch.einsum("bchw,bckhw->bkhw", residual, _select(self.gradient, index)).flatten(2)  # (b, 2, N)
+        mapped = self.active_warp.matrix(params) @ self.homogeneous  # (b, 3, N)
+        w = mapped[:, 2]
+        w = torch.where(w.abs() < 1e-12, torch.full_like(w, 1e-12), w)
+        x, y = mapped[:, 0] / w, mapped[:, 1] / w  # (b, N) normalised reference coordinates
+        finite_grid = torch.isfinite(x + y)
+        x = torch.where(finite_grid, x, torch.full_like(x, -4.0))
+        y = torch.where(finite_grid, y, torch.full_like(y, -4.0))
+        grid = torch.stack([x, y], dim=-1).view(b, self.height, self.width, 2)
 
-        mask = self._border_weight(grid) * finite_grid.to(grid.dtype) * _select(self.template_valid, index)
-        finite = torch.isfinite(squared) & torch.isfinite(vector_px).all(dim=1)
+        squared, vector_px = self._residual_reductions(
+            _select(self.reference, index), _select(self.template, index), _select(self.gradient, index), grid
+        )  # (b, N), (b, 2, N)
+
+        mask = self._border_weight(x, y)
+        if self.template_valid is not None:
+            mask = mask * _select(self.template_valid, index)
+        finite = torch.isfinite(squared + vector_px[:, 0] + vector_px[:, 1]) & finite_grid
         mask = torch.where(finite, mask, torch.zeros_like(mask))
         squared = torch.where(finite, squared, torch.zeros_like(squared))
         vector_px = torch.where(finite[:, None], vector_px, torch.zeros_like(vector_px))
@@ -201,29 +229,20 @@ class LevelSolver:
         cost = (mask * rho).sum(1) / total.clamp_min(1e-12)
         omega = mask * weight  # (b, N)
 
-        per_pixel = _select(self.per_pixel_hessian, index)
-        if per_pixel.shape[0] == 1:
-            hessian = omega @ per_pixel[0]
-        else:
-            hessian = torch.bmm(omega.unsqueeze(1), per_pixel).squeeze(1)
-        hessian = hessian.view(b, num_params, num_params)
-        weighted = (omega.unsqueeze(1) * vector_px).transpose(1, 2).reshape(b, 2 * n)  # (b, 2N), pixel-major
-        jacobian = _select(self.jacobian, index).reshape(-1, 2 * n, num_params)
-        if jacobian.shape[0] == 1:
-            vector = weighted @ jacobian[0]
-        else:
-            vector = torch.bmm(weighted.unsqueeze(1), jacobian).squeeze(1)
+        weights = omega.unsqueeze(1) * _select(self.structure, index)  # (b, 3, N)
+        hessian, vector = self.assembler(weights, omega.unsqueeze(1) * vector_px, index)
         return cost, hessian, vector, total / n
 
-    def _border_weight(self, grid: Tensor) -> Tensor:
-        """Soft validity of reference samples: 1 inside, a ramp of ``border`` pixels to 0 at the outermost centres."""
-        x = (grid[..., 0] + 1.0) * self.half[0]
-        y = (grid[..., 1] + 1.0) * self.half[1]
+    def _border_weight(self, x: Tensor, y: Tensor) -> Tensor:
+        """Soft validity of reference samples at normalised ``(b, N)`` coordinates: 1 inside, a ramp of ``border``
+        pixels down to 0 at the outermost pixel centres."""
+        x = (x + 1.0) * self.half[0]
+        y = (y + 1.0) * self.half[1]
         dist_x = torch.minimum(x, (self.reference.shape[-1] - 1) - x)
         dist_y = torch.minimum(y, (self.reference.shape[-2] - 1) - y)
         border = self.options.border
         if border == 0:
-            return ((dist_x >= 0) & (dist_y >= 0)).to(grid.dtype)
+            return ((dist_x >= 0) & (dist_y >= 0)).to(x.dtype)
         return (dist_x / border).clamp(0.0, 1.0) * (dist_y / border).clamp(0.0, 1.0)
 
     def _solve(self, hessian: Tensor, vector: Tensor, damping: Tensor | None) -> tuple[Tensor, Tensor]:
@@ -277,8 +296,9 @@ class LevelSolver:
         }
         full = dict(state)
         index: Tensor | None = None  # None: all samples, in order
+        check_every = opts.check_every or (1 if device.type == "cpu" else 4)
         for it in range(iterations):
-            if it > 0 and it % opts.check_every == 0:
+            if it > 0 and it % check_every == 0:
                 running = ~state["done"]
                 count = int(running.sum())
                 if count == 0:

@@ -22,18 +22,21 @@ class ImagePyramid(nn.Module):
         num_levels: number of levels, at least 1 (the paper's baseline uses 5).
         mode: ``"rgb"`` keeps the channels, ``"gray"`` converts 3-channel images to one luminance channel.
         min_size: smallest side a level may have.
+        normalize: standardise every level of every image per channel (zero mean, unit standard deviation over
+            the image), which makes the alignment invariant to a global gain and bias of each channel, e.g. an
+            exposure change (on the bundled leuven 1->4 pair: 0.13 px instead of diverging).
 
     Shape:
         - Input: ``(B, C, H, W)``, ``C = 3`` for ``"gray"`` conversion (1-channel input is used as is).
         - Output: list of :class:`PyramidLevel`, finest first, features ``(B, C', H_l, W_l)``.
 
     Example:
-        >>> levels = ImagePyramid(3)(torch.rand(1, 3, 32, 48))
+        >>> levels = ImagePyramid(3, min_size=8)(torch.rand(1, 3, 32, 48))
         >>> [tuple(level.features.shape[-2:]) for level in levels], levels[2].stride, levels[2].offset
         ([(32, 48), (16, 24), (8, 12)], (4.0, 4.0), (1.5, 1.5))
     """
 
-    def __init__(self, num_levels: int = 5, mode: str = "rgb", min_size: int = 8) -> None:
+    def __init__(self, num_levels: int = 5, mode: str = "rgb", min_size: int = 20, normalize: bool = False) -> None:
         super().__init__()
         if num_levels < 1:
             raise ValueError(f"num_levels must be >= 1, got {num_levels}")
@@ -42,6 +45,7 @@ class ImagePyramid(nn.Module):
         self.num_levels = num_levels
         self.mode = mode
         self.min_size = min_size
+        self.normalize = normalize
 
     def forward(self, images: Tensor) -> list[PyramidLevel]:
         if images.ndim != 4:
@@ -59,7 +63,16 @@ class ImagePyramid(nn.Module):
             sx, sy = width / x.shape[-1], height / x.shape[-2]
             geometry = compose_geometry(geometry, ((sx, sy), ((sx - 1) / 2, (sy - 1) / 2)))
             levels.append(PyramidLevel(x, *geometry, name=f"level{index + 1}"))
+        if self.normalize:
+            levels = [level.with_features(_standardise(level.features)) for level in levels]
         return levels
 
     def extra_repr(self) -> str:
-        return f"num_levels={self.num_levels}, mode={self.mode!r}, min_size={self.min_size}"
+        return f"num_levels={self.num_levels}, mode={self.mode!r}, min_size={self.min_size}, normalize={self.normalize}"
+
+
+def _standardise(features: Tensor) -> Tensor:
+    """Per image and channel: zero mean, unit standard deviation (a flat channel stays 0)."""
+    mean = features.mean(dim=(-2, -1), keepdim=True)
+    std = features.std(dim=(-2, -1), keepdim=True)
+    return (features - mean) / std.clamp_min(1e-6)

@@ -1,0 +1,40 @@
+"""Image gradients for the template side of the solver, by slicing (several times faster than a convolution)."""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+__all__ = ["image_gradient"]
+
+
+def image_gradient(images: Tensor, mode: str = "sobel") -> Tensor:
+    """First derivatives along x and y of every channel, with replicated borders.
+
+    The values equal :func:`kornia.filters.spatial_gradient` with ``normalized=True``: ``"sobel"`` is the 3x3
+    Sobel pair divided by 8, ``"diff"`` the central difference ``(f(x + 1) - f(x - 1)) / 2``.
+
+    Args:
+        images: ``(B, C, H, W)``.
+        mode: ``"sobel"`` or ``"diff"``.
+
+    Returns:
+        ``(B, 2, C, H, W)``: ``[:, 0]`` is ``d/dx`` (along columns), ``[:, 1]`` is ``d/dy`` (along rows).
+
+    Example:
+        >>> ramp = torch.arange(5.0).expand(1, 1, 4, 5)  # slope 1 along x; halved at the replicated border
+        >>> image_gradient(ramp)[0, :, 0, 1]
+        tensor([[0.5000, 1.0000, 1.0000, 1.0000, 0.5000],
+                [0.0000, 0.0000, 0.0000, 0.0000, 0.0000]])
+    """
+    if mode not in ("sobel", "diff"):
+        raise ValueError(f"mode must be 'sobel' or 'diff', got {mode!r}")
+    padded = F.pad(images, (1, 1, 1, 1), mode="replicate")
+    dx = padded[..., :, 2:] - padded[..., :, :-2]  # (B, C, H + 2, W)
+    dy = padded[..., 2:, :] - padded[..., :-2, :]  # (B, C, H, W + 2)
+    if mode == "diff":
+        return torch.stack([dx[..., 1:-1, :], dy[..., :, 1:-1]], dim=1) * 0.5
+    gx = dx[..., :-2, :] + 2.0 * dx[..., 1:-1, :] + dx[..., 2:, :]
+    gy = dy[..., :, :-2] + 2.0 * dy[..., :, 1:-1] + dy[..., :, 2:]
+    return torch.stack([gx, gy], dim=1) * 0.125

@@ -1,0 +1,128 @@
+"""Assembly of the Gauss-Newton normal equations ``H dp = b`` from per-pixel weights.
+
+Given per-pixel weights ``w_xx, w_xy, w_yy`` (the template's structure tensor times validity and IRLS weights) and
+``r_x, r_y`` (the weighted ``sum_c g e``), and the warp Jacobian ``D = [J_u; J_v]`` at the identity:
+
+``H = sum_x J_u^T w_xx J_u + J_u^T w_xy J_v + J_v^T w_xy J_u + J_v^T w_yy J_v``, ``b = sum_x J_u^T r_x + J_v^T r_y``.
+
+Two interchangeable assemblers:
+
+- :class:`DenseAssembler` works for any warp: a few passes over ``(N, P)`` Jacobian arrays.
+- :class:`MomentAssembler` works when the Jacobian is a polynomial of degree <= 2 in the (normalised) pixel
+  coordinates, as for translations, affine maps, homographies and camera rotations: then ``H`` and ``b`` are fixed
+  linear maps of the image moments ``sum_x w(x) x^a y^b`` (``a, b <= 4``), and the moments of an image on a pixel
+  grid separate into two small matrix products. The cost per iteration is one pass over five weight images,
+  independent of ``P``.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+__all__ = ["DenseAssembler", "MomentAssembler", "make_assembler"]
+
+#: Monomials ``x^a y^b`` of degree <= 2, in the order of the fitted coefficients.
+_EXPONENTS = ((0, 0), (1, 0), (0, 1), (2, 0), (1, 1), (0, 2))
+
+
+def _select(tensor: Tensor, index: Tensor | None) -> Tensor:
+    if index is None or tensor.shape[0] == 1:
+        return tensor
+    return tensor.index_select(0, index)
+
+
+class DenseAssembler:
+    """Normal equations from the Jacobian at every pixel.
+
+    Args:
+        jacobian: ``(Bk, N, 2, P)`` warp Jacobian at the template pixels.
+    """
+
+    def __init__(self, jacobian: Tensor) -> None:
+        self.jx = jacobian[:, :, 0, :].contiguous()  # (Bk, N, P)
+        self.jy = jacobian[:, :, 1, :].contiguous()
+
+    def __call__(self, weights: Tensor, rhs: Tensor, index: Tensor | None) -> tuple[Tensor, Tensor]:
+        """``H (b, P, P)`` and ``b (b, P)`` from ``weights (b, 3, N)`` (xx, xy, yy) and ``rhs (b, 2, N)``."""
+        jx, jy = _select(self.jx, index), _select(self.jy, index)
+        wxx, wxy, wyy = weights[:, 0, :, None], weights[:, 1, :, None], weights[:, 2, :, None]
+        upper = torch.addcmul(wxy * jy, wxx, jx)  # w_xx J_u + w_xy J_v, (b, N, P)
+        lower = torch.addcmul(wyy * jy, wxy, jx)  # w_xy J_u + w_yy J_v
+        hessian = jx.transpose(1, 2) @ upper + jy.transpose(1, 2) @ lower
+        vector = (jx.transpose(1, 2) @ rhs[:, 0, :, None] + jy.transpose(1, 2) @ rhs[:, 1, :, None]).squeeze(-1)
+        return hessian, vector
+
+
+class MomentAssembler:
+    """Normal equations from separable image moments, for Jacobians polynomial (degree <= 2) in ``x, y``.
+
+    Args:
+        coefficients: ``(Bk, 2, 6, P)``: ``J_k(x, y) = sum_i coefficients[:, k, i] m_i(x, y)`` with the monomials
+            ``m = (1, x, y, x^2, xy, y^2)``.
+        xs: ``(W,)`` normalised column coordinates of the template pixels.
+        ys: ``(H,)`` normalised row coordinates.
+    """
+
+    def __init__(self, coefficients: Tensor, xs: Tensor, ys: Tensor) -> None:
+        self.coefficients = coefficients
+        powers = torch.arange(5, device=xs.device, dtype=xs.dtype)
+        self.x_powers = xs[:, None] ** powers  # (W, 5)
+        self.y_powers_t = (ys[:, None] ** powers).T.contiguous()  # (5, H)
+        self.height, self.width = ys.shape[0], xs.shape[0]
+        a = torch.tensor([e[0] for e in _EXPONENTS], device=xs.device)
+        b = torch.tensor([e[1] for e in _EXPONENTS], device=xs.device)
+        # Moment index of m_i m_j in a flattened 5x5 (row: power of y, column: power of x) table.
+        self.pair_index = ((b[:, None] + b[None, :]) * 5 + (a[:, None] + a[None, :])).reshape(-1)
+        self.single_index = b * 5 + a
+
+    def __call__(self, weights: Tensor, rhs: Tensor, index: Tensor | None) -> tuple[Tensor, Tensor]:
+        """``H (b, P, P)`` and ``b (b, P)`` from ``weights (b, 3, N)`` (xx, xy, yy) and ``rhs (b, 2, N)``."""
+        batch = weights.shape[0]
+        images = torch.cat([weights, rhs], dim=1).view(batch, 5, self.height, self.width)
+        moments = (self.y_powers_t @ (images @ self.x_powers)).flatten(2)  # (b, 5, 25): sum w y^row x^col
+        pair = moments[:, :3].index_select(2, self.pair_index).view(batch, 3, 6, 6)
+        single = moments[:, 3:].index_select(2, self.single_index)  # (b, 2, 6)
+        coefficients = _select(self.coefficients, index)  # (b|1, 2, 6, P)
+        cu, cv = coefficients[:, 0], coefficients[:, 1]  # (b|1, 6, P)
+        cu_t, cv_t = cu.transpose(1, 2), cv.transpose(1, 2)
+        cross = cu_t @ pair[:, 1] @ cv
+        hessian = cu_t @ pair[:, 0] @ cu + cross + cross.transpose(1, 2) + cv_t @ pair[:, 2] @ cv
+        vector = (cu_t @ single[:, 0, :, None] + cv_t @ single[:, 1, :, None]).squeeze(-1)
+        return hessian, vector
+
+
+def _fit_polynomial(jacobian_fn, like: Tensor) -> Tensor | None:
+    """Coefficients ``(Bk, 2, 6, P)`` of a degree-2 polynomial fit of the Jacobian, or ``None`` if it is not one."""
+    grid = torch.linspace(-1.0, 1.0, 5, dtype=torch.float64, device=like.device)
+    ys, xs = torch.meshgrid(grid, grid, indexing="ij")
+    points = torch.stack([xs.reshape(-1), ys.reshape(-1)], dim=-1)  # (25, 2)
+    jacobian = jacobian_fn(points)  # (Bk, 25, 2, P), float64
+    design = torch.stack([points[:, 0] ** a * points[:, 1] ** b for a, b in _EXPONENTS], dim=-1)  # (25, 6)
+    flat = jacobian.permute(0, 1, 2, 3).reshape(jacobian.shape[0], 25, -1)  # (Bk, 25, 2P)
+    solution = torch.linalg.lstsq(design.expand(flat.shape[0], -1, -1), flat).solution  # (Bk, 6, 2P)
+    residual = (design @ solution - flat).abs().amax()
+    if not torch.isfinite(residual) or residual > 1e-9 * (1.0 + flat.abs().amax()):
+        return None
+    num_params = jacobian.shape[-1]
+    coefficients = solution.view(flat.shape[0], 6, 2, num_params).permute(0, 2, 1, 3)  # (Bk, 2, 6, P)
+    return coefficients.to(like.dtype).contiguous()
+
+
+def make_assembler(warp, points: Tensor, xs: Tensor, ys: Tensor) -> DenseAssembler | MomentAssembler:
+    """The fastest assembler for ``warp`` (a model in the solver's normalised frame) on a pixel grid.
+
+    Args:
+        warp: the warp model.
+        points: ``(N, 2)`` template points, row-major over the ``ys x xs`` grid.
+        xs: ``(W,)`` normalised column coordinates.
+        ys: ``(H,)`` normalised row coordinates.
+    """
+    try:
+        double = warp.to(dtype=torch.float64)
+        coefficients = _fit_polynomial(double.jacobian, points)
+    except (RuntimeError, TypeError):
+        coefficients = None
+    if coefficients is None:
+        return DenseAssembler(warp.jacobian(points))
+    return MomentAssembler(coefficients, xs, ys)

@@ -1,0 +1,97 @@
+"""Solver internals against independent references: gradients, normal equations, the residual pass."""
+
+from __future__ import annotations
+
+import kornia
+import pytest
+import torch
+
+import kornia_lk.solver as solver_module
+from kornia_lk.geometry import normalization_frame
+from kornia_lk.gradients import image_gradient
+from kornia_lk.normal_equations import DenseAssembler, MomentAssembler, make_assembler
+from kornia_lk.solver import LevelSolver, SolverOptions
+from kornia_lk.warps import Affine, Homography, Rotation, Translation, intrinsics_from_fov
+
+
+@pytest.mark.parametrize("mode", ["sobel", "diff"])
+@pytest.mark.parametrize("size", [(7, 9), (8, 8), (1, 5)])
+def test_image_gradient_matches_kornia(mode, size):
+    images = torch.rand(2, 3, *size, dtype=torch.float64)
+    expected = kornia.filters.spatial_gradient(images, mode=mode).permute(0, 2, 1, 3, 4)
+    torch.testing.assert_close(image_gradient(images, mode), expected)
+
+
+def _grid(height: int, width: int):
+    ys = torch.linspace(-1.0, 1.0, height, dtype=torch.float64)
+    xs = torch.linspace(-1.0, 1.0, width, dtype=torch.float64)
+    grid_y, grid_x = torch.meshgrid(ys, xs, indexing="ij")
+    return torch.stack([grid_x.reshape(-1), grid_y.reshape(-1)], dim=-1), xs, ys
+
+
+def _frame_warps():
+    frame = normalization_frame(11, 13, torch.zeros(1, dtype=torch.float64))
+    K = intrinsics_from_fov(60.0, 11, 13, dtype=torch.float64)
+    batched = torch.stack([K, K * torch.tensor([1.2, 1.2, 1.0], dtype=torch.float64)[:, None]])
+    return {
+        "translation": Translation(),
+        "affine": Affine(),
+        "homography": Homography(),
+        "rotation": Rotation(K).in_frame(frame),
+        "rotation-batched": Rotation(batched).in_frame(frame),
+    }
+
+
+@pytest.mark.parametrize("name", sorted(_frame_warps()))
+def test_moment_assembly_equals_dense(name):
+    warp = _frame_warps()[name]
+    points, xs, ys = _grid(11, 13)
+    assembler = make_assembler(warp, points, xs, ys)
+    assert isinstance(assembler, MomentAssembler), "polynomial Jacobians use the moment path"
+    dense = DenseAssembler(warp.jacobian(points))
+    generator = torch.Generator().manual_seed(0)
+    weights = torch.rand(2, 3, points.shape[0], generator=generator, dtype=torch.float64)
+    rhs = torch.randn(2, 2, points.shape[0], generator=generator, dtype=torch.float64)
+    hessian, vector = assembler(weights, rhs, None)
+    hessian_dense, vector_dense = dense(weights, rhs, None)
+    torch.testing.assert_close(hessian, hessian_dense, rtol=1e-9, atol=1e-9)
+    torch.testing.assert_close(vector, vector_dense, rtol=1e-9, atol=1e-9)
+    # Dense assembly is itself the explicit sum over pixels of D^T W D and D^T r.
+    jacobian = warp.jacobian(points).expand(2, -1, -1, -1)
+    w = torch.stack([weights[:, 0], weights[:, 1], weights[:, 1], weights[:, 2]], dim=-1).view(2, -1, 2, 2)
+    explicit = torch.einsum("bnkp,bnkl,bnlq->bpq", jacobian, w, jacobian)
+    torch.testing.assert_close(hessian_dense, explicit, rtol=1e-9, atol=1e-9)
+    torch.testing.assert_close(vector_dense, torch.einsum("bnkp,bkn->bp", jacobian, rhs), rtol=1e-9, atol=1e-9)
+
+
+def test_non_polynomial_warp_falls_back_to_dense():
+    class Cubic(Homography):
+        def jacobian(self, points):
+            jac = super().jacobian(points).clone()
+            jac[..., 0, 0] = points[:, 0] ** 3
+            return jac
+
+    points, xs, ys = _grid(6, 7)
+    assert isinstance(make_assembler(Cubic(), points, xs, ys), DenseAssembler)
+
+
+def test_blocked_residual_pass_equals_single_pass(monkeypatch):
+    generator = torch.Generator().manual_seed(1)
+    template = torch.rand(1, 10, 16, 18, generator=generator)
+    reference = template.roll(1, dims=-1)
+    params = torch.full((1, 8), 1e-3)
+    whole = LevelSolver(Homography(), template, reference, SolverOptions()).evaluate(params, None)
+    monkeypatch.setattr(solver_module, "CPU_BLOCK_ELEMENTS", 16 * 18 * 3)  # blocks of 3 channels
+    blocked = LevelSolver(Homography(), template, reference, SolverOptions()).evaluate(params, None)
+    for a, b in zip(whole, blocked, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+
+
+def test_evaluate_cost_is_mean_squared_residual_inside():
+    generator = torch.Generator().manual_seed(2)
+    template = torch.rand(1, 2, 12, 12, generator=generator, dtype=torch.float64)
+    reference = template + 0.1
+    solver = LevelSolver(Translation(), template, reference, SolverOptions(border=0.0))
+    cost, _, _, overlap = solver.evaluate(torch.zeros(1, 2, dtype=torch.float64), None)
+    assert overlap.item() == pytest.approx(1.0)
+    assert cost.item() == pytest.approx(2 * 0.1**2)
