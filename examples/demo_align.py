@@ -270,12 +270,12 @@ def run_demo(
 
 
 def _table(report: dict[str, Any]) -> str:
-    header = f"{'pair':<8} {'pyramid':<8} {'start px':>9} {'final px':>9} {'converged':>9} {'seconds':>8}  iterations"
+    header = f"{'pair':<8} {'pyramid':<14} {'start px':>9} {'final px':>9} {'converged':>9} {'seconds':>8}  iterations"
     lines = [header, "-" * len(header)]
     for pair, entry in report["pairs"].items():
         for name, result in entry["pyramids"].items():
             lines.append(
-                f"{pair:<8} {name:<8} {result['initial_error_px']:9.2f} {result['final_error_px']:9.2f} "
+                f"{pair:<8} {name:<14} {result['initial_error_px']:9.2f} {result['final_error_px']:9.2f} "
                 f"{'yes' if result['converged'] else 'no':>9} {result['seconds']:8.2f}  "
                 + " ".join(map(str, result["iterations"]))
             )

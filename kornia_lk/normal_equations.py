@@ -20,13 +20,14 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-__all__ = ["DenseAssembler", "MomentAssembler", "make_assembler"]
+__all__ = ["DenseAssembler", "MomentAssembler", "make_assembler", "select_samples"]
 
 #: Monomials ``x^a y^b`` of degree <= 2, in the order of the fitted coefficients.
 _EXPONENTS = ((0, 0), (1, 0), (0, 1), (2, 0), (1, 1), (0, 2))
 
 
-def _select(tensor: Tensor, index: Tensor | None) -> Tensor:
+def select_samples(tensor: Tensor, index: Tensor | None) -> Tensor:
+    """Rows ``index`` of a batched tensor; batch-1 tensors broadcast and are returned as they are."""
     if index is None or tensor.shape[0] == 1:
         return tensor
     return tensor.index_select(0, index)
@@ -45,7 +46,7 @@ class DenseAssembler:
 
     def __call__(self, weights: Tensor, rhs: Tensor, index: Tensor | None) -> tuple[Tensor, Tensor]:
         """``H (b, P, P)`` and ``b (b, P)`` from ``weights (b, 3, N)`` (xx, xy, yy) and ``rhs (b, 2, N)``."""
-        jx, jy = _select(self.jx, index), _select(self.jy, index)
+        jx, jy = select_samples(self.jx, index), select_samples(self.jy, index)
         wxx, wxy, wyy = weights[:, 0, :, None], weights[:, 1, :, None], weights[:, 2, :, None]
         upper = torch.addcmul(wxy * jy, wxx, jx)  # w_xx J_u + w_xy J_v, (b, N, P)
         lower = torch.addcmul(wyy * jy, wxy, jx)  # w_xy J_u + w_yy J_v
@@ -83,7 +84,7 @@ class MomentAssembler:
         moments = (self.y_powers_t @ (images @ self.x_powers)).flatten(2)  # (b, 5, 25): sum w y^row x^col
         pair = moments[:, :3].index_select(2, self.pair_index).view(batch, 3, 6, 6)
         single = moments[:, 3:].index_select(2, self.single_index)  # (b, 2, 6)
-        coefficients = _select(self.coefficients, index)  # (b|1, 2, 6, P)
+        coefficients = select_samples(self.coefficients, index)  # (b|1, 2, 6, P)
         cu, cv = coefficients[:, 0], coefficients[:, 1]  # (b|1, 6, P)
         cu_t, cv_t = cu.transpose(1, 2), cv.transpose(1, 2)
         cross = cu_t @ pair[:, 1] @ cv

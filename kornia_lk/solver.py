@@ -23,6 +23,7 @@ from torch import Tensor
 from kornia_lk.geometry import apply_matrix
 from kornia_lk.gradients import image_gradient
 from kornia_lk.normal_equations import make_assembler
+from kornia_lk.normal_equations import select_samples as _select
 from kornia_lk.robust import L2, RobustLoss
 from kornia_lk.warps.base import Warp
 
@@ -110,13 +111,6 @@ class LevelOutcome:
     iterations: Tensor
     cost: Tensor
     overlap: Tensor
-
-
-def _select(tensor: Tensor, index: Tensor | None) -> Tensor:
-    """Rows ``index`` of a batched tensor; batch-1 tensors broadcast and are returned as they are."""
-    if index is None or tensor.shape[0] == 1:
-        return tensor
-    return tensor.index_select(0, index)
 
 
 class LevelSolver:
