@@ -31,6 +31,7 @@ nav:
   - Algorithm: algorithm.md
   - Extending: extending.md
   - Command line: cli.md
+  - Benchmarks: benchmarks.md
   - API reference:
       - kornia_lk: api/index.md
       - kornia_lk.align: api/align.md

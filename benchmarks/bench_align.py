@@ -4,8 +4,9 @@ Lucas-Kanade iteration against the memory-bandwidth bound.
 Usage::
 
     .venv/bin/python benchmarks/bench_align.py [--sizes 224x224,480x640] [--repeats N] [--device cpu|cuda]
-                                               [--json FILE] [--threads T] [--pairs graf,boat,leuven,bikes]
-                                               [--only pairs|iteration] [--registrator-identity]
+                                               [--json FILE] [--markdown FILE] [--threads T]
+                                               [--pairs graf,boat,leuven,bikes] [--only pairs|iteration]
+                                               [--registrator-identity]
 
 Part 1 aligns real Oxford pairs (image 1 -> image 2, ground truth ``H1to2p``) resized to each size (``HxW``); every
 method starts from the same initial homography (the ground truth with its corners moved by a fixed, seeded random
@@ -14,8 +15,9 @@ splits one ``align`` call into the per-level precompute and iterations of the so
 
 Part 2 times one inverse-compositional iteration on a 64-channel 224x224 level, compares it with the time needed
 just to stream the data it must read (template, sampled reference and two gradient channels per feature channel) at
-the measured copy bandwidth, breaks the iteration (and the level's precomputation) down into its stages, profiles it,
-and measures drop-in alternatives for the most expensive stages (checked to give the same numbers).
+the measured copy bandwidth, and lists its most expensive operators (torch.profiler).
+
+``--json`` writes every measured row, ``--markdown`` the printed tables and notes as Markdown (for a results page).
 """
 
 from __future__ import annotations
@@ -39,7 +41,7 @@ import kornia
 import numpy as np
 import torch
 import torch.nn.functional as F
-from kornia.filters import gaussian_blur2d, spatial_gradient
+from kornia.filters import gaussian_blur2d
 from kornia.geometry.transform import HomographyWarper, ImageRegistrator
 from kornia.geometry.transform.image_registrator import Homography as RegistratorHomography
 from torch import Tensor
@@ -58,10 +60,10 @@ DEFAULT_PAIRS = ("graf", "boat", "leuven", "bikes")
 PERTURBATION = 0.04
 #: OpenCV ECC settings (per pyramid level).
 ECC_ITERATIONS, ECC_EPS, ECC_GAUSS, ECC_MIN_SIDE = 50, 1e-5, 5, 32
-#: Tuned kornia_lk settings: a looser step tolerance, no iterations on the coarsest level, and a stop check after
-#: every iteration (the default checks every 4th, running up to 3 unneeded iterations per level).
+#: Tuned kornia_lk settings: a looser step tolerance and no iterations on the coarsest level.
 FAST_TOL = 0.03
 FAST_LABEL = f"kornia_lk tuned (tol={FAST_TOL})"
+NORMALISED_LABEL = "kornia_lk rgb-normalised"
 
 
 # ---------------------------------------------------------------------------------------------------------------------
@@ -88,20 +90,61 @@ def time_call(fn: Callable[[], object], repeats: int, device: torch.device, warm
     return statistics.median(times), result
 
 
-def print_table(title: str, headers: list[str], rows: list[list[object]]) -> None:
-    """Print a plain-text table with a title line."""
-    cells = [[_cell(value) for value in row] for row in rows]
-    widths = [max(len(h), *(len(row[i]) for row in cells)) if cells else len(h) for i, h in enumerate(headers)]
-    print(f"\n{title}")
-    line = "  ".join(h.ljust(w) for h, w in zip(headers, widths, strict=True))
-    print(line)
-    print("-" * len(line))
-    for row in cells:
-        print(
-            "  ".join(
-                value.rjust(w) if _numeric(value) else value.ljust(w) for value, w in zip(row, widths, strict=True)
+class Report:
+    """Prints the benchmark's text and keeps the same text as Markdown (for ``--markdown``)."""
+
+    def __init__(self) -> None:
+        self.markdown: list[str] = []
+
+    def heading(self, text: str) -> None:
+        """A title line (a Markdown heading)."""
+        print(text)
+        self.markdown += [f"# {text}", ""]
+
+    def line(self, text: str) -> None:
+        """A plain line after a blank one (a Markdown paragraph)."""
+        print(f"\n{text}")
+        self.markdown += [text, ""]
+
+    def note(self, *lines: str) -> None:
+        """Indented remarks, one per line; a line break inside one continues it, indented (a Markdown bullet)."""
+        for line in lines:
+            first, *rest = line.split("\n")
+            print("\n".join([f"  {first}", *(f"    {more}" for more in rest)]))
+            self.markdown.append("- " + " ".join([first, *rest]))
+        self.markdown.append("")
+
+    def table(self, title: str, headers: list[str], rows: list[list[object]]) -> None:
+        """A table under a title line; numbers right-aligned."""
+        cells = [[_cell(value) for value in row] for row in rows]
+        widths = [max(len(h), *(len(row[i]) for row in cells)) if cells else len(h) for i, h in enumerate(headers)]
+        print(f"\n{title}")
+        line = "  ".join(h.ljust(w) for h, w in zip(headers, widths, strict=True))
+        print(line)
+        print("-" * len(line))
+        for row in cells:
+            print(
+                "  ".join(
+                    value.rjust(w) if _numeric(value) else value.ljust(w) for value, w in zip(row, widths, strict=True)
+                )
             )
-        )
+        numeric = [bool(cells) and all(_numeric(row[i]) for row in cells if row[i]) for i in range(len(headers))]
+        self.markdown += [
+            f"## {title}",
+            "",
+            _markdown_row(headers),
+            _markdown_row(["---:" if right else "---" for right in numeric]),
+            *(_markdown_row(row) for row in cells),
+            "",
+        ]
+
+    def write_markdown(self, path: Path) -> None:
+        """Write everything reported so far as one Markdown file."""
+        path.write_text("\n".join(self.markdown).rstrip() + "\n")
+
+
+def _markdown_row(cells: list[str]) -> str:
+    return "| " + " | ".join(cell.replace("|", "\\|") for cell in cells) + " |"
 
 
 def _cell(value: object) -> str:
@@ -237,18 +280,19 @@ def registrator_align(
 
 
 def lk_align(template: Tensor, reference: Tensor, init: np.ndarray, options: dict) -> tuple[np.ndarray, str]:
-    """``kornia_lk.align(template, reference, warp="homography", pyramid="rgb", init=init, **options)``."""
+    """``kornia_lk.align(template, reference, warp="homography", init=init, **options)``, ``pyramid="rgb"`` unless
+    ``options`` has one."""
     init_t = torch.from_numpy(init).to(template)[None]
-    result = kornia_lk.align(template, reference, warp="homography", pyramid="rgb", init=init_t, **options)
+    result = kornia_lk.align(template, reference, warp="homography", init=init_t, **{"pyramid": "rgb", **options})
     its = ",".join(str(int(n)) for n in result.iterations[0].tolist())
     note = f"{'conv' if bool(result.converged[0]) else 'NOT conv'}; it/level={its}"
     return result.matrix[0].detach().double().cpu().numpy(), note
 
 
 def fast_options(template: Tensor) -> dict:
-    """The tuned ``kornia_lk`` options: ``tol=FAST_TOL``, the coarsest pyramid level skipped, ``check_every=1``."""
+    """The tuned ``kornia_lk`` options: ``tol=FAST_TOL`` and the coarsest pyramid level skipped."""
     levels = len(ImagePyramid(mode="rgb")(template))
-    return {"tol": FAST_TOL, "iterations": [50] * (levels - 1) + [0] if levels > 1 else 50, "check_every": 1}
+    return {"tol": FAST_TOL, "iterations": [50] * (levels - 1) + [0] if levels > 1 else 50}
 
 
 @dataclass
@@ -339,28 +383,38 @@ def convention_checks(pairs: list[Pair], device: torch.device, reg_iterations: i
     return checks
 
 
-def bench_pairs(args: argparse.Namespace, device: torch.device) -> tuple[list[dict], list[dict], list[dict]] | None:
-    """Part 1; ``None`` (after printing why) when the Oxford data are not there."""
+def bench_pairs(
+    args: argparse.Namespace, device: torch.device, report: Report
+) -> tuple[list[dict], list[dict], list[dict]] | None:
+    """Part 1; ``None`` (after reporting why) when the Oxford data are not there."""
     missing = [p for p in args.pairs if not (OXFORD / p / "H1to2p").is_file()]
     if missing:
-        print(
-            f"\nSKIPPED part 1 (real pairs): Oxford data not found for {missing} under {OXFORD.resolve()} "
-            "(expected <pair>/img1.p?m, img2.p?m and H1to2p)."
+        report.line(
+            f"SKIPPED part 1 (real pairs): Oxford data not found for {missing} under {OXFORD.resolve()} "
+            "(expected PAIR/img1.p?m, PAIR/img2.p?m and PAIR/H1to2p)."
         )
         return None
     rows: list[dict] = []
     split: list[dict] = []
     pairs_by_size = {size: [load_pair(name, size, device) for name in args.pairs] for size in args.sizes}
+    normalised = {"pyramid": ImagePyramid(normalize=True)}  # standardised per level and channel
     for size, pairs in pairs_by_size.items():
         height, width = size
         levels = ecc_levels(height, width)
         for index, pair in enumerate(pairs):
             warm = 1 if index == 0 else 0  # one warm-up per method and size, on the first pair
+            tuned = fast_options(pair.template)
             methods: list[tuple[str, Callable[[], tuple[np.ndarray, str]], int, int]] = [
                 ("kornia_lk default", lambda p=pair: lk_align(p.template, p.reference, p.init, {}), args.repeats, warm),
                 (
                     FAST_LABEL,
-                    lambda p=pair: lk_align(p.template, p.reference, p.init, fast_options(p.template)),
+                    lambda p=pair, o=tuned: lk_align(p.template, p.reference, p.init, o),
+                    args.repeats,
+                    warm,
+                ),
+                (
+                    NORMALISED_LABEL,
+                    lambda p=pair: lk_align(p.template, p.reference, p.init, normalised),
                     args.repeats,
                     warm,
                 ),
@@ -478,7 +532,19 @@ def _add_ratios(rows: list[dict]) -> None:
             row["targets"] = ""
 
 
-def print_pairs(rows: list[dict], checks: list[dict], split: list[dict], args: argparse.Namespace) -> None:
+def pyramid_summary(pyramid: ImagePyramid, sizes: list[tuple[int, int]]) -> str:
+    """How many levels ``pyramid`` makes at each size, and its coarsest level."""
+    parts = []
+    for height, width in sizes:
+        levels = pyramid(torch.zeros(1, 3, height, width))
+        coarse_h, coarse_w = levels[-1].features.shape[-2:]
+        parts.append(f"{len(levels)} levels at {height}x{width} (coarsest {coarse_h}x{coarse_w})")
+    return ", ".join(parts)
+
+
+def print_pairs(
+    rows: list[dict], checks: list[dict], split: list[dict], args: argparse.Namespace, report: Report
+) -> None:
     """The tables of part 1."""
     headers = ["pair", "size", "method", "time ms", "err px", "t/t_ECC", "t_IR/t", "targets", "note"]
     table = [
@@ -495,25 +561,33 @@ def print_pairs(rows: list[dict], checks: list[dict], split: list[dict], args: a
         ]
         for r in rows
     ]
-    print_table(
+    report.table(
         "Part 1: real pairs, all methods from the same H0 (targets for kornia_lk: err <= ECC, t/t_ECC <= 1.0x, "
         f"t_IR/t >= 30x); time: median of {args.repeats} runs (one warm-up run per method and size, on the first "
         f"pair; ImageRegistrator: {args.registrator_repeats} run(s), no warm-up)",
         headers,
         table,
     )
-    print(
-        "  kornia_lk default: align(t, r, warp='homography', pyramid='rgb', init=H0) (tol=1e-3 level px, "
-        "50 it/level, 5-level RGB pyramid).\n"
-        f"  kornia_lk tuned:   same with tol={FAST_TOL}, iterations=[50, 50, 50, 50, 0] (finest first: the "
-        "coarsest level, 14x14 or 30x40 here, is skipped) and check_every=1 (stop right after convergence).\n"
-        f"  OpenCV ECC: cv2.findTransformECC(gray1, gray2, W, MOTION_HOMOGRAPHY, COUNT|EPS {ECC_ITERATIONS} it / "
+    defaults = kornia_lk.LucasKanade()  # the library defaults, described as they are now
+    pyramid = defaults.pyramid
+    schedules = ", ".join(f"{fast_options(torch.zeros(1, 3, h, w))['iterations']} at {h}x{w}" for h, w in args.sizes)
+    report.note(
+        "kornia_lk default: align(t, r, warp='homography', pyramid='rgb', init=H0) with the library defaults: "
+        f"tol={defaults.options.tol:g} level px, {defaults.iterations} it/level, ImagePyramid(num_levels="
+        f"{pyramid.num_levels}, mode='{pyramid.mode}', min_size={pyramid.min_size}):\n"
+        f"{pyramid_summary(pyramid, args.sizes)}; a stop test after every iteration on the CPU (every 4th on "
+        "accelerators).",
+        f"kornia_lk tuned: same with tol={FAST_TOL} and no iterations on the coarsest level (iterations {schedules}, "
+        "finest first).",
+        "kornia_lk rgb-normalised: same as default with pyramid=ImagePyramid(normalize=True): every level "
+        "standardised per channel,\ninvariant to a global gain and bias of each channel (leuven's exposure change).",
+        f"OpenCV ECC: cv2.findTransformECC(gray1, gray2, W, MOTION_HOMOGRAPHY, COUNT|EPS {ECC_ITERATIONS} it / "
         f"eps {ECC_EPS:g}, gaussFiltSize {ECC_GAUSS}) per level of a cv2.pyrDown pyramid (coarsest side >= "
-        f"{ECC_MIN_SIDE}), CPU.\n"
-        f"  ImageRegistrator: kornia defaults (Adam lr 1e-3, L1 loss, 5 levels, <= {args.registrator_iterations} "
+        f"{ECC_MIN_SIDE}), CPU.",
+        f"ImageRegistrator: kornia defaults (Adam lr 1e-3, L1 loss, 5 levels, <= {args.registrator_iterations} "
         "it/level, tolerance 1e-4) on RGB, warm-started at H0 through a model whose reset_model() loads H0\n"
-        "    (register() always calls reset_model(), so a plain ImageRegistrator starts from the identity).\n"
-        f"  H0: ground truth with each corner coordinate moved by a seeded offset in +-{PERTURBATION:.0%} of the width."
+        "(register() always calls reset_model(), so a plain ImageRegistrator starts from the identity).",
+        f"H0: ground truth with each corner coordinate moved by a seeded offset in +-{PERTURBATION:.0%} of the width.",
     )
     lk_rows = [r for r in rows if r["method"].startswith("kornia_lk")]
     summary = []
@@ -529,10 +603,10 @@ def print_pairs(rows: list[dict], checks: list[dict], split: list[dict], args: a
                     f"{sum('err<=ECC' in r['targets'] for r in sel)}/{len(sel)}",
                 ]
             )
-    print_table(
+    report.table(
         "Part 1 summary (geometric means over pairs)", ["method", "size", "t/t_ECC", "t_IR/t", "err<=ECC"], summary
     )
-    print_table(
+    report.table(
         "Convention checks (corner error in px; started from the ground truth or from a near init on a synthetic "
         "warp: small = conventions right)",
         ["check", "size", "err px"],
@@ -541,7 +615,7 @@ def print_pairs(rows: list[dict], checks: list[dict], split: list[dict], args: a
             for c in checks
         ],
     )
-    print_table(
+    report.table(
         "Part 1b: where one kornia_lk.align call spends its time (one call, first pair; LevelSolver wrapped)",
         ["pair", "size", "settings", "level", "precompute ms", "iterations", "iterate ms", "ms/iteration"],
         [
@@ -604,326 +678,6 @@ def copy_bandwidth(device: torch.device, megabytes: int = 256, repeats: int = 7)
     return 2 * src.numel() * 4 / (ms * 1e-3) / 1e9
 
 
-class Laps:
-    """Accumulates named stage times (ms) over several runs; medians per stage."""
-
-    def __init__(self, device: torch.device) -> None:
-        self.device = device
-        self.times: dict[str, list[float]] = {}
-        self._last = 0.0
-
-    def start(self) -> None:
-        synchronize(self.device)
-        self._last = time.perf_counter()
-
-    def lap(self, name: str) -> None:
-        synchronize(self.device)
-        now = time.perf_counter()
-        self.times.setdefault(name, []).append((now - self._last) * 1e3)
-        self._last = now
-
-    def medians(self) -> dict[str, float]:
-        return {name: statistics.median(values) for name, values in self.times.items()}
-
-
-def evaluate_in_stages(solver: LevelSolver, params: Tensor, laps: Laps) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """The operations of ``LevelSolver.evaluate`` (batch 1, all samples), timed stage by stage."""
-    b, num_params = params.shape
-    n = solver.points.shape[0]
-    laps.start()
-    grid = apply_matrix(solver.warp.matrix(params), solver.points)
-    finite_grid = torch.isfinite(grid).all(dim=-1)
-    grid = torch.where(finite_grid[..., None], grid, torch.full_like(grid, -4.0))
-    laps.lap("warp the pixel grid")
-    sampled = F.grid_sample(
-        solver.reference,
-        grid.view(b, solver.height, solver.width, 2),
-        mode="bilinear",
-        padding_mode="zeros",
-        align_corners=True,
-    )
-    laps.lap("grid_sample (C channels)")
-    residual = sampled - solver.template
-    laps.lap("residual e = sampled - template")
-    squared = (residual * residual).sum(1).flatten(1)
-    laps.lap("squared norm sum_c e^2")
-    vector_px = torch.einsum("bchw,bckhw->bkhw", residual, solver.gradient).flatten(2)
-    laps.lap("q = sum_c g e (einsum)")
-    mask = solver._border_weight(grid) * finite_grid.to(grid.dtype) * solver.template_valid
-    finite = torch.isfinite(squared) & torch.isfinite(vector_px).all(dim=1)
-    mask = torch.where(finite, mask, torch.zeros_like(mask))
-    squared = torch.where(finite, squared, torch.zeros_like(squared))
-    vector_px = torch.where(finite[:, None], vector_px, torch.zeros_like(vector_px))
-    laps.lap("border mask, finiteness checks")
-    rho, weight = solver.options.robust(squared, mask)
-    total = mask.sum(1)
-    cost = (mask * rho).sum(1) / total.clamp_min(1e-12)
-    omega = mask * weight
-    laps.lap("robust weights, cost")
-    hessian = (omega @ solver.per_pixel_hessian[0]).view(b, num_params, num_params)
-    laps.lap("Hessian: omega @ per-pixel (N, P*P)")
-    weighted = (omega.unsqueeze(1) * vector_px).transpose(1, 2).reshape(b, 2 * n)
-    vector = weighted @ solver.jacobian.reshape(-1, 2 * n, num_params)[0]
-    laps.lap("vector: (omega q) @ J (2N, P)")
-    return cost, hessian, vector, total / n
-
-
-def precompute_in_stages(solver: LevelSolver, laps: Laps) -> None:
-    """The operations of ``LevelSolver.__init__``, timed stage by stage."""
-    template = solver.template
-    height, width = solver.height, solver.width
-    laps.start()
-    finite = torch.isfinite(template).all(dim=1)
-    template = torch.nan_to_num(template, nan=0.0, posinf=0.0, neginf=0.0)
-    _ = finite.reshape(finite.shape[0], -1).to(template.dtype)
-    laps.lap("finiteness, nan_to_num")
-    gradient = spatial_gradient(template, mode=solver.options.gradient)
-    scale = torch.tensor(solver.half, device=template.device, dtype=template.dtype).view(1, 1, 2, 1, 1)
-    gradient = gradient * scale
-    laps.lap("template gradient (sobel) * scale")
-    ys = torch.linspace(-1.0, 1.0, height, device=template.device, dtype=template.dtype)
-    xs = torch.linspace(-1.0, 1.0, width, device=template.device, dtype=template.dtype)
-    grid_y, grid_x = torch.meshgrid(ys, xs, indexing="ij")
-    points = torch.stack([grid_x.reshape(-1), grid_y.reshape(-1)], dim=-1)
-    jacobian = solver.warp.jacobian(points)
-    laps.lap("points, warp Jacobian (N, 2, P)")
-    g = gradient.flatten(3)
-    txx = (g[:, :, 0] * g[:, :, 0]).sum(1)
-    txy = (g[:, :, 0] * g[:, :, 1]).sum(1)
-    tyy = (g[:, :, 1] * g[:, :, 1]).sum(1)
-    laps.lap("structure tensor sum_c g g^T")
-    dx, dy = jacobian[:, :, 0, :], jacobian[:, :, 1, :]
-    outer_xx = dx.unsqueeze(-1) * dx.unsqueeze(-2)
-    outer_xy = dx.unsqueeze(-1) * dy.unsqueeze(-2)
-    outer_xy = outer_xy + outer_xy.transpose(-1, -2)
-    outer_yy = dy.unsqueeze(-1) * dy.unsqueeze(-2)
-    per_pixel = outer_xx * txx[..., None, None] + outer_xy * txy[..., None, None] + outer_yy * tyy[..., None, None]
-    _ = per_pixel.flatten(2)
-    laps.lap("per-pixel Hessian (N, P, P)")
-
-
-# -- candidate replacements -------------------------------------------------------------------------------------------
-#: Homography Jacobian in normalised coordinates as monomials: (coefficient, (power of x, power of y)) per parameter.
-_DU = [(1, (1, 0)), (1, (0, 1)), (1, (0, 0)), (0, (0, 0)), (0, (0, 0)), (0, (0, 0)), (-1, (2, 0)), (-1, (1, 1))]
-_DV = [(0, (0, 0)), (0, (0, 0)), (0, (0, 0)), (1, (1, 0)), (1, (0, 1)), (1, (0, 0)), (-1, (1, 1)), (-1, (0, 2))]
-
-
-#: Candidate stages that run once per level, not per iteration.
-OUTSIDE_LOOP = ("template gradient", "precompute")
-#: The fused candidate covers the residual, its squared norm and q; the single-stage rows for those are left out of
-#: the estimate.
-FUSED_STAGE = "e, sum_c e^2 and q together"
-COVERED = ("residual", "q = sum_c g e")
-
-
-def homography_moment_tables() -> tuple[Tensor, Tensor]:
-    """Linear maps from image moments to the Hessian (from 3 x 5 x 5 moments of w*txx, w*txy, w*tyy) and to the
-    gradient vector (from 2 x 3 x 3 moments of w*qx, w*qy) of the homography, in float64."""
-    rows = (_DU, _DV)
-    hess = torch.zeros(3, 5, 5, 64, dtype=torch.float64)
-    vec = torch.zeros(2, 3, 3, 8, dtype=torch.float64)
-    for k in range(2):
-        for p in range(8):
-            cp, (ip, jp) = rows[k][p]
-            if cp:
-                vec[k, ip, jp, p] += cp
-            for m_row in range(2):
-                moment = 0 if k == m_row == 0 else (2 if k == m_row == 1 else 1)
-                for q in range(8):
-                    cq, (iq, jq) = rows[m_row][q]
-                    if cp and cq:
-                        hess[moment, ip + iq, jp + jq, p * 8 + q] += cp * cq
-    return hess.reshape(75, 64), vec.reshape(18, 8)
-
-
-def separable_moments(images: Tensor, xs: Tensor, ys: Tensor, degree: int) -> Tensor:
-    """``sum_{x,y} I_k(x, y) x^i y^j`` for ``i, j <= degree``: ``(K, H, W) -> (K, degree+1, degree+1)`` (two GEMMs)."""
-    powers_x = torch.stack([xs**i for i in range(degree + 1)], 1)
-    powers_y = torch.stack([ys**j for j in range(degree + 1)], 1)
-    return torch.einsum("hj,khi->kij", powers_y, images @ powers_x)
-
-
-def bench_candidates(solver: LevelSolver, params: Tensor, device: torch.device, runs: int) -> list[dict]:
-    """Drop-in alternatives for the heaviest stages, timed against the current code and checked for equality."""
-    rows = []
-    height, width = solver.height, solver.width
-    n = height * width
-    xs = torch.linspace(-1.0, 1.0, width, device=device, dtype=torch.float64)
-    ys = torch.linspace(-1.0, 1.0, height, device=device, dtype=torch.float64)
-    hess_table, vec_table = (t.to(device) for t in homography_moment_tables())
-    grid = apply_matrix(solver.warp.matrix(params), solver.points).view(1, height, width, 2)
-    sampled = F.grid_sample(solver.reference, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
-    residual = sampled - solver.template
-    gradient = solver.gradient
-    mask = solver._border_weight(grid.view(1, n, 2)) * solver.template_valid
-    omega = mask  # L2: IRLS weight 1
-    g = gradient.flatten(3)[0]
-    structure = torch.stack([(g[:, 0] * g[:, 0]).sum(0), (g[:, 0] * g[:, 1]).sum(0), (g[:, 1] * g[:, 1]).sum(0)])
-    structure = structure.view(3, height, width)
-    q = torch.einsum("bchw,bckhw->bkhw", residual, gradient)
-
-    def q_einsum() -> Tensor:
-        return torch.einsum("bchw,bckhw->bkhw", residual, gradient)
-
-    def q_loop() -> Tensor:
-        out = residual.new_zeros(1, 2, height, width)
-        for c in range(residual.shape[1]):
-            out.addcmul_(gradient[:, c], residual[:, c : c + 1])
-        return out
-
-    def residual_new() -> Tensor:
-        return sampled - solver.template
-
-    scratch = torch.empty_like(sampled)
-
-    def residual_inplace() -> Tensor:
-        return torch.sub(sampled, solver.template, out=scratch)
-
-    def fused_current() -> Tensor:
-        res = sampled - solver.template
-        sq = (res * res).sum(1)
-        return torch.cat([sq.flatten(), torch.einsum("bchw,bckhw->bkhw", res, gradient).flatten()])
-
-    def fused_loop() -> Tensor:
-        sq = sampled.new_zeros(1, height, width)
-        q_ = sampled.new_zeros(1, 2, height, width)
-        res = torch.empty_like(sq)
-        for c in range(sampled.shape[1]):  # one cache-resident pass per channel
-            torch.sub(sampled[:, c], solver.template[:, c], out=res)
-            sq.addcmul_(res, res)
-            q_.addcmul_(gradient[:, c], res.unsqueeze(1))
-        return torch.cat([sq.flatten(), q_.flatten()])
-
-    def hessian_current() -> Tensor:
-        return (omega @ solver.per_pixel_hessian[0]).view(8, 8)
-
-    def hessian_moments() -> Tensor:
-        weighted = (omega.view(1, height, width) * structure).double()
-        return (separable_moments(weighted, xs, ys, 4).reshape(1, 75) @ hess_table).view(8, 8).to(omega.dtype)
-
-    qn = q.flatten(2)
-
-    def vector_current() -> Tensor:
-        weighted = (omega.unsqueeze(1) * qn).transpose(1, 2).reshape(1, 2 * n)
-        return weighted @ solver.jacobian.reshape(-1, 2 * n, 8)[0]
-
-    def vector_moments() -> Tensor:
-        weighted = (omega.unsqueeze(1) * qn).view(2, height, width).double()
-        return (separable_moments(weighted, xs, ys, 2).reshape(1, 18) @ vec_table).to(omega.dtype)
-
-    matrix = solver.warp.matrix(params)
-    homogeneous = torch.cat([solver.points, torch.ones_like(solver.points[:, :1])], 1).T.contiguous()  # (3, N)
-    half = torch.tensor(solver.half, device=device, dtype=params.dtype).view(1, 2, 1)
-    last = torch.tensor([width - 1.0, height - 1.0], device=device, dtype=params.dtype).view(1, 2, 1)
-    border = solver.options.border
-
-    def grid_mask_current() -> Tensor:
-        grid_ = apply_matrix(matrix, solver.points)
-        finite_grid = torch.isfinite(grid_).all(dim=-1)
-        grid_ = torch.where(finite_grid[..., None], grid_, torch.full_like(grid_, -4.0))
-        mask_ = solver._border_weight(grid_) * finite_grid.to(grid_.dtype) * solver.template_valid
-        return torch.cat([grid_.flatten(), mask_.flatten()])
-
-    def grid_mask_rows() -> Tensor:
-        mapped = matrix @ homogeneous  # (b, 3, N): contiguous rows
-        den = mapped[:, 2:]
-        den = torch.where(den.abs() < 1e-12, torch.full_like(den, 1e-12).copysign(den), den)
-        uv = mapped[:, :2] / den
-        finite_grid = torch.isfinite(uv).all(dim=1)
-        uv = torch.nan_to_num(uv, nan=-4.0, posinf=-4.0, neginf=-4.0)
-        pixels = (uv + 1.0) * half
-        ramp = (torch.minimum(pixels, last - pixels) / border).clamp_(0.0, 1.0)
-        mask_ = ramp[:, 0] * ramp[:, 1] * finite_grid.to(uv.dtype) * solver.template_valid
-        return torch.cat([uv.transpose(1, 2).flatten(), mask_.flatten()])
-
-    grid_view = grid.view(1, height, width, 2)
-    channels = solver.reference.shape[1]
-    reference_cl = solver.reference.contiguous(memory_format=torch.channels_last)
-    reference_cb = solver.reference.reshape(channels, 1, height, width)
-
-    def sample_current() -> Tensor:
-        return F.grid_sample(solver.reference, grid_view, mode="bilinear", padding_mode="zeros", align_corners=True)
-
-    def sample_channels_last() -> Tensor:
-        return F.grid_sample(reference_cl, grid_view, mode="bilinear", padding_mode="zeros", align_corners=True)
-
-    def sample_channels_as_batch() -> Tensor:
-        out = F.grid_sample(
-            reference_cb,
-            grid_view.expand(channels, -1, -1, -1),
-            mode="bilinear",
-            padding_mode="zeros",
-            align_corners=True,
-        )
-        return out.view(1, channels, height, width)
-
-    def sobel_kornia() -> Tensor:
-        return spatial_gradient(solver.template, mode="sobel")
-
-    def sobel_sliced() -> Tensor:
-        padded = F.pad(solver.template, (1, 1, 1, 1), mode="replicate")
-        dx = padded[..., 2:] - padded[..., :-2]
-        dy = padded[..., 2:, :] - padded[..., :-2, :]
-        gx = (dx[..., :-2, :] + 2 * dx[..., 1:-1, :] + dx[..., 2:, :]) * 0.125
-        gy = (dy[..., :-2] + 2 * dy[..., 1:-1] + dy[..., 2:]) * 0.125
-        return torch.stack([gx, gy], dim=2)
-
-    def precompute_current() -> LevelSolver:
-        return LevelSolver(solver.warp, solver.template, solver.reference, solver.options)
-
-    def precompute_without_per_pixel() -> Tensor:
-        tpl = torch.nan_to_num(solver.template, nan=0.0, posinf=0.0, neginf=0.0)
-        grad = spatial_gradient(tpl, mode=solver.options.gradient)
-        grad = grad * torch.tensor(solver.half, device=device, dtype=tpl.dtype).view(1, 1, 2, 1, 1)
-        flat = grad.flatten(3)
-        return torch.stack([(flat[:, :, 0] * flat[:, :, 0]).sum(1), (flat[:, :, 0] * flat[:, :, 1]).sum(1)])
-
-    cases = [
-        ("warp grid + border mask", "apply_matrix (N, 2) layout", grid_mask_current, "(b, 3, N) rows", grid_mask_rows),
-        ("grid_sample", "(1, C, H, W) reference", sample_current, "channels_last reference", sample_channels_last),
-        ("grid_sample", "(1, C, H, W) reference", sample_current, "(C, 1, H, W): C as batch", sample_channels_as_batch),
-        ("q = sum_c g e", "einsum bchw,bckhw->bkhw", q_einsum, "addcmul_ loop over channels", q_loop),
-        ("residual", "sampled - template (new)", residual_new, "torch.sub(..., out=buffer)", residual_inplace),
-        (FUSED_STAGE, "3 ops over (C, H, W) volumes", fused_current, "one loop over channels", fused_loop),
-        (
-            "Hessian",
-            "omega @ per-pixel (N, 64)",
-            hessian_current,
-            "separable moments of omega*T",
-            hessian_moments,
-        ),
-        ("gradient vector", "(omega q) @ J (2N, 8)", vector_current, "separable moments of omega*q", vector_moments),
-        ("template gradient", "kornia spatial_gradient", sobel_kornia, "sliced separable Sobel", sobel_sliced),
-        (
-            "precompute",
-            "LevelSolver(...)",
-            precompute_current,
-            "gradient + structure only",
-            precompute_without_per_pixel,
-        ),
-    ]
-    for stage, old_name, old, new_name, new in cases:
-        count = runs if stage not in OUTSIDE_LOOP else max(3, runs // 4)
-        old_ms, old_out = time_call(old, count, device)
-        new_ms, new_out = time_call(new, count, device)
-        if isinstance(old_out, Tensor):
-            diff = float((old_out - new_out).abs().max() / old_out.abs().max().clamp_min(1e-30))
-        else:
-            diff = math.nan  # precompute: different outputs (the per-pixel Hessian is no longer built)
-        rows.append(
-            {
-                "stage": stage,
-                "current": old_name,
-                "current_ms": old_ms,
-                "candidate": new_name,
-                "candidate_ms": new_ms,
-                "speedup": old_ms / new_ms if new_ms > 0 else math.nan,
-                "max_rel_diff": diff,
-            }
-        )
-    return rows
-
-
 def profile_iteration(solver: LevelSolver, params: Tensor, device: torch.device, runs: int) -> list[dict]:
     """Top operators of ``solver.run(params, 1)`` by self time (torch.profiler)."""
     from torch.profiler import ProfilerActivity, profile
@@ -981,33 +735,13 @@ def bench_iteration(args: argparse.Namespace, device: torch.device) -> dict:
             "bound_ms": bound_ms,
             "ratio": iteration_ms / bound_ms,
             "main": main,
+            "profile": profile_iteration(solver, params, device, max(5, runs // 2)),
         }
-        try:
-            laps = Laps(device)
-            reference_out = solver.evaluate(params, None)
-            for _ in range(runs):
-                outputs = evaluate_in_stages(solver, params, laps)
-                laps.start()
-                delta, _ = solver._solve(outputs[1], outputs[2], None)
-                laps.lap("solve: Jacobi-scaled eigvalsh + Cholesky")
-                solver.warp.compose_inverse(params, delta)
-                solver._step_size(delta)
-                laps.lap("update: compose inverse, step size")
-            check = max(float((a - b).abs().max()) for a, b in zip(reference_out, outputs, strict=True))
-            stages = laps.medians()
-            pre = Laps(device)
-            for _ in range(max(3, runs // 4)):
-                precompute_in_stages(solver, pre)
-            level.update(stages=stages, stage_check_max_abs_diff=check, precompute_stages=pre.medians())
-            level["candidates"] = bench_candidates(solver, params, device, runs)
-            level["profile"] = profile_iteration(solver, params, device, max(5, runs // 2))
-        except (AttributeError, TypeError, RuntimeError) as error:  # the solver's internals changed
-            level["breakdown_error"] = f"{type(error).__name__}: {error}"
         out["levels"].append(level)
     return out
 
 
-def print_iteration(result: dict) -> None:
+def print_iteration(result: dict, report: Report) -> None:
     """The tables of part 2."""
     bandwidth = result["copy_bandwidth_gbs"]
     rows = [
@@ -1024,80 +758,30 @@ def print_iteration(result: dict) -> None:
         ]
         for lv in result["levels"]
     ]
-    print_table(
+    report.table(
         "Part 2: one LK iteration (homography, L2), time = LevelSolver.run(params, 1) after precompute "
         "(evaluate + solve + update + bookkeeping), median",
         ["features", "iter ms", "evaluate ms", "precompute ms", "bytes", "copy GB/s", "bound ms", "ratio", "target"],
         rows,
     )
-    for lv in result["levels"]:
-        for threads, ms in lv["iteration_ms_by_threads"].items():
-            print(
-                f"  {lv['features']} with torch.set_num_threads({threads}): {ms:.1f} ms per iteration "
-                f"({ms / lv['bound_ms']:.1f}x the bound)"
-            )
-    print(
-        "  bytes = 4 x C x H x W x 4 (template, sampled reference, 2 gradient channels, float32); bound = bytes / "
-        "copy bandwidth (dst.copy_(src), 256 MB float32, read + write counted)."
+    report.note(
+        *(
+            f"{lv['features']} with torch.set_num_threads({threads}): {ms:.1f} ms per iteration "
+            f"({ms / lv['bound_ms']:.1f}x the bound)"
+            for lv in result["levels"]
+            for threads, ms in lv["iteration_ms_by_threads"].items()
+        ),
+        "bytes = 4 x C x H x W x 4 (template, sampled reference, 2 gradient channels, float32); bound = bytes / "
+        "copy bandwidth (dst.copy_(src), 256 MB float32, read + write counted).",
     )
     for lv in result["levels"]:
-        if "breakdown_error" in lv:
-            print(f"\n  breakdown of {lv['features']} unavailable: {lv['breakdown_error']}")
-            continue
-        stages = lv["stages"]
-        total = sum(stages.values())
-        print_table(
-            f"Part 2 breakdown of one iteration, {lv['features']} (stage medians; sum {total:.1f} ms vs "
-            f"run(params, 1) {lv['iteration_ms']:.1f} ms; stages reproduce evaluate() to "
-            f"{lv['stage_check_max_abs_diff']:.1e})",
-            ["stage", "ms", "share"],
-            [[name, ms, f"{ms / total:.0%}"] for name, ms in stages.items()],
-        )
-        pre = lv["precompute_stages"]
-        pre_total = sum(pre.values())
-        print_table(
-            f"Part 2 breakdown of the level precompute (LevelSolver.__init__), {lv['features']} "
-            f"(sum {pre_total:.1f} ms vs LevelSolver(...) {lv['precompute_ms']:.1f} ms)",
-            ["stage", "ms", "share"],
-            [[name, ms, f"{ms / pre_total:.0%}"] for name, ms in pre.items()],
-        )
-        print_table(
+        report.table(
             f"Part 2 profile, {lv['features']}: top operators of run(params, 1) by self time",
             ["op", "input shapes", "ms/iter", "share", "calls/iter"],
             [
                 [p["op"], p["shapes"], p["ms_per_iteration"], f"{p['share']:.0%}", p["calls_per_iteration"]]
                 for p in lv["profile"]
             ],
-        )
-        print_table(
-            f"Part 2 candidate replacements, {lv['features']} (same inputs; max_rel_diff vs current output)",
-            ["stage", "current", "ms", "candidate", "ms", "speedup", "max_rel_diff"],
-            [
-                [
-                    c["stage"],
-                    c["current"],
-                    c["current_ms"],
-                    c["candidate"],
-                    c["candidate_ms"],
-                    f"{c['speedup']:.1f}x",
-                    c["max_rel_diff"],
-                ]
-                for c in lv["candidates"]
-            ],
-        )
-        best: dict[str, dict] = {}
-        for c in lv["candidates"]:  # the fastest candidate per in-loop stage
-            if c["stage"] not in OUTSIDE_LOOP + COVERED and (
-                c["stage"] not in best or c["speedup"] > best[c["stage"]]["speedup"]
-            ):
-                best[c["stage"]] = c
-        inside = [c for c in best.values() if c["speedup"] > 1]
-        saved = sum(c["current_ms"] - c["candidate_ms"] for c in inside)
-        estimate = lv["iteration_ms"] - saved
-        print(
-            f"  estimated iteration with the fastest candidate for each of {len(inside)} in-loop stages "
-            f"({', '.join(c['stage'] for c in inside)}): {lv['iteration_ms']:.1f} - {saved:.1f} = "
-            f"{estimate:.1f} ms ({estimate / lv['bound_ms']:.1f}x the bound)"
         )
 
 
@@ -1122,6 +806,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--repeats", type=int, default=3, help="timed runs per method (median), after one warm-up")
     parser.add_argument("--device", choices=("cpu", "cuda"), default="cpu", help="device of the torch methods")
     parser.add_argument("--json", type=Path, default=None, help="write all measured rows to this JSON file")
+    parser.add_argument("--markdown", type=Path, default=None, help="write the printed tables to this Markdown file")
     parser.add_argument("--threads", type=int, default=None, help="torch.set_num_threads (default: torch's default)")
     parser.add_argument("--pairs", type=lambda s: s.split(","), default=list(DEFAULT_PAIRS), help="Oxford scenes")
     parser.add_argument("--registrator-repeats", type=int, default=1, help="timed ImageRegistrator runs (median)")
@@ -1153,31 +838,36 @@ def main(argv: list[str] | None = None) -> int:
         "opencv_threads": cv2.getNumThreads(),
         "load_average_at_start": load,
     }
-    print("kornia_lk alignment benchmark")
-    print(
-        f"  torch {meta['torch']}, kornia {meta['kornia']}, opencv {meta['opencv']}, numpy {meta['numpy']}, "
-        f"python {meta['python']}\n  device {meta['device']}, {meta['cpu_count']} CPU cores, torch threads "
-        f"{meta['torch_threads']}, opencv threads {meta['opencv_threads']}, load average at start "
-        f"{load[0]:.2f} / {load[1]:.2f} / {load[2]:.2f} (1 / 5 / 15 min)"
+    report = Report()
+    report.heading("kornia_lk alignment benchmark")
+    report.note(
+        f"torch {meta['torch']}, kornia {meta['kornia']}, opencv {meta['opencv']}, numpy {meta['numpy']}, "
+        f"python {meta['python']}",
+        f"device {meta['device']}, {meta['cpu_count']} CPU cores, torch threads {meta['torch_threads']}, opencv "
+        f"threads {meta['opencv_threads']}, load average at start {load[0]:.2f} / {load[1]:.2f} / {load[2]:.2f} "
+        "(1 / 5 / 15 min)",
     )
     output: dict = {"meta": meta}
     if args.only in (None, "pairs"):
-        part1 = bench_pairs(args, device)
+        part1 = bench_pairs(args, device, report)
         if part1 is not None:
             output["pairs"], output["checks"], output["align_time_split"] = part1
-            print_pairs(*part1, args)
+            print_pairs(*part1, args, report)
         else:
             output["pairs_skipped"] = f"Oxford data not found under {OXFORD.resolve()}"
     if args.only in (None, "iteration"):
         with torch.no_grad():
             output["iteration"] = bench_iteration(args, device)
-        print_iteration(output["iteration"])
+        print_iteration(output["iteration"], report)
     meta["total_seconds"] = time.perf_counter() - started
     meta["load_average_at_end"] = os.getloadavg() if hasattr(os, "getloadavg") else (math.nan,) * 3
-    print(f"\ntotal {meta['total_seconds']:.0f} s; load average at end {meta['load_average_at_end'][0]:.2f}")
+    report.line(f"total {meta['total_seconds']:.0f} s; load average at end {meta['load_average_at_end'][0]:.2f}")
     if args.json is not None:
         args.json.write_text(json.dumps(output, indent=2, default=str))
         print(f"wrote {args.json}")
+    if args.markdown is not None:
+        report.write_markdown(args.markdown)
+        print(f"wrote {args.markdown}")
     return 0
 
 
