@@ -9,7 +9,7 @@ from torch import Tensor
 __all__ = ["image_gradient"]
 
 
-def image_gradient(images: Tensor, mode: str = "sobel") -> Tensor:
+def image_gradient(images: Tensor, mode: str = "sobel", scale: tuple[float, float] = (1.0, 1.0)) -> Tensor:
     """First derivatives along x and y of every channel, with replicated borders.
 
     The values equal :func:`kornia.filters.spatial_gradient` with ``normalized=True``: ``"sobel"`` is the 3x3
@@ -18,6 +18,7 @@ def image_gradient(images: Tensor, mode: str = "sobel") -> Tensor:
     Args:
         images: ``(B, C, H, W)``.
         mode: ``"sobel"`` or ``"diff"``.
+        scale: factors ``(sx, sy)`` applied to the x and y derivatives (e.g. pixels per normalised unit).
 
     Returns:
         ``(B, 2, C, H, W)``: ``[:, 0]`` is ``d/dx`` (along columns), ``[:, 1]`` is ``d/dy`` (along rows).
@@ -34,7 +35,10 @@ def image_gradient(images: Tensor, mode: str = "sobel") -> Tensor:
     dx = padded[..., :, 2:] - padded[..., :, :-2]  # (B, C, H + 2, W)
     dy = padded[..., 2:, :] - padded[..., :-2, :]  # (B, C, H, W + 2)
     if mode == "diff":
-        return torch.stack([dx[..., 1:-1, :], dy[..., :, 1:-1]], dim=1) * 0.5
-    gx = dx[..., :-2, :] + 2.0 * dx[..., 1:-1, :] + dx[..., 2:, :]
-    gy = dy[..., :, :-2] + 2.0 * dy[..., :, 1:-1] + dy[..., :, 2:]
-    return torch.stack([gx, gy], dim=1) * 0.125
+        gradient, weight = torch.stack([dx[..., 1:-1, :], dy[..., :, 1:-1]], dim=1), 0.5
+    else:
+        gx = torch.add(dx[..., :-2, :] + dx[..., 2:, :], dx[..., 1:-1, :], alpha=2.0)
+        gy = torch.add(dy[..., :, :-2] + dy[..., :, 2:], dy[..., :, 1:-1], alpha=2.0)
+        gradient, weight = torch.stack([gx, gy], dim=1), 0.125
+    factors = torch.tensor([weight * scale[0], weight * scale[1]], device=images.device, dtype=images.dtype)
+    return gradient * factors.view(1, 2, 1, 1, 1)

@@ -132,12 +132,14 @@ class LevelSolver:
         self.height, self.width = height, width
         self.half = (max(width - 1, 1) / 2.0, max(height - 1, 1) / 2.0)
 
-        finite = torch.isfinite(template).all(dim=1).flatten(1)  # (Bt, N)
-        self.template_valid = None if bool(finite.all()) else finite.to(template.dtype)
-        template = torch.nan_to_num(template, nan=0.0, posinf=0.0, neginf=0.0)
+        # A pixel is invalid where any channel is non-finite; the channel sum is non-finite exactly there.
+        finite = torch.isfinite(template.sum(dim=1)).flatten(1)  # (Bt, N)
+        self.template_valid = None
+        if not bool(finite.all()):
+            self.template_valid = finite.to(template.dtype)
+            template = torch.nan_to_num(template, nan=0.0, posinf=0.0, neginf=0.0)
         self.template = template
-        scale = torch.tensor(self.half, device=template.device, dtype=template.dtype).view(1, 2, 1, 1, 1)
-        self.gradient = image_gradient(template, options.gradient) * scale  # (Bt, 2, C, H, W), normalised units
+        self.gradient = image_gradient(template, options.gradient, self.half)  # (Bt, 2, C, H, W), normalised units
 
         like = dict(device=template.device, dtype=template.dtype)
         ys = torch.linspace(-1.0, 1.0, height, **like) if height > 1 else torch.zeros(1, **like)
@@ -146,6 +148,8 @@ class LevelSolver:
         self.points = torch.stack([grid_x.reshape(-1), grid_y.reshape(-1)], dim=-1)  # (N, 2)
         self.homogeneous = torch.cat([self.points.T, torch.ones_like(self.points[:, :1]).T])  # (3, N)
         self.corners = torch.tensor([[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]], **like)
+        self.half_tensor = torch.tensor(self.half, **like)
+        self.eye = torch.eye(warp.num_params, **like)
 
         self.assembler = make_assembler(warp, self.points, xs, ys)
         g = self.gradient.flatten(3)  # (Bt, 2, C, N)
@@ -199,11 +203,11 @@ class LevelSolver:
         n = self.points.shape[0]
         mapped = self.active_warp.matrix(params) @ self.homogeneous  # (b, 3, N)
         w = mapped[:, 2]
-        w = torch.where(w.abs() < 1e-12, torch.full_like(w, 1e-12), w)
+        w = w.masked_fill(w.abs() < 1e-12, 1e-12)
         x, y = mapped[:, 0] / w, mapped[:, 1] / w  # (b, N) normalised reference coordinates
         finite_grid = torch.isfinite(x + y)
-        x = torch.where(finite_grid, x, torch.full_like(x, -4.0))
-        y = torch.where(finite_grid, y, torch.full_like(y, -4.0))
+        outside = ~finite_grid
+        x, y = x.masked_fill(outside, -4.0), y.masked_fill(outside, -4.0)
         grid = torch.stack([x, y], dim=-1).view(b, self.height, self.width, 2)
 
         squared, vector_px = self._residual_reductions(
@@ -214,9 +218,9 @@ class LevelSolver:
         if self.template_valid is not None:
             mask = mask * _select(self.template_valid, index)
         finite = torch.isfinite(squared + vector_px[:, 0] + vector_px[:, 1]) & finite_grid
-        mask = torch.where(finite, mask, torch.zeros_like(mask))
-        squared = torch.where(finite, squared, torch.zeros_like(squared))
-        vector_px = torch.where(finite[:, None], vector_px, torch.zeros_like(vector_px))
+        invalid = ~finite
+        mask, squared = mask.masked_fill(invalid, 0.0), squared.masked_fill(invalid, 0.0)
+        vector_px = vector_px.masked_fill(invalid[:, None], 0.0)
 
         rho, weight = self.options.robust(squared, mask)
         total = mask.sum(1)
@@ -241,11 +245,10 @@ class LevelSolver:
 
     def _solve(self, hessian: Tensor, vector: Tensor, damping: Tensor | None) -> tuple[Tensor, Tensor]:
         """Jacobi-scaled, optionally damped Cholesky solve; returns ``(dp, degenerate)``."""
-        num_params = hessian.shape[-1]
-        eye = torch.eye(num_params, device=hessian.device, dtype=hessian.dtype)
-        finite = torch.isfinite(hessian).flatten(1).all(1) & torch.isfinite(vector).all(1)
+        eye = self.eye
+        finite = torch.isfinite(hessian.sum(dim=(1, 2)) + vector.sum(dim=1))
         hessian = torch.where(finite[:, None, None], hessian, eye)
-        vector = torch.where(finite[:, None], vector, torch.zeros_like(vector))
+        vector = vector.masked_fill(~finite[:, None], 0.0)
         diagonal = hessian.diagonal(dim1=-2, dim2=-1)
         scale = diagonal.clamp_min(torch.finfo(hessian.dtype).tiny).sqrt()
         scaled = hessian / (scale[:, :, None] * scale[:, None, :])
@@ -256,17 +259,16 @@ class LevelSolver:
         scaled = torch.where(degenerate[:, None, None], eye, scaled)
         if damping is not None:
             scaled = scaled + damping[:, None, None] * eye
-        rhs = torch.where(degenerate[:, None], torch.zeros_like(vector), vector / scale)
+        rhs = (vector / scale).masked_fill(degenerate[:, None], 0.0)
         chol, _ = torch.linalg.cholesky_ex(scaled)
         delta = torch.cholesky_solve(rhs.unsqueeze(-1), chol).squeeze(-1) / scale
-        delta = torch.where(degenerate[:, None], torch.zeros_like(delta), delta)
+        delta = delta.masked_fill(degenerate[:, None], 0.0)
         return delta, degenerate
 
     def _step_size(self, delta: Tensor) -> Tensor:
         """Largest displacement, in level pixels, of the level's corners under the update ``W(dp)``."""
         moved = apply_matrix(self.active_warp.matrix(delta), self.corners) - self.corners
-        half = torch.tensor(self.half, device=delta.device, dtype=delta.dtype)
-        return (moved * half).norm(dim=-1).amax(dim=-1)
+        return (moved * self.half_tensor).norm(dim=-1).amax(dim=-1)
 
     # -- the loop -------------------------------------------------------------------------------------------------
     def run(self, params: Tensor, iterations: int) -> LevelOutcome:
@@ -343,12 +345,10 @@ class LevelSolver:
         trial = torch.where(finite[:, None], trial, accepted)
         converged = (self._step_size(delta) <= opts.tol) & ~degenerate & finite
 
-        status = s["status"]
-        status = torch.where(converged, torch.full_like(status, Status.CONVERGED), status)
-        status = torch.where(degenerate, torch.full_like(status, Status.DEGENERATE), status)
-        status = torch.where(~finite | bad, torch.full_like(status, Status.NON_FINITE), status)
-        status = torch.where(left, torch.full_like(status, Status.LEFT_IMAGE), status)
-        status = torch.where(done, s["status"], status)
+        # A running sample's status is MAX_ITERATIONS (0); the latest reason to stop wins, failures last.
+        code = torch.zeros_like(s["status"]).masked_fill_(converged, int(Status.CONVERGED))
+        code = code.masked_fill_(degenerate, int(Status.DEGENERATE)).masked_fill_(~finite | bad, int(Status.NON_FINITE))
+        status = torch.where(done, s["status"], code.masked_fill_(left, int(Status.LEFT_IMAGE)))
         stop = converged | degenerate | ~finite | failed
 
         keep = done[:, None]

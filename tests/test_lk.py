@@ -216,6 +216,18 @@ class TestDegenerate:
         assert (result.status[:, -1] == Status.LEFT_IMAGE).all()
         torch.testing.assert_close(result.params, torch.tensor([[3.0 * width, 0.0]]))
 
+    def test_nan_template_pixels_are_ignored(self, image):
+        height, width = image.shape[-2:]
+        truth = perturbed_corners(torch.eye(3)[None], height, width, pixels=4.0, seed=15)
+        reference = render(image, truth)
+        template = image.clone()
+        template[:, 1, 40:60, 70:90] = float("nan")
+        template[:, 0, 100:104, 10:14] = float("inf")
+        result = kl.align(template, reference, warp="homography")
+        assert result.converged.all()
+        assert torch.isfinite(result.cost).all()
+        assert corner_error(result.matrix, truth, height, width).item() < 0.1
+
     def test_nan_reference_gives_defined_result(self, image):
         reference = image.clone()
         reference[..., 50:60, 50:60] = float("nan")
