@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from kornia_lk.align import align
 from kornia_lk.lk import LucasKanade
-from kornia_lk.pyramids import ImagePyramid, PyramidLevel
+from kornia_lk.pyramids import DenseSIFTPyramid, ImagePyramid, PyramidLevel, TorchvisionPyramid, VGG16Pyramid
 from kornia_lk.result import AlignmentResult
 from kornia_lk.solver import SolverOptions, Status
 from kornia_lk.warps import Affine, Homography, Rotation, Translation, Warp
@@ -12,6 +12,7 @@ from kornia_lk.warps import Affine, Homography, Rotation, Translation, Warp
 __all__ = [
     "Affine",
     "AlignmentResult",
+    "DenseSIFTPyramid",
     "Homography",
     "ImagePyramid",
     "LucasKanade",
@@ -19,7 +20,9 @@ __all__ = [
     "Rotation",
     "SolverOptions",
     "Status",
+    "TorchvisionPyramid",
     "Translation",
+    "VGG16Pyramid",
     "Warp",
     "align",
 ]

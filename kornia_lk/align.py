@@ -59,7 +59,8 @@ def align(
         reference: ``(B, C, H, W)`` float images in ``[0, 1]``, same size as the template.
         warp: ``"translation"``, ``"affine"``, ``"homography"``, ``"rotation"`` or a
             :class:`~kornia_lk.warps.Warp` (e.g. ``Rotation(K)``, ``K`` ``(3, 3)`` or ``(B, 3, 3)``).
-        pyramid: ``"rgb"``, ``"gray"`` or any module mapping images to pyramid levels.
+        pyramid: ``"rgb"``, ``"gray"``, ``"vgg16"`` (13 conv layers, ``hed`` weights), ``"sift"`` (dense SIFT on a
+            Gaussian pyramid) or any module mapping images to pyramid levels.
         init: ``None`` (identity), ``(B, P)`` warp parameters (axis-angle ``(B, 3)`` for rotations) or
             ``(B, 3, 3)`` pixel matrices in the convention of the result's ``matrix``.
         K: intrinsics ``(3, 3)`` or ``(B, 3, 3)`` in input pixels, for ``warp="rotation"``.

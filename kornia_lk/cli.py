@@ -24,7 +24,7 @@ from torch import Tensor
 from kornia_lk import __version__
 from kornia_lk.align import align
 from kornia_lk.io import load_image, load_matrix
-from kornia_lk.pyramids import PYRAMID_NAMES, ImagePyramid
+from kornia_lk.pyramids import PYRAMID_NAMES, DenseSIFTPyramid, ImagePyramid, VGG16Pyramid
 from kornia_lk.result import AlignmentResult
 from kornia_lk.robust import ROBUST_NAMES
 from kornia_lk.solver import Status
@@ -108,7 +108,17 @@ def _add_align_parser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("reference", metavar="REFERENCE", help="reference image file, same size as the template")
     parser.add_argument("--warp", choices=WARP_NAMES, default="homography", help="warp model (default: %(default)s)")
     parser.add_argument(
-        "--pyramid", choices=PYRAMID_NAMES, default="rgb", help="image pyramid features (default: %(default)s)"
+        "--pyramid",
+        choices=PYRAMID_NAMES,
+        default="rgb",
+        help="features: Gaussian image pyramid (rgb, gray), VGG-16 conv layers (vgg16) or dense SIFT (sift)"
+        " (default: %(default)s)",
+    )
+    parser.add_argument(
+        "--weights",
+        metavar="WEIGHTS",
+        default="hed",
+        help="VGG-16 weights for --pyramid vgg16: hed, imagenet, none or a state-dict file (default: %(default)s)",
     )
     parser.add_argument(
         "--init",
@@ -141,7 +151,11 @@ def _add_align_parser(subparsers: argparse._SubParsersAction) -> None:
         "--iterations", metavar="N", type=_int_at_least(0), default=50, help="iterations per level (default: 50)"
     )
     parser.add_argument(
-        "--levels", metavar="N", type=_int_at_least(1), default=5, help="number of pyramid levels (default: 5)"
+        "--levels",
+        metavar="LEVELS",
+        default=None,
+        help="rgb, gray, sift: the number of pyramid levels (default: 5); vgg16: comma-separated layer names or "
+        "1-based indices, e.g. relu3_3,relu4_3,relu5_3 (default: all 13)",
     )
     parser.add_argument(
         "--normalize",
@@ -297,6 +311,30 @@ def _summary(args: argparse.Namespace, report: dict[str, Any], height: int, widt
     return "\n".join(lines)
 
 
+def _pyramid(args: argparse.Namespace) -> torch.nn.Module:
+    """The pyramid module of ``--pyramid``, ``--levels``, ``--weights`` and ``--normalize``."""
+    if args.pyramid == "vgg16":
+        if args.normalize:
+            raise CliError("--normalize applies to --pyramid rgb and gray; VGG-16 features are used as they are")
+        levels = None
+        if args.levels is not None:
+            levels = [int(item) if item.strip().isdigit() else item.strip() for item in args.levels.split(",")]
+        weights = None if args.weights == "none" else args.weights
+        if weights not in (None, "hed", "imagenet") and not Path(weights).is_file():
+            raise CliError(f"--weights {args.weights}: expected hed, imagenet, none or an existing state-dict file")
+        return VGG16Pyramid(levels=levels, weights=weights)
+    count = 5
+    if args.levels is not None:
+        count = int(args.levels) if args.levels.strip().isdigit() else 0
+        if count < 1:
+            raise CliError(f"--levels {args.levels}: expected a number of levels >= 1 for --pyramid {args.pyramid}")
+    if args.pyramid == "sift":
+        if args.normalize:
+            raise CliError("--normalize applies to --pyramid rgb and gray, not sift")
+        return DenseSIFTPyramid(num_levels=count)
+    return ImagePyramid(num_levels=count, mode=args.pyramid, normalize=args.normalize)
+
+
 # -- subcommands ----------------------------------------------------------------------------------------------------
 def run_align(args: argparse.Namespace) -> int:
     """The ``align`` subcommand: align, print a summary, optionally write JSON.
@@ -324,7 +362,7 @@ def run_align(args: argparse.Namespace) -> int:
     K = _intrinsics(args, height, width)
     init = _initial_warp(args, K)
 
-    pyramid = ImagePyramid(num_levels=args.levels, mode=args.pyramid, normalize=args.normalize)
+    pyramid = _pyramid(args)
     template, reference = template.to(device), reference.to(device)
     if init is not None:
         init = init.to(device=device, dtype=template.dtype)

@@ -151,6 +151,22 @@ def test_identical_images_give_identity(warp, tmp_path):
     assert np.allclose(report["matrix"], np.eye(3), atol=1e-3)
 
 
+@pytest.mark.parametrize(
+    "extra",
+    [
+        ["--pyramid", "sift", "--levels", "2", "--max-size", "128"],
+        ["--pyramid", "vgg16", "--weights", "none", "--levels", "relu1_2,relu2_2", "--max-size", "64"],
+    ],
+)
+def test_feature_pyramids(extra, tmp_path):
+    out = tmp_path / "result.json"
+    argv = ["align", str(LEUVEN1), str(LEUVEN1), "--warp", "translation", *extra]
+    assert main([*argv, "--iterations", "5", "--json", str(out)]) == 0
+    report = _read_json(out)
+    assert len(report["iterations"]) == 2
+    assert np.allclose(report["matrix"], np.eye(3), atol=1e-3)
+
+
 def test_help_and_version(capsys):
     assert main(["--help"]) == 0
     assert "align" in capsys.readouterr().out
@@ -207,6 +223,10 @@ BAD_CASES = [
     (["align", G1, G2, "--iterations", "many"], "--iterations"),
     (["align", G1, G2, "--max-size", "3"], "--max-size"),
     (["align", G1, G2, "--levels", "0"], "--levels"),
+    (["align", G1, G2, "--levels", "relu3_3"], "--levels"),
+    (["align", G1, G2, "--pyramid", "vgg16", "--levels", "relu9_9"], "levels"),
+    (["align", G1, G2, "--pyramid", "vgg16", "--weights", "nowhere.pt"], "--weights"),
+    (["align", G1, G2, "--pyramid", "vgg16", "--normalize"], "--normalize"),
     (["align", G1, G2, "--damping", "-1"], "--damping"),
     (["align", G1, G2, "--damping", "nan"], "--damping"),
     (["align", G1, G2, "--warp", "perspective"], "--warp"),

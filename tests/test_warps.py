@@ -136,6 +136,12 @@ class TestErrors:
         tiny = torch.tensor([[1e-6, 0.0, 0.0]], dtype=torch.float64)
         assert warp.error(tiny, warp.identity(1, dtype=torch.float64)).item() == pytest.approx(1e-6, rel=1e-6)
 
+    def test_rotation_error_of_three_axis_angles_is_not_read_as_a_matrix(self):
+        warp = rotation_warp()
+        axes = torch.tensor([[0.01, 0.0, 0.0], [0.0, 0.02, 0.0], [0.0, 0.0, 0.03]], dtype=torch.float64)
+        torch.testing.assert_close(warp.error(axes, axes), torch.zeros(3, dtype=torch.float64), atol=1e-7, rtol=0)
+        torch.testing.assert_close(warp.error(axes, warp.rotation_matrix(axes)), torch.zeros(3, dtype=torch.float64))
+
     def test_rotation_matrix_is_k_r_kinv(self):
         warp = rotation_warp()
         axis = torch.tensor([[0.0, 0.1, 0.0]], dtype=torch.float64)  # pan about the camera's y axis

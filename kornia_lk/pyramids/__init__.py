@@ -2,20 +2,49 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
+from kornia_lk.pyramids.backbone import TorchvisionPyramid, imagenet_normalize
 from kornia_lk.pyramids.base import PyramidLevel, as_levels, compose_geometry
 from kornia_lk.pyramids.image import ImagePyramid
+from kornia_lk.pyramids.sift import DenseSIFTPyramid, dense_sift_geometry
+from kornia_lk.pyramids.vgg import VGG16_CHANNELS, VGG16_LEVEL_NAMES, VGG16Pyramid
 
-__all__ = ["PYRAMID_NAMES", "ImagePyramid", "PyramidLevel", "as_levels", "compose_geometry", "make_pyramid"]
+__all__ = [
+    "PYRAMID_NAMES",
+    "VGG16_CHANNELS",
+    "VGG16_LEVEL_NAMES",
+    "DenseSIFTPyramid",
+    "ImagePyramid",
+    "PyramidLevel",
+    "TorchvisionPyramid",
+    "VGG16Pyramid",
+    "as_levels",
+    "compose_geometry",
+    "dense_sift_geometry",
+    "imagenet_normalize",
+    "make_pyramid",
+]
 
 #: Names accepted by :func:`make_pyramid`, the functional API and the command line.
-PYRAMID_NAMES = ("rgb", "gray")
+PYRAMID_NAMES = ("rgb", "gray", "vgg16", "sift")
 
 
-def make_pyramid(pyramid, **kwargs):
-    """A pyramid module from its name (``"rgb"``, ``"gray"``) or pass a module through unchanged."""
+def make_pyramid(pyramid: str | Callable, **kwargs) -> Callable:
+    """A pyramid module from its name, or pass a module (any callable returning levels) through unchanged.
+
+    Args:
+        pyramid: ``"rgb"`` / ``"gray"`` (:class:`ImagePyramid`), ``"vgg16"`` (:class:`VGG16Pyramid`, ``hed``
+            weights by default) or ``"sift"`` (:class:`DenseSIFTPyramid`), or a module.
+        **kwargs: constructor arguments of the named pyramid (e.g. ``num_levels``, ``weights``, ``levels``).
+    """
     if isinstance(pyramid, str):
         if pyramid in ("rgb", "gray"):
             return ImagePyramid(mode=pyramid, **kwargs)
+        if pyramid == "vgg16":
+            return VGG16Pyramid(**kwargs)
+        if pyramid == "sift":
+            return DenseSIFTPyramid(**kwargs)
         raise ValueError(f"pyramid must be one of {PYRAMID_NAMES} or an nn.Module, got {pyramid!r}")
     if callable(pyramid):
         return pyramid

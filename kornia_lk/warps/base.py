@@ -103,14 +103,16 @@ class Warp(ABC):
 
         Args:
             params: ``(B, P)`` estimated parameters.
-            target: ``(B, P)`` parameters or ``(B, 3, 3)`` / ``(3, 3)`` pixel matrices.
+            target: ``(B, P)`` parameters, or ``(B, 3, 3)`` pixel matrices (a single ``(3, 3)`` matrix is
+                accepted where ``P != 3``; for 3-parameter models a 2-D target is always parameters).
             height: template height in pixels.
             width: template width in pixels.
 
         Returns:
             ``(B,)`` errors (pixels; :class:`~kornia_lk.warps.Rotation` returns radians).
         """
-        target_matrix = target if target.shape[-2:] == (3, 3) else self.matrix(target)
+        is_matrix = target.ndim == 3 or (target.shape == (3, 3) and self.num_params != 3)
+        target_matrix = target if is_matrix else self.matrix(target)
         return corner_error(self.matrix(params), target_matrix, height, width)
 
     def check_params(self, params: Tensor, name: str = "params") -> None:

@@ -52,7 +52,7 @@ class Rotation(Warp):
     ``R`` maps rays of the template camera to rays of the reference camera (``r_ref = R r_tpl``); ``w`` is its
     axis-angle vector in radians. ``K`` is ``(3, 3)`` or ``(B, 3, 3)``, in pixels of the images being aligned.
     :meth:`error` returns the rotation angle (radians) between the estimate and a target given as axis-angle
-    ``(B, 3)`` or as a rotation matrix ``R`` ``(B, 3, 3)`` / ``(3, 3)`` (not a pixel matrix).
+    ``(B, 3)`` or as rotation matrices ``R`` ``(B, 3, 3)`` (3-D; not pixel matrices).
 
     Example:
         >>> w = Rotation(intrinsics_from_fov(60.0, 224, 224))
@@ -141,8 +141,9 @@ class Rotation(Warp):
         return params
 
     def error(self, params: Tensor, target: Tensor, height: int = 0, width: int = 0) -> Tensor:
-        """Rotation angle (radians) between estimates ``(B, 3)`` and targets (axis-angle or ``R``)."""
-        target_rotation = target if target.shape[-2:] == (3, 3) else self.rotation_matrix(target)
+        """Rotation angle (radians) between estimates ``(B, 3)`` and targets: axis-angle ``(B, 3)`` (2-D) or
+        rotation matrices ``(B, 3, 3)`` (3-D)."""
+        target_rotation = target if target.ndim == 3 else self.rotation_matrix(target)
         relative = self.rotation_matrix(params) @ target_rotation.to(params).transpose(-1, -2)
         cos = ((relative.diagonal(dim1=-2, dim2=-1).sum(-1) - 1.0) / 2.0).clamp(-1.0, 1.0)
         # atan2 of |vee(R - R^T)| / 2 and cos keeps precision for small angles where acos does not.
