@@ -32,6 +32,7 @@ nav:
   - Extending: extending.md
   - Command line: cli.md
   - Benchmarks: benchmarks.md
+  - "Lighting: RGB vs SIFT vs VGG-16": lighting.md
   - API reference:
       - kornia_lk: api/index.md
       - kornia_lk.align: api/align.md

@@ -34,12 +34,12 @@ def _private_cache(tmp_path_factory: pytest.TempPathFactory, monkeypatch: pytest
 @pytest.fixture(scope="module")
 def random_pyramid() -> VGG16Pyramid:
     torch.manual_seed(0)
-    return VGG16Pyramid(weights=None).eval()
+    return VGG16Pyramid(normalize=None, weights=None).eval()
 
 
 def _dot_pyramid() -> VGG16Pyramid:
     """Every convolution copies channel 0 through (centre tap 1): the network is then chained max-pools of it."""
-    pyramid = VGG16Pyramid(weights=None, preprocessing="imagenet").eval()
+    pyramid = VGG16Pyramid(normalize=None, weights=None, preprocessing="imagenet").eval()
     with torch.no_grad():
         for conv in pyramid.convs.values():
             conv.weight.zero_()
@@ -65,7 +65,7 @@ def test_shapes_channels_geometry(random_pyramid: VGG16Pyramid, size: tuple[int,
 
 
 def test_level_selection_and_early_stop() -> None:
-    pyramid = VGG16Pyramid(levels=[8, "relu2_2", "relu1_1", 4], weights=None)
+    pyramid = VGG16Pyramid(normalize=None, levels=[8, "relu2_2", "relu1_1", 4], weights=None)
     assert list(pyramid.convs) == list(kw.VGG16_LAYER_NAMES[:8])
     calls = []
     for name, conv in pyramid.convs.items():
@@ -74,7 +74,7 @@ def test_level_selection_and_early_stop() -> None:
     assert [level.name for level in levels] == ["relu1_1", "relu2_2", "relu4_1"]
     assert calls[-1] == "conv4_1" and len(calls) == 8
 
-    shallow = VGG16Pyramid(levels=["relu2_2"], weights=None)
+    shallow = VGG16Pyramid(normalize=None, levels=["relu2_2"], weights=None)
     calls.clear()
     for name, conv in shallow.convs.items():
         conv.register_forward_hook(lambda *_, name=name: calls.append(name))
@@ -111,7 +111,7 @@ def test_dot_lands_where_stride_and_offset_say(size: tuple[int, int]) -> None:
 @needs_hed
 def test_shift_by_stride_shifts_level_by_one_pixel() -> None:
     """Real (HED) weights: shifting the input by ``stride`` pixels shifts every level by exactly one pixel inside."""
-    pyramid = VGG16Pyramid(levels=["relu2_2", "relu3_3", "relu4_3"]).eval()
+    pyramid = VGG16Pyramid(normalize=None, levels=["relu2_2", "relu3_3", "relu4_3"]).eval()
     image = torch.nn.functional.interpolate(bundled_image("graf1.jpg"), size=(224, 224), mode="area")
     radius = {"relu2_2": 8, "relu3_3": 22, "relu4_3": 50}  # half the receptive field, input pixels
     with torch.no_grad():
@@ -131,21 +131,21 @@ def test_shift_by_stride_shifts_level_by_one_pixel() -> None:
 @pytest.mark.parametrize("levels", [["relu6_1"], [0], [14], ["conv1_1"], [True], []])
 def test_bad_levels(levels: list) -> None:
     with pytest.raises(ValueError, match="levels"):
-        VGG16Pyramid(levels=levels, weights=None)
+        VGG16Pyramid(normalize=None, levels=levels, weights=None)
 
 
 @pytest.mark.parametrize("weights", ["vgg", "missing_file.pt", 3])
 def test_bad_weights(weights: object) -> None:
     with pytest.raises(ValueError, match="weights"):
-        VGG16Pyramid(weights=weights)
+        VGG16Pyramid(normalize=None, weights=weights)
 
 
 def test_bad_options_and_inputs() -> None:
     with pytest.raises(ValueError, match="normalize"):
         VGG16Pyramid(weights=None, normalize="l2")
     with pytest.raises(ValueError, match="preprocessing"):
-        VGG16Pyramid(weights=None, preprocessing="bgr")
-    pyramid = VGG16Pyramid(levels=["relu5_1"], weights=None)
+        VGG16Pyramid(normalize=None, weights=None, preprocessing="bgr")
+    pyramid = VGG16Pyramid(normalize=None, levels=["relu5_1"], weights=None)
     with pytest.raises(ValueError, match=r"\(B, 3, H, W\)"):
         pyramid(torch.rand(1, 1, 32, 32))
     with pytest.raises(ValueError, match="at least 16"):
@@ -165,16 +165,16 @@ def test_weights_from_path_in_every_layout(tmp_path: Path, random_pyramid: VGG16
     for index, state in enumerate((own, torchvision_keys, features_keys)):
         path = tmp_path / f"weights{index}.pth"
         torch.save(state, path)
-        loaded = VGG16Pyramid(levels=["relu3_1"], weights=path).state_dict()
+        loaded = VGG16Pyramid(normalize=None, levels=["relu3_1"], weights=path).state_dict()
         assert list(loaded) == [key for key in own if key.split(".")[1] < "conv3_2"]
         for key, value in loaded.items():
             assert torch.equal(value, own[key]), key
 
     truncated = {key: value for key, value in own.items() if "conv5" not in key}
     torch.save(truncated, tmp_path / "truncated.pt")
-    VGG16Pyramid(levels=["relu4_3"], weights=tmp_path / "truncated.pt")
+    VGG16Pyramid(normalize=None, levels=["relu4_3"], weights=tmp_path / "truncated.pt")
     with pytest.raises(ValueError, match="conv5_1"):
-        VGG16Pyramid(weights=tmp_path / "truncated.pt")
+        VGG16Pyramid(normalize=None, weights=tmp_path / "truncated.pt")
 
 
 def test_imagenet_weights_through_the_torchvision_hub_cache(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
@@ -187,7 +187,9 @@ def test_imagenet_weights_through_the_torchvision_hub_cache(tmp_path: Path, monk
     state = {
         f"features.{index}.{part}": tensor.clone()
         for (key, tensor), index in zip(
-            VGG16Pyramid(weights=None).state_dict().items(), np.repeat(kw.VGG16_CONV_INDICES, 2), strict=True
+            VGG16Pyramid(normalize=None, weights=None).state_dict().items(),
+            np.repeat(kw.VGG16_CONV_INDICES, 2),
+            strict=True,
         )
         for part in [key.rsplit(".", 1)[1]]
     }
@@ -196,7 +198,7 @@ def test_imagenet_weights_through_the_torchvision_hub_cache(tmp_path: Path, monk
     checkpoints.mkdir(parents=True)
     torch.save(state, checkpoints / Path(VGG16_Weights.IMAGENET1K_V1.url).name)
     monkeypatch.setenv("TORCH_HOME", str(tmp_path))
-    pyramid = VGG16Pyramid(weights="imagenet")
+    pyramid = VGG16Pyramid(normalize=None, weights="imagenet")
     assert pyramid.preprocessing == "imagenet"
     for (key, value), index in zip(pyramid.state_dict().items(), np.repeat(kw.VGG16_CONV_INDICES, 2), strict=True):
         assert torch.equal(value, state[f"features.{index}.{key.rsplit('.', 1)[1]}"]), key
@@ -290,7 +292,7 @@ _KERAS_SCRIPT = textwrap.dedent(
 def test_hed_matches_keras(tmp_path: Path) -> None:
     """Keras 3 (torch backend) loads the HED file by its own logic; its block outputs must match ours."""
     image = torch.nn.functional.interpolate(bundled_image("graf1.jpg"), size=(96, 80), mode="area")
-    pyramid = VGG16Pyramid(levels=["relu1_2", "relu3_3", "relu5_3"]).eval()
+    pyramid = VGG16Pyramid(normalize=None, levels=["relu1_2", "relu3_3", "relu5_3"]).eval()
     with torch.no_grad():
         ours = {level.name: level.features for level in pyramid(image)}
         nhwc = pyramid.preprocess(image).permute(0, 2, 3, 1).contiguous().numpy()
@@ -316,7 +318,9 @@ def test_hed_matches_keras(tmp_path: Path) -> None:
     swapped = {
         key: value.transpose(-1, -2) if value.ndim == 4 else value for key, value in pyramid.state_dict().items()
     }
-    wrong = VGG16Pyramid(levels=["relu1_2", "relu3_3", "relu5_3"], weights=None, preprocessing="caffe").eval()
+    wrong = VGG16Pyramid(
+        normalize=None, levels=["relu1_2", "relu3_3", "relu5_3"], weights=None, preprocessing="caffe"
+    ).eval()
     wrong.load_vgg_state_dict(swapped)
     with torch.no_grad():
         wrong_difference = relative({level.name: level.features for level in wrong(image)})
@@ -327,7 +331,7 @@ def test_hed_matches_keras(tmp_path: Path) -> None:
 # ----------------------------------------------------------------------------------------------------- normalise
 def test_std_normalisation(random_pyramid: VGG16Pyramid) -> None:
     """Live channels get unit standard deviation; weak ones are divided by the floor; dead ones stay 0."""
-    raw_pyramid = VGG16Pyramid(levels=["relu2_2"], weights=None).eval()
+    raw_pyramid = VGG16Pyramid(normalize=None, levels=["relu2_2"], weights=None).eval()
     raw_pyramid.load_state_dict(random_pyramid.state_dict(), strict=False)
     with torch.no_grad():
         raw_pyramid.convs["conv2_2"].bias[:5] = -1e3  # 5 dead channels
@@ -366,9 +370,11 @@ def test_recovers_a_small_rotation() -> None:
     )
     # Stride-4 and stride-8 max-pooled features alone localise to a fraction of their stride: at f = 194 px,
     # 5e-3 rad is about 1 input pixel (measured 1-3.5e-3 on webcam and graf frames).
-    coarse = kl.LucasKanade(warp, pyramid=VGG16Pyramid(levels=["relu3_3", "relu4_3"]), iterations=30, detach=True)
+    coarse = kl.LucasKanade(
+        warp, pyramid=VGG16Pyramid(normalize=None, levels=["relu3_3", "relu4_3"]), iterations=30, detach=True
+    )
     assert warp.error(coarse(image, reference).params, truth).max() < 5e-3
     fine = kl.LucasKanade(
-        warp, pyramid=VGG16Pyramid(levels=["relu2_2", "relu3_3", "relu4_3"]), iterations=30, detach=True
+        warp, pyramid=VGG16Pyramid(normalize=None, levels=["relu2_2", "relu3_3", "relu4_3"]), iterations=30, detach=True
     )
     assert warp.error(fine(image, reference).params, truth).max() < 1e-3

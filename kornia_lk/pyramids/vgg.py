@@ -54,12 +54,14 @@ class VGG16Pyramid(nn.Module):
             (or ``.safetensors``) state dict with torchvision ``vgg16()`` / ``vgg16().features`` keys or this
             module's own, or ``None`` for random weights (for tests and training from scratch; random features
             are useless for alignment).
-        normalize: ``"std"`` divides each channel of each level by its standard deviation over the image, with a
-            floor of ``std_floor`` times the median over the level's channels, so that the many channels that are
-            (nearly) dead over an image do not blow the cost up; ``None`` keeps the raw activations. Default
-            ``None``: recovering 0.03 rad rotations of a 224x224 webcam frame (60 degree field of view, hed
-            weights, 30 iterations) ended at 0.9-2.2e-3 rad raw vs 1.1-3.9e-3 with ``"std"`` on relu3_3 + relu4_3,
-            and 0.26-0.47e-3 vs 1.0-3.6e-3 with relu2_2 added.
+        normalize: ``"std"`` (default) divides each channel of each level by its standard deviation over the
+            image, with a floor of ``std_floor`` times the median over the level's channels, so that the many
+            channels that are (nearly) dead over an image do not blow the cost up; ``None`` keeps the raw
+            activations. Measured (``benchmarks/bench_lighting.py``, webcam pairs of strong lighting change,
+            224x224, 60 degree field of view, relu3_3 to relu5_3, starts up to 0.25 rad): 30/30 successes with
+            ``"std"`` against 21/30 raw (1/10 raw on the mexico pair). Under unchanged lighting raw features are
+            slightly more precise (0.3-0.5e-3 rad against 1.0-3.6e-3 rad for 0.03 rad rotations with
+            relu2_2 to relu4_3).
         std_floor: the floor of ``"std"`` normalisation as a fraction of the median channel standard deviation.
         preprocessing: input normalisation, ``"caffe"`` (RGB -> BGR, times 255, minus the BSDS/HED mean
             ``(104.00699, 116.66877, 122.67892)`` in BGR order) or ``"imagenet"`` (torchvision's mean and
@@ -83,7 +85,7 @@ class VGG16Pyramid(nn.Module):
         self,
         levels: Sequence[str | int] | None = None,
         weights: str | Path | None = "hed",
-        normalize: str | None = None,
+        normalize: str | None = "std",
         std_floor: float = 0.1,
         preprocessing: str | None = None,
     ) -> None:
