@@ -74,7 +74,12 @@ def webcam_methods(iterations: int) -> dict[str, Method]:
         Method("rgb8", "RGB, 5 levels, min_size=8", lambda: ImagePyramid(5, "rgb", min_size=8), iterations),
         Method("rgb20", "RGB, 5 levels, min_size=20 (4 used)", lambda: ImagePyramid(5, "rgb"), iterations),
         Method("sift", "dense SIFT, 5 levels", lambda: DenseSIFTPyramid(), iterations),
-        Method("vgg345", "VGG-16 hed relu3_3,4_3,5_3, raw", lambda: VGG16Pyramid(levels=VGG_SUBSET), iterations),
+        Method(
+            "vgg345",
+            "VGG-16 hed relu3_3,4_3,5_3, raw",
+            lambda: VGG16Pyramid(levels=VGG_SUBSET, normalize=None),
+            iterations,
+        ),
         Method(
             "vgg345std",
             "VGG-16 hed relu3_3,4_3,5_3, std",
@@ -87,7 +92,7 @@ def webcam_methods(iterations: int) -> dict[str, Method]:
             lambda: VGG16Pyramid(levels=VGG_SUBSET, normalize="std"),
             50,
         ),
-        Method("vggall", "VGG-16 hed all 13, raw", lambda: VGG16Pyramid(), iterations),
+        Method("vggall", "VGG-16 hed all 13, raw", lambda: VGG16Pyramid(normalize=None), iterations),
         Method("vggallstd", "VGG-16 hed all 13, std", lambda: VGG16Pyramid(normalize="std"), iterations),
     ]
     return {m.key: m for m in methods}
