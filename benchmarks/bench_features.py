@@ -10,14 +10,14 @@ Part 1 times feature extraction of one image (the bundled webcam frame resized t
 step (the max-pool before a block's first convolution, the convolution, the ReLU) and the cumulative time to reach
 it, i.e. the cost of a pyramid that stops at that level; for ``DenseSIFTPyramid`` the Gaussian image pyramid and
 the descriptor of each level; for ``ImagePyramid`` (RGB) each 2x reduction. The whole forward pass of each module
-is timed as well.
+(VGG-16 with its default feature normalisation) is timed as well.
 
 Part 2 aligns the bundled webcam pair (courbevoie, day -> night; ground truth the identity rotation) at 224x224 with
 the rotation warp (``K`` from a 60 degree horizontal field of view) from the demo's starting rotation (0.1 rad,
-seed 0), with :meth:`kornia_lk.LucasKanade.align_levels` on precomputed pyramids: the full 13-level VGG-16 schedule
-(and dense SIFT and RGB for comparison), one level at a time, coarsest first, ``--iterations`` per level at most
-(as in the demo). It reports the time and iterations of each level, the error after it, and the time of one
-``align_levels`` call over all levels.
+seed 0) with :meth:`kornia_lk.LucasKanade.align_levels` on precomputed pyramids: the full 13-level VGG-16 schedule
+(raw activations, as in the demo; dense SIFT and RGB for comparison), one level at a time, coarsest first,
+``--iterations`` per level at most (as in the demo). It reports the time and iterations of each level, the error
+after it, and the time of one ``align_levels`` call over all levels.
 
 Only the bundled images in ``data/`` are used, so it runs on a fresh clone.
 """
@@ -50,6 +50,8 @@ REFERENCE = DATA / "webcam_courbevoie_20140604_025707.jpg"
 FOV = 60.0
 ANGLE = 0.1
 SEED = 0
+#: VGG-16 feature normalisation of the alignment part, as in the demo (raw activations).
+VGG_NORMALIZE = None
 
 
 def synchronize(device: torch.device) -> None:
@@ -168,9 +170,11 @@ def load_demo():
 
 
 def pyramid_module(name: str) -> torch.nn.Module:
-    return {"vgg16": lambda: VGG16Pyramid(weights="hed"), "sift": DenseSIFTPyramid, "rgb": lambda: ImagePyramid()}[
-        name
-    ]()
+    return {
+        "vgg16": lambda: VGG16Pyramid(weights="hed", normalize=VGG_NORMALIZE),
+        "sift": DenseSIFTPyramid,
+        "rgb": lambda: ImagePyramid(),
+    }[name]()
 
 
 def align_rows(name: str, iterations: int, repeats: int, device: torch.device) -> dict:

@@ -8,7 +8,7 @@ Webcam pair (courbevoie, a static camera by overcast day and by night under stre
 identity rotation; the rotation warp ``x' ~ K R K^-1 x`` (``K`` from a 60 degree horizontal field of view) starts
 from a seeded rotation of ``--rotation-perturbation`` radians about an axis in the pan/tilt plane and is aligned on
 each of ``--rotation-pyramids``. Intensity pyramids are pulled away by the lighting change; VGG-16 features
-(``hed`` weights, all 13 convolution outputs as levels) are not.
+(``hed`` weights, raw activations, all 13 convolution outputs as levels, at most 30 iterations each) are not.
 
 The coarse-to-fine schedule is run one level at a time (:meth:`kornia_lk.LucasKanade.align_levels` on each level of
 the precomputed pyramids, carrying the warp from the level before), which gives the same result as one call and the
@@ -105,7 +105,9 @@ PYRAMIDS: dict[str, Callable[..., Any]] = {
     "gray": lambda **_: ImagePyramid(mode="gray"),
     "rgb-normalised": lambda **_: ImagePyramid(mode="rgb", normalize=True),
     "sift": lambda **_: DenseSIFTPyramid(),
-    "vgg16": lambda levels=None, weights="hed", **_: VGG16Pyramid(levels=levels, weights=weights),
+    "vgg16": lambda levels=None, weights="hed", normalize="std", **_: VGG16Pyramid(
+        levels=levels, weights=weights, normalize=normalize
+    ),
 }
 
 #: Maximum iterations per level (every level) of each pyramid; others use :class:`kornia_lk.LucasKanade`'s 50.
@@ -367,6 +369,7 @@ def run_demo(
     rotation_angle: float = 0.1,
     vgg_levels: list[str] | None = None,
     vgg_weights: str | None = "hed",
+    vgg_normalize: str | None = None,
 ) -> dict[str, Any]:
     """Align every bundled pair with every pyramid; write ``report.json`` and ``demo.png`` into ``out``.
 
@@ -381,6 +384,7 @@ def run_demo(
         rotation_angle: angle of the starting rotation of the webcam pair, in radians.
         vgg_levels: the levels of the ``"vgg16"`` pyramid (names or 1-based indices; ``None``: all 13).
         vgg_weights: the ``weights`` of the ``"vgg16"`` pyramid (``None``: random, for quick tests only).
+        vgg_normalize: the ``normalize`` of the ``"vgg16"`` pyramid (``"std"`` or ``None`` for raw activations).
 
     Returns:
         The report (what ``report.json`` holds).
@@ -397,7 +401,8 @@ def run_demo(
         methods[WEBCAM.name] = rotation_pyramids
     modules = {}
     for name in dict.fromkeys([*pyramids, *rotation_pyramids]):
-        modules[name] = PYRAMIDS[name](levels=vgg_levels, weights=vgg_weights).to(device).eval()
+        built = PYRAMIDS[name](levels=vgg_levels, weights=vgg_weights, normalize=vgg_normalize)
+        modules[name] = built.to(device).eval()
         _warm_up(modules[name], device)
 
     jobs = [(record, name) for record in records for name in methods[record["pair"].name]]
@@ -439,7 +444,7 @@ def run_demo(
             "rotation_perturbation_rad": rotation_angle,
             "seed": seed,
             "max_size": max_size,
-            "vgg16": {"levels": vgg_levels or "all", "weights": vgg_weights},
+            "vgg16": {"levels": vgg_levels or "all", "weights": vgg_weights, "normalize": vgg_normalize},
             "device": str(device),
             "torch_threads": torch.get_num_threads(),
             "notes": (
@@ -546,6 +551,13 @@ def main(argv: list[str] | None = None) -> int:
         default="hed",
         help="VGG-16 weights: hed, imagenet, a state-dict file, or none (random; for quick tests) (default: hed)",
     )
+    parser.add_argument(
+        "--vgg-normalize",
+        choices=("std", "none"),
+        default="none",
+        help="VGG-16 feature normalisation: per-channel std or none (raw activations; with std the viewpoint pair "
+        "graf fails from 8 px) (default: none)",
+    )
     parser.add_argument("--device", default="cpu", help="torch device (default: cpu)")
     parser.add_argument(
         "--threads",
@@ -577,6 +589,7 @@ def main(argv: list[str] | None = None) -> int:
         rotation_angle=args.rotation_perturbation,
         vgg_levels=args.vgg_levels,
         vgg_weights=weights,
+        vgg_normalize=None if args.vgg_normalize == "none" else args.vgg_normalize,
     )
     print(_table(report))
     print(f"wrote {(args.out / 'report.json').resolve()} and demo.png")

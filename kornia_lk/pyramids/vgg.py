@@ -54,14 +54,15 @@ class VGG16Pyramid(nn.Module):
             (or ``.safetensors``) state dict with torchvision ``vgg16()`` / ``vgg16().features`` keys or this
             module's own, or ``None`` for random weights (for tests and training from scratch; random features
             are useless for alignment).
-        normalize: ``"std"`` (default) divides each channel of each level by its standard deviation over the
-            image, with a floor of ``std_floor`` times the median over the level's channels, so that the many
-            channels that are (nearly) dead over an image do not blow the cost up; ``None`` keeps the raw
-            activations. Measured (``benchmarks/bench_lighting.py``, webcam pairs of strong lighting change,
-            224x224, 60 degree field of view, relu3_3 to relu5_3, starts up to 0.25 rad): 30/30 successes with
-            ``"std"`` against 21/30 raw (1/10 raw on the mexico pair). Under unchanged lighting raw features are
-            slightly more precise (0.3-0.5e-3 rad against 1.0-3.6e-3 rad for 0.03 rad rotations with
-            relu2_2 to relu4_3).
+        normalize: ``"std"`` divides each channel of each level by its standard deviation over the image (each
+            image its own), with a floor of ``std_floor`` times the median over the level's channels, so that the
+            many channels that are (nearly) dead over an image do not blow the cost up; ``None`` (default) keeps
+            the raw activations, as the paper does. Neither wins everywhere (``benchmarks/bench_lighting.py`` and
+            the demo, 224x224 and 320 px images): under strong lighting change (webcam pairs, relu3_3 to relu5_3,
+            starts up to 0.25 rad) ``"std"`` succeeded 30/30 against 21/30 raw, but on the graf viewpoint pair
+            (homography, 8 px start, all 13 levels) ``"std"`` diverged to 57 px where raw ends at 0.35 px; under
+            unchanged lighting raw is also more precise (0.3-0.5e-3 against 1.0-3.6e-3 rad for 0.03 rad
+            rotations with relu2_2 to relu4_3).
         std_floor: the floor of ``"std"`` normalisation as a fraction of the median channel standard deviation.
         preprocessing: input normalisation, ``"caffe"`` (RGB -> BGR, times 255, minus the BSDS/HED mean
             ``(104.00699, 116.66877, 122.67892)`` in BGR order) or ``"imagenet"`` (torchvision's mean and
@@ -85,7 +86,7 @@ class VGG16Pyramid(nn.Module):
         self,
         levels: Sequence[str | int] | None = None,
         weights: str | Path | None = "hed",
-        normalize: str | None = "std",
+        normalize: str | None = None,
         std_floor: float = 0.1,
         preprocessing: str | None = None,
     ) -> None:
