@@ -1,0 +1,250 @@
+"""Convergence basins: from which starting warps Lucas-Kanade reaches the ground truth, per pyramid level."""
+
+from __future__ import annotations
+
+import builtins
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from kornia_lk.evaluation.landscape import (
+    _center,
+    _check_axes,
+    _check_pyramids,
+    axis_labels,
+    grid_values,
+    level_names,
+    parameter_grid,
+)
+from kornia_lk.lk import LucasKanade
+from kornia_lk.pyramids import PyramidLevel
+from kornia_lk.warps import Warp
+
+__all__ = ["ConvergenceBasin", "Progress", "convergence_basin"]
+
+#: A progress callback: ``progress(done, total, name)`` after each run (``name`` a level name or ``"whole"``).
+Progress = Callable[[int, int, str], None]
+
+
+@dataclass
+class ConvergenceBasin:
+    """Which grid starting points converge to the ground truth, level by level and coarse-to-fine.
+
+    Grid point ``(i, j)`` starts from ``truth`` with parameter ``axes[0]`` offset by ``values[0][i]`` and
+    ``axes[1]`` by ``values[1][j]``.
+
+    Attributes:
+        success: ``(L, Na, Nb)`` bool: LK on that level alone ended within ``threshold`` of the truth.
+        final_error: ``(L, Na, Nb)`` error of the final warp (radians for rotations, mean corner pixels otherwise).
+        iterations: ``(L, Na, Nb)`` iterations run.
+        area: ``(L,)`` fraction of grid points in the basin.
+        area_units: ``(L,)`` ``area`` times the grid's parameter area ``span_a * span_b``.
+        whole_success: ``(Na, Nb)`` the same for the whole coarse-to-fine schedule, as are ``whole_error``,
+            ``whole_iterations``, ``whole_area`` and ``whole_area_units`` (``None`` when not run).
+        axes: the two parameter indices offset.
+        values: ``(Na,)``, ``(Nb,)`` offsets.
+        truth: ``(P,)`` ground-truth parameters.
+        threshold: the success threshold.
+        levels: the level indices that ran alone (finest first, 0-based); rows of ``success`` of levels that did
+            not run are ``False`` with ``NaN`` errors.
+        names: level names.
+        strides: level strides ``(sx, sy)``.
+        labels: axis labels for plots.
+    """
+
+    success: Tensor
+    final_error: Tensor
+    iterations: Tensor
+    area: Tensor
+    area_units: Tensor
+    whole_success: Tensor | None
+    whole_error: Tensor | None
+    whole_iterations: Tensor | None
+    whole_area: Tensor | None
+    whole_area_units: Tensor | None
+    axes: tuple[int, int]
+    values: tuple[Tensor, Tensor]
+    truth: Tensor
+    threshold: float
+    levels: list[int]
+    names: list[str]
+    strides: list[tuple[float, float]]
+    labels: tuple[str, str]
+
+    @property
+    def grid_area(self) -> float:
+        """The grid's parameter area ``span_a * span_b``."""
+        return _span(self.values[0]) * _span(self.values[1])
+
+
+def _span(values: Tensor) -> float:
+    return float(values.max() - values.min())
+
+
+def _progress(progress: bool | Progress | None, total: int) -> tuple[Progress | None, Callable[[], None]]:
+    """A callback and a closer from ``progress``: ``True`` shows a tqdm bar over the runs."""
+    if progress is None or progress is False:
+        return None, lambda: None
+    if progress is True:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=total, desc="basin", unit="run")
+
+        def update(done: int, total: int, name: str) -> None:
+            bar.set_postfix_str(name)
+            bar.update(1)
+
+        return update, bar.close
+    if callable(progress):
+        return progress, lambda: None
+    raise ValueError(f"progress must be None, a bool or a callable, got {type(progress).__name__}")
+
+
+@torch.no_grad()
+def convergence_basin(
+    template_levels: Sequence[PyramidLevel],
+    reference_levels: Sequence[PyramidLevel],
+    warp: Warp,
+    truth: Tensor,
+    axes: Sequence[int] = (1, 0),
+    values: Tensor | Sequence[Tensor] | None = None,
+    range: float | Sequence[float] = 0.2,
+    n: int | Sequence[int] = 11,
+    iterations: int = 1000,
+    threshold: float = 0.07,
+    tol: float = 1e-2,
+    levels: Sequence[int] | None = None,
+    whole: bool = True,
+    image_size: tuple[int, int] | None = None,
+    chunk_size: int | None = None,
+    progress: bool | Progress | None = None,
+    **lk_options,
+) -> ConvergenceBasin:
+    """Run Lucas-Kanade from every point of a 2-D grid around the ground truth, per level and coarse-to-fine.
+
+    Every grid point is one batch element of a single :meth:`~kornia_lk.LucasKanade.align_levels` call per run
+    (or of a few, with ``chunk_size``); samples that stop (step below ``tol``, warp left the image, ...) are
+    dropped from the batch as they finish. Run (a) is each level in ``levels`` alone (a schedule with iterations
+    on that level only), run (b) the whole schedule with ``iterations`` on every level. A point succeeds when
+    ``warp.error(final, truth) < threshold``. ``KeyboardInterrupt`` propagates (a progress bar is closed first).
+
+    Args:
+        template_levels: template pyramid, finest first, batch 1.
+        reference_levels: reference pyramid, same geometry, batch 1.
+        warp: the warp model in input-image pixels.
+        truth: ``(P,)`` or ``(1, P)`` ground-truth parameters (template -> reference, input-frame convention; use
+            ``warp.from_matrix`` for a pixel matrix).
+        axes: the two parameter indices offset; default ``(1, 0)``: pan then tilt for rotations.
+        values: offsets per axis (see :func:`~kornia_lk.evaluation.grid_values`); ``None`` uses ``range``, ``n``.
+        range: half-width of the offsets when ``values`` is ``None``.
+        n: points per axis when ``values`` is ``None``.
+        iterations: iteration cap per level.
+        threshold: success threshold, in the units of ``warp.error`` (radians for rotations; for matrix warps
+            mean corner error in pixels of an image of ``image_size``).
+        tol: solver step tolerance in level pixels (early stopping).
+        levels: level indices (0-based, finest first) to run alone; default all, ``[]`` none.
+        whole: also run the whole coarse-to-fine schedule.
+        image_size: ``(H, W)`` for corner errors; default from the finest level's geometry.
+        chunk_size: grid points per batched run (``None``: all at once).
+        progress: ``True`` for a tqdm bar, or a callback ``progress(done, total, name)`` after each run.
+        **lk_options: further :class:`~kornia_lk.LucasKanade` arguments (``robust``, ``damping``, ``border``, ...).
+
+    Returns:
+        :class:`ConvergenceBasin`.
+
+    Shape:
+        - level features: ``(1, C_l, H_l, W_l)``.
+        - Output success: ``(L, Na, Nb)``.
+
+    Example:
+        >>> from kornia_lk.pyramids import ImagePyramid
+        >>> from kornia_lk.warps import Rotation
+        >>> levels = ImagePyramid(2, min_size=8)(torch.rand(1, 3, 32, 32))
+        >>> basin = convergence_basin(levels, levels, Rotation.from_fov(60.0, 32, 32), torch.zeros(3), n=3,
+        ...                           range=0.01, iterations=20)
+        >>> basin.success.shape, bool(basin.whole_success.all())
+        (torch.Size([2, 3, 3]), True)
+    """
+    _check_pyramids(template_levels, reference_levels)
+    axes = _check_axes(warp, axes)
+    num_levels = len(template_levels)
+    run_levels = list(builtins.range(num_levels)) if levels is None else [int(level) for level in levels]
+    if any(not 0 <= level < num_levels for level in run_levels):
+        raise ValueError(f"levels must be indices in [0, {num_levels}), got {run_levels}")
+    if iterations < 1:
+        raise ValueError(f"iterations must be >= 1, got {iterations}")
+    if chunk_size is not None and chunk_size < 1:
+        raise ValueError(f"chunk_size must be None or >= 1, got {chunk_size}")
+    like = reference_levels[0].features
+    warp = warp.to(device=like.device, dtype=like.dtype)
+    truth = _center(warp, truth, like, "truth")
+    values = grid_values(values, range, n, like)
+    starts = parameter_grid(truth, axes, values)
+    if image_size is None:
+        finest = template_levels[0]
+        height, width = finest.features.shape[-2:]
+        image_size = (round(height * finest.stride[1]), round(width * finest.stride[0]))
+    grid_shape = (values[0].numel(), values[1].numel())
+    grid_area = _span(values[0]) * _span(values[1])
+    template_levels = [level.with_features(level.features.detach()) for level in template_levels]
+    reference_levels = [level.with_features(level.features.detach()) for level in reference_levels]
+
+    def run(schedule: int | list[int]) -> tuple[Tensor, Tensor, Tensor]:
+        lk = LucasKanade(warp, pyramid=None, iterations=schedule, tol=tol, detach=True, **lk_options)
+        size = starts.shape[0] if chunk_size is None else chunk_size
+        errors, counts = [], []
+        for first in builtins.range(0, starts.shape[0], size):
+            init = starts[first : first + size]
+            batch = init.shape[0]
+            refs = [level.with_features(level.features.expand(batch, -1, -1, -1)) for level in reference_levels]
+            result = lk.align_levels(template_levels, refs, init)
+            errors.append(warp.error(result.params, truth.expand(batch, -1), *image_size))
+            counts.append(result.iterations.sum(dim=1))
+        error = torch.cat(errors).view(grid_shape)
+        return error < threshold, error, torch.cat(counts).view(grid_shape)
+
+    names = level_names(template_levels)
+    success = torch.zeros(num_levels, *grid_shape, dtype=torch.bool, device=like.device)
+    final_error = torch.full((num_levels, *grid_shape), float("nan"), device=like.device, dtype=like.dtype)
+    counts = torch.zeros(num_levels, *grid_shape, dtype=torch.long, device=like.device)
+    whole_result = None
+    total = len(run_levels) + int(whole)
+    callback, close = _progress(progress, total)
+    try:
+        for done, level in enumerate(run_levels, start=1):
+            schedule = [0] * num_levels
+            schedule[level] = iterations
+            success[level], final_error[level], counts[level] = run(schedule)
+            if callback is not None:
+                callback(done, total, names[level])
+        if whole:
+            whole_result = run(iterations)
+            if callback is not None:
+                callback(total, total, "whole")
+    finally:
+        close()
+
+    area = success.flatten(1).to(like.dtype).mean(dim=1)
+    whole_area = None if whole_result is None else whole_result[0].to(like.dtype).mean()
+    return ConvergenceBasin(
+        success=success,
+        final_error=final_error,
+        iterations=counts,
+        area=area,
+        area_units=area * grid_area,
+        whole_success=None if whole_result is None else whole_result[0],
+        whole_error=None if whole_result is None else whole_result[1],
+        whole_iterations=None if whole_result is None else whole_result[2],
+        whole_area=whole_area,
+        whole_area_units=None if whole_area is None else whole_area * grid_area,
+        axes=axes,
+        values=values,
+        truth=truth,
+        threshold=float(threshold),
+        levels=run_levels,
+        names=names,
+        strides=[level.stride for level in template_levels],
+        labels=axis_labels(warp, axes),
+    )

@@ -1,0 +1,249 @@
+"""Cost landscapes: the alignment cost over a 2-D grid of warp parameters, per pyramid level."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from kornia_lk.geometry import normalization_frame
+from kornia_lk.pyramids import PyramidLevel
+from kornia_lk.solver import LevelSolver, SolverOptions
+from kornia_lk.warps import Warp
+
+__all__ = ["CostLandscape", "axis_labels", "cost_landscape", "grid_values", "parameter_grid"]
+
+#: Names of the axis-angle components of :class:`~kornia_lk.warps.Rotation` for ``x_r ~ K R K^-1 x_t``: a rotation
+#: about the camera ``x`` axis moves the image vertically (tilt), one about ``y`` horizontally (pan).
+ROTATION_AXIS_NAMES = ("tilt", "pan", "roll")
+
+
+@dataclass
+class CostLandscape:
+    """The cost of a grid of warps, one map per pyramid level.
+
+    Attributes:
+        costs: ``(L, Na, Nb)`` mean cost per valid template pixel (the solver's cost, e.g. the mean squared
+            residual for L2) of the warp ``center`` with parameters ``axes[0]``, ``axes[1]`` offset by
+            ``values[0][i]``, ``values[1][j]``; levels finest first.
+        overlap: ``(L, Na, Nb)`` weighted fraction of template pixels inside the reference (a cost with little
+            overlap is computed from few pixels).
+        axes: the two parameter indices that vary.
+        values: ``(Na,)`` and ``(Nb,)`` offsets along ``axes[0]`` and ``axes[1]`` (warp input-frame units).
+        center: ``(P,)`` parameters at the grid's centre (input-frame convention).
+        names: level names (``"level1"`` ... where a level has none).
+        strides: level strides ``(sx, sy)`` in input pixels.
+        labels: axis labels for plots.
+    """
+
+    costs: Tensor
+    overlap: Tensor
+    axes: tuple[int, int]
+    values: tuple[Tensor, Tensor]
+    center: Tensor
+    names: list[str]
+    strides: list[tuple[float, float]]
+    labels: tuple[str, str]
+
+    @property
+    def minimum(self) -> Tensor:
+        """``(L, 2)`` grid indices ``(i, j)`` of the smallest cost of each level (NaNs ignored)."""
+        flat = torch.nan_to_num(self.costs, nan=float("inf")).flatten(1).argmin(dim=1)
+        nb = self.costs.shape[-1]
+        return torch.stack([flat // nb, flat % nb], dim=1)
+
+
+def axis_labels(warp: Warp, axes: tuple[int, int]) -> tuple[str, str]:
+    """Plot labels of two parameter indices: ``"pan (rad)"`` etc. for rotations, ``"p[i]"`` otherwise."""
+    if warp.name == "rotation":
+        return tuple(f"{ROTATION_AXIS_NAMES[a]} (rad)" for a in axes)  # type: ignore[return-value]
+    return tuple(f"p[{a}]" for a in axes)  # type: ignore[return-value]
+
+
+def grid_values(
+    values: Tensor | Sequence[Tensor] | None = None,
+    range: float | Sequence[float] = 0.1,
+    n: int | Sequence[int] = 21,
+    like: Tensor | None = None,
+) -> tuple[Tensor, Tensor]:
+    """The two 1-D offset vectors of a grid.
+
+    Args:
+        values: one ``(N,)`` tensor for both axes, a pair of them, or ``None`` to use ``range`` and ``n``.
+        range: half-width of the symmetric interval ``[-range, range]`` (one for both axes, or a pair).
+        n: number of points per axis (one, or a pair); odd counts put a point at 0.
+        like: tensor whose device and dtype the values take.
+
+    Returns:
+        ``(Na,)`` and ``(Nb,)`` offsets.
+    """
+    like = like if like is not None else torch.zeros(())
+    if values is None:
+        ranges = (float(range), float(range)) if isinstance(range, (int, float)) else tuple(float(r) for r in range)
+        counts = (int(n), int(n)) if isinstance(n, int) else tuple(int(c) for c in n)
+        if len(ranges) != 2 or len(counts) != 2 or min(counts) < 1 or min(ranges) < 0:
+            raise ValueError(f"range and n must be non-negative numbers or pairs, got {range!r} and {n!r}")
+        pair = tuple(torch.linspace(-r, r, c) if c > 1 else torch.zeros(1) for r, c in zip(ranges, counts, strict=True))
+    elif isinstance(values, Tensor):
+        pair = (values, values)
+    else:
+        pair = tuple(values)
+    if len(pair) != 2 or any(not isinstance(v, Tensor) or v.ndim != 1 or v.numel() == 0 for v in pair):
+        raise ValueError("values must be a non-empty 1-D tensor or a pair of them")
+    return tuple(v.to(device=like.device, dtype=like.dtype) for v in pair)  # type: ignore[return-value]
+
+
+def parameter_grid(center: Tensor, axes: tuple[int, int], values: tuple[Tensor, Tensor]) -> Tensor:
+    """Parameters of every grid point, row-major over ``(values[0], values[1])``.
+
+    Args:
+        center: ``(P,)`` or ``(1, P)`` parameters.
+        axes: the two parameter indices offset.
+        values: ``(Na,)`` and ``(Nb,)`` offsets.
+
+    Returns:
+        ``(Na * Nb, P)`` parameters; point ``(i, j)`` is row ``i * Nb + j``.
+
+    Example:
+        >>> parameter_grid(torch.zeros(3), (1, 0), (torch.tensor([-1.0, 1.0]), torch.tensor([0.5])))
+        tensor([[ 0.5000, -1.0000,  0.0000],
+                [ 0.5000,  1.0000,  0.0000]])
+    """
+    center = center.reshape(1, -1)
+    a, b = torch.meshgrid(values[0].to(center), values[1].to(center), indexing="ij")
+    params = center.repeat(a.numel(), 1)
+    params[:, axes[0]] = params[:, axes[0]] + a.reshape(-1)
+    params[:, axes[1]] = params[:, axes[1]] + b.reshape(-1)
+    return params
+
+
+def _check_axes(warp: Warp, axes: Sequence[int]) -> tuple[int, int]:
+    axes = tuple(int(a) for a in axes)
+    if len(axes) != 2 or axes[0] == axes[1] or not all(0 <= a < warp.num_params for a in axes):
+        raise ValueError(f"axes must be two distinct parameter indices in [0, {warp.num_params}), got {axes}")
+    return axes  # type: ignore[return-value]
+
+
+def _check_pyramids(template_levels: Sequence[PyramidLevel], reference_levels: Sequence[PyramidLevel]) -> None:
+    if len(template_levels) != len(reference_levels) or not template_levels:
+        raise ValueError(
+            f"template and reference pyramids must have the same, non-zero number of levels, got "
+            f"{len(template_levels)} and {len(reference_levels)}"
+        )
+    for index, (tpl, ref) in enumerate(zip(template_levels, reference_levels, strict=True)):
+        if tpl.features.shape[0] != 1 or ref.features.shape[0] != 1:
+            raise ValueError(
+                f"level {index + 1}: template and reference must have batch size 1, got "
+                f"{tpl.features.shape[0]} and {ref.features.shape[0]}"
+            )
+        if tpl.features.shape != ref.features.shape:
+            raise ValueError(
+                f"level {index + 1}: template {tuple(tpl.features.shape)} and reference "
+                f"{tuple(ref.features.shape)} features differ in shape"
+            )
+
+
+def _center(warp: Warp, center: Tensor | None, like: Tensor, name: str = "center") -> Tensor:
+    if center is None:
+        return warp.identity(1, device=like.device, dtype=like.dtype)[0]
+    center = torch.as_tensor(center).to(device=like.device, dtype=like.dtype).reshape(-1)
+    if center.numel() != warp.num_params:
+        raise ValueError(
+            f"{name} must hold {warp.num_params} parameters for the {warp.name} warp, got {center.numel()}"
+        )
+    return center
+
+
+def level_names(levels: Sequence[PyramidLevel]) -> list[str]:
+    """The levels' names, ``"level<i>"`` (1-based, finest first) where a level has none."""
+    return [level.name or f"level{index + 1}" for index, level in enumerate(levels)]
+
+
+@torch.no_grad()
+def cost_landscape(
+    template_levels: Sequence[PyramidLevel],
+    reference_levels: Sequence[PyramidLevel],
+    warp: Warp,
+    axes: Sequence[int] = (1, 0),
+    values: Tensor | Sequence[Tensor] | None = None,
+    range: float | Sequence[float] = 0.1,
+    n: int | Sequence[int] = 21,
+    center: Tensor | None = None,
+    options: SolverOptions | None = None,
+    chunk_size: int = 256,
+) -> CostLandscape:
+    """Evaluate the alignment cost at every point of a 2-D grid of warp parameters, on every pyramid level.
+
+    The cost is the one :meth:`~kornia_lk.solver.LevelSolver.evaluate` computes (with the default L2 options:
+    the mean over valid template pixels of the squared residual summed over channels), for the warp mapping
+    template pixels to reference pixels. All grid points of a level go through the solver as one batch, in
+    chunks of ``chunk_size`` to bound memory.
+
+    Args:
+        template_levels: template pyramid, finest first, batch 1.
+        reference_levels: reference pyramid, same geometry, batch 1.
+        warp: the warp model, in input-image pixels (converted to each level's frame inside, as
+            :class:`~kornia_lk.LucasKanade` does).
+        axes: the two parameter indices that vary. The default ``(1, 0)`` is pan (rotation about the camera ``y``
+            axis) then tilt (about ``x``) for :class:`~kornia_lk.warps.Rotation`.
+        values: offsets per axis (see :func:`grid_values`); ``None`` uses ``range`` and ``n``.
+        range: half-width of the offsets when ``values`` is ``None``.
+        n: points per axis when ``values`` is ``None``.
+        center: ``(P,)`` or ``(1, P)`` parameters at the grid's centre (default: the identity).
+        options: solver options (robust loss, border); default :class:`~kornia_lk.solver.SolverOptions`.
+        chunk_size: grid points evaluated at once.
+
+    Returns:
+        :class:`CostLandscape`.
+
+    Shape:
+        - level features: ``(1, C_l, H_l, W_l)``.
+        - Output costs: ``(L, Na, Nb)``.
+
+    Example:
+        >>> from kornia_lk.pyramids import ImagePyramid
+        >>> from kornia_lk.warps import Rotation
+        >>> levels = ImagePyramid(2, min_size=8)(torch.rand(1, 3, 32, 32))
+        >>> land = cost_landscape(levels, levels, Rotation.from_fov(60.0, 32, 32), range=0.05, n=5)
+        >>> land.costs.shape, land.minimum.tolist()
+        (torch.Size([2, 5, 5]), [[2, 2], [2, 2]])
+    """
+    _check_pyramids(template_levels, reference_levels)
+    axes = _check_axes(warp, axes)
+    if chunk_size < 1:
+        raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
+    options = options or SolverOptions()
+    like = reference_levels[0].features
+    warp = warp.to(device=like.device, dtype=like.dtype)
+    center = _center(warp, center, like)
+    values = grid_values(values, range, n, like)
+    params = parameter_grid(center, axes, values)
+    shape = (len(template_levels), values[0].numel(), values[1].numel())
+    costs = torch.empty(shape, device=like.device, dtype=like.dtype)
+    overlap = torch.empty_like(costs)
+    for level, (tpl_level, ref_level) in enumerate(zip(template_levels, reference_levels, strict=True)):
+        tpl, ref = tpl_level.features.detach(), ref_level.features.detach()
+        frame = tpl_level.frame() @ normalization_frame(tpl.shape[-2], tpl.shape[-1], tpl)
+        level_warp = warp.in_frame(frame)
+        framed = warp.params_to_frame(params, frame)
+        level_costs, level_overlap = [], []
+        for start in torch.arange(0, framed.shape[0], chunk_size).tolist():
+            chunk = framed[start : start + chunk_size]
+            solver = LevelSolver(level_warp, tpl, ref.expand(chunk.shape[0], -1, -1, -1), options)
+            cost, _, _, chunk_overlap = solver.evaluate(chunk, None)
+            level_costs.append(cost)
+            level_overlap.append(chunk_overlap)
+        costs[level] = torch.cat(level_costs).view(shape[1:])
+        overlap[level] = torch.cat(level_overlap).view(shape[1:])
+    return CostLandscape(
+        costs=costs,
+        overlap=overlap,
+        axes=axes,
+        values=values,
+        center=center,
+        names=level_names(template_levels),
+        strides=[level.stride for level in template_levels],
+        labels=axis_labels(warp, axes),
+    )
