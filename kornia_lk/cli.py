@@ -181,7 +181,32 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     _add_align_parser(subparsers)
+    _add_basin_parser(subparsers)
     return parser
+
+
+def _add_basin_parser(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "basin",
+        help="convergence basins of every ordered frame pair, per pyramid level and coarse to fine",
+        description=(
+            "Run Lucas-Kanade from every point of a pan/tilt grid of rotations around the identity (a static "
+            "camera) for every ordered pair of FRAMES and every pyramid, per level and over the whole schedule; "
+            "write DIR/basins.json (rewritten atomically after each pair) and DIR/basins_<pair>_<method>.png."
+        ),
+    )
+    parser.add_argument("frames", metavar="FRAMES", nargs="+", help="two or more image files of one static scene")
+    parser.add_argument("--pyramids", default="rgb,sift,vgg16", help="comma-separated pyramids (default: %(default)s)")
+    parser.add_argument("--warp", choices=("rotation",), default="rotation", help="warp model (default: rotation)")
+    parser.add_argument("--fov", metavar="DEG", type=_field_of_view, default=60.0, help="field of view (default: 60)")
+    parser.add_argument("--size", metavar="N", type=_int_at_least(16), default=224, help="frames resized to NxN")
+    parser.add_argument("--grid", metavar="N", type=_int_at_least(1), default=11, help="grid points per axis")
+    parser.add_argument("--range", metavar="RAD", type=_positive_float, default=0.2, help="grid half-width (rad)")
+    parser.add_argument("--iterations", metavar="N", type=_int_at_least(1), default=1000, help="per level")
+    parser.add_argument("--threshold", metavar="RAD", type=_positive_float, default=0.07, help="success threshold")
+    parser.add_argument("--weights", default="hed", help="VGG-16 weights: hed, imagenet, none or a file")
+    parser.add_argument("--out", metavar="DIR", required=True, help="output folder")
+    parser.set_defaults(handler=run_basin)
 
 
 # -- helpers --------------------------------------------------------------------------------------------------------
@@ -398,6 +423,107 @@ def run_align(args: argparse.Namespace) -> int:
         except OSError as error:
             raise CliError(f"--json {args.json}: cannot write: {error.strerror or error}") from None
     return 0
+
+
+def run_basin(args: argparse.Namespace) -> int:
+    """The ``basin`` subcommand: a basin study over every ordered pair of frames; returns exit status 0."""
+    import torch.nn.functional as F
+    from tqdm import tqdm
+
+    from kornia_lk.evaluation.study import basin_study
+
+    if len(args.frames) < 2:
+        raise CliError("FRAMES: give at least two image files")
+    names = [item.strip() for item in args.pyramids.split(",") if item.strip()]
+    unknown = [name for name in names if name not in PYRAMID_NAMES]
+    if not names or unknown:
+        raise CliError(f"--pyramids {args.pyramids}: expected a comma-separated subset of {', '.join(PYRAMID_NAMES)}")
+    weights = None if args.weights == "none" else args.weights
+    builders = {
+        "rgb": lambda: ImagePyramid(mode="rgb"),
+        "gray": lambda: ImagePyramid(mode="gray"),
+        "sift": lambda: DenseSIFTPyramid(),
+        "vgg16": lambda: VGG16Pyramid(weights=weights),
+    }
+    size = (args.size, args.size)
+    frames = {}
+    for path in args.frames:
+        image = _load_image(path, "FRAMES")
+        frames[Path(path).stem] = F.interpolate(image, size=size, mode="bilinear", antialias=True).clamp(0, 1)
+    if len(frames) < len(args.frames):
+        raise CliError("FRAMES: two frames share a file name; give distinct files")
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise CliError(f"--out {args.out}: exists and is not a directory")
+    warp = Rotation(intrinsics_from_fov(args.fov, *size))
+    pyramids = {name: builders[name]() for name in names}
+    total = len(pyramids) * len(frames) * (len(frames) - 1)
+    bar = tqdm(total=total, desc="basins", unit="pair")
+
+    started = [0]
+
+    def step(label: str) -> None:  # called before each pair and method: the bar counts those finished
+        bar.n = started[0]
+        bar.set_postfix_str(label)
+        started[0] += 1
+
+    try:
+        document = basin_study(
+            frames,
+            pyramids,
+            warp,
+            torch.zeros(3),
+            out,
+            progress=step,
+            range=args.range,
+            n=args.grid,
+            iterations=args.iterations,
+            threshold=args.threshold,
+        )
+    except KeyboardInterrupt:
+        bar.close()
+        print(f"interrupted: {out / 'basins.json'} holds the pairs finished so far", file=sys.stderr)
+        return 130
+    bar.n = total
+    bar.close()
+    _save_basin_figures(document, out)
+    print(_basin_table(document))
+    print(f"wrote {out / 'basins.json'}")
+    return 0
+
+
+def _save_basin_figures(document: dict[str, Any], out: Path) -> None:
+    """A bar chart of basin area per level and method for every pair."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    colours = {"rgb": "tab:red", "gray": "tab:orange", "sift": "tab:green", "vgg16": "tab:blue"}
+    for pair, methods in document["pairs"].items():
+        figure, axis = plt.subplots(figsize=(8, 3))
+        offset = 0
+        for method, record in methods.items():
+            areas = [entry["area"] for entry in record["levels"]]
+            axis.bar([offset + i for i in range(len(areas))], areas, color=colours.get(method, "gray"), label=method)
+            offset += len(areas) + 1
+        axis.set_ylim(0, 1)
+        axis.set_ylabel("basin area (fraction of grid)")
+        axis.set_title(f"{pair}: per-level basins (finest first within each method)")
+        axis.legend(fontsize=8)
+        figure.tight_layout()
+        figure.savefig(out / f"basins_{pair.replace('->', '_to_')}.png", dpi=100)
+        plt.close(figure)
+
+
+def _basin_table(document: dict[str, Any]) -> str:
+    lines = []
+    for pair, methods in document["pairs"].items():
+        for method, record in methods.items():
+            areas = " ".join(f"{entry['area']:.2f}" for entry in record["levels"])
+            whole = record.get("whole", {}).get("area", float("nan"))
+            lines.append(f"{pair:<40} {method:<6} levels (finest first): {areas}   whole: {whole:.2f}")
+    return "\n".join(lines)
 
 
 # -- entry point ----------------------------------------------------------------------------------------------------

@@ -1,0 +1,92 @@
+"""The basin study and its command: JSON layout, atomic writes, interruption, a full basin on identical frames."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+
+import kornia_lk.evaluation.study as study
+from kornia_lk.cli import main
+
+DATA = Path(__file__).resolve().parents[1] / "data"
+DAY = DATA / "webcam_courbevoie_20140405_112704.jpg"
+
+
+@pytest.fixture
+def twin_frames(tmp_path):
+    first, second = tmp_path / "first.jpg", tmp_path / "second.jpg"
+    shutil.copy(DAY, first)
+    shutil.copy(DAY, second)
+    return [str(first), str(second)]
+
+
+def _basin_argv(frames, out, *extra):
+    return [
+        "basin",
+        *frames,
+        "--pyramids",
+        "rgb",
+        "--size",
+        "48",
+        "--grid",
+        "3",
+        "--range",
+        "0.03",
+        "--out",
+        str(out),
+        "--iterations",
+        "30",
+        *extra,
+    ]
+
+
+def test_identical_frames_have_a_full_basin(twin_frames, tmp_path, capsys):
+    out = tmp_path / "study"
+    assert main(_basin_argv(twin_frames, out, "--threshold", "0.01")) == 0
+    document = json.loads((out / "basins.json").read_text())
+    assert set(document["pairs"]) == {"first->second", "second->first"}
+    record = document["pairs"]["first->second"]["rgb"]
+    assert [entry["level"] for entry in record["levels"]] == list(range(1, len(record["levels"]) + 1))
+    for entry in record["levels"]:
+        assert {"level", "stride", "area", "success"} <= set(entry)
+        assert len(entry["success"]) == 3 and all(len(row) == 3 for row in entry["success"])
+    assert record["whole"]["area"] == 1.0
+    assert all(entry["area"] == 1.0 for entry in record["levels"])
+    assert list(out.glob("basins_*.png"))
+    assert "whole: 1.00" in capsys.readouterr().out
+
+
+def test_interrupted_study_keeps_finished_pairs_and_no_partial_file(twin_frames, tmp_path, monkeypatch):
+    calls = []
+    real = study.convergence_basin
+
+    def interrupt_second(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(study, "convergence_basin", interrupt_second)
+    out = tmp_path / "study"
+    assert main(_basin_argv(twin_frames, out)) == 130
+    document = json.loads((out / "basins.json").read_text())
+    assert list(document["pairs"]) == ["first->second"]
+    assert not [path for path in out.iterdir() if path.name.endswith(".tmp")]
+
+
+@pytest.mark.parametrize(
+    ("argv", "word"),
+    [
+        (["basin", str(DAY), "--out", "x"], "FRAMES"),
+        (["basin", str(DAY), str(DAY), "--out", "x", "--pyramids", "hog"], "--pyramids"),
+        (["basin", str(DAY), "missing.jpg", "--out", "x"], "missing.jpg"),
+    ],
+)
+def test_bad_input(argv, word, capsys, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and word in err[0]
