@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import contextlib
+
 import torch
 import torch.nn.functional as F
 from torch import Tensor
@@ -106,7 +108,5 @@ def align(
         resized = lk.levels(_resized(images, size))
         return [PyramidLevel(lv.features, *compose_geometry(outer, (lv.stride, lv.offset)), lv.name) for lv in resized]
 
-    if lk.detach:
-        with torch.no_grad():
-            return lk.align_levels(levels(template), levels(reference), init)
-    return lk.align_levels(levels(template), levels(reference), init)
+    with torch.no_grad() if lk.detach else contextlib.nullcontext():  # the pyramids too, not only the iterations
+        return lk.align_levels(levels(template), levels(reference), init)

@@ -24,7 +24,7 @@ from torch import Tensor
 from kornia_lk import __version__
 from kornia_lk.align import align
 from kornia_lk.io import load_image, load_matrix
-from kornia_lk.pyramids import PYRAMID_NAMES, DenseSIFTPyramid, ImagePyramid, VGG16Pyramid
+from kornia_lk.pyramids import PYRAMID_NAMES, DenseSIFTPyramid, ImagePyramid, VGG16Pyramid, make_pyramid
 from kornia_lk.result import AlignmentResult
 from kornia_lk.robust import ROBUST_NAMES
 from kornia_lk.solver import Status
@@ -192,7 +192,7 @@ def _add_basin_parser(subparsers: argparse._SubParsersAction) -> None:
         description=(
             "Run Lucas-Kanade from every point of a pan/tilt grid of rotations around the identity (a static "
             "camera) for every ordered pair of FRAMES and every pyramid, per level and over the whole schedule; "
-            "write DIR/basins.json (rewritten atomically after each pair) and DIR/basins_<pair>_<method>.png."
+            "write DIR/basins.json (rewritten atomically after each pair) and a chart DIR/basins_<pair>.png."
         ),
     )
     parser.add_argument("frames", metavar="FRAMES", nargs="+", help="two or more image files of one static scene")
@@ -439,12 +439,6 @@ def run_basin(args: argparse.Namespace) -> int:
     if not names or unknown:
         raise CliError(f"--pyramids {args.pyramids}: expected a comma-separated subset of {', '.join(PYRAMID_NAMES)}")
     weights = None if args.weights == "none" else args.weights
-    builders = {
-        "rgb": lambda: ImagePyramid(mode="rgb"),
-        "gray": lambda: ImagePyramid(mode="gray"),
-        "sift": lambda: DenseSIFTPyramid(),
-        "vgg16": lambda: VGG16Pyramid(weights=weights),
-    }
     size = (args.size, args.size)
     frames = {}
     for path in args.frames:
@@ -456,7 +450,7 @@ def run_basin(args: argparse.Namespace) -> int:
     if out.exists() and not out.is_dir():
         raise CliError(f"--out {args.out}: exists and is not a directory")
     warp = Rotation(intrinsics_from_fov(args.fov, *size))
-    pyramids = {name: builders[name]() for name in names}
+    pyramids = {name: make_pyramid(name, **({"weights": weights} if name == "vgg16" else {})) for name in names}
     total = len(pyramids) * len(frames) * (len(frames) - 1)
     bar = tqdm(total=total, desc="basins", unit="pair")
 
