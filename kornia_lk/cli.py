@@ -24,7 +24,7 @@ from torch import Tensor
 from kornia_lk import __version__
 from kornia_lk.align import align
 from kornia_lk.io import load_image, load_matrix
-from kornia_lk.pyramids import PYRAMID_NAMES, DenseSIFTPyramid, ImagePyramid, VGG16Pyramid, make_pyramid
+from kornia_lk.pyramids import PYRAMID_NAMES, DenseSIFTPyramid, ImagePyramid, VGG16Pyramid
 from kornia_lk.result import AlignmentResult
 from kornia_lk.robust import ROBUST_NAMES
 from kornia_lk.solver import Status
@@ -82,6 +82,12 @@ def _field_of_view(text: str) -> float:
     if not 0.0 < value < 180.0:
         raise argparse.ArgumentTypeError(f"horizontal field of view must be in (0, 180) degrees, got {text}")
     return value
+
+
+def _stall(text: str) -> float | None:
+    if text.strip().lower() == "none":
+        return None
+    return _positive_float(text)
 
 
 def _device(text: str) -> torch.device:
@@ -192,10 +198,10 @@ def _add_basin_parser(subparsers: argparse._SubParsersAction) -> None:
         description=(
             "Run Lucas-Kanade from every point of a pan/tilt grid of rotations around the identity (a static "
             "camera) for every ordered pair of FRAMES and every pyramid, per level and over the whole schedule; "
-            "write DIR/basins.json (rewritten atomically after each pair) and a chart DIR/basins_<pair>.png."
+            "write DIR/basins.json (rewritten atomically after each pair) and the chart DIR/basins.png."
         ),
     )
-    parser.add_argument("frames", metavar="FRAMES", nargs="+", help="two or more image files of one static scene")
+    parser.add_argument("frames", metavar="FRAMES", nargs="+", help="image files of one static scene")
     parser.add_argument("--pyramids", default="rgb,sift,vgg16", help="comma-separated pyramids (default: %(default)s)")
     parser.add_argument("--warp", choices=("rotation",), default="rotation", help="warp model (default: rotation)")
     parser.add_argument("--fov", metavar="DEG", type=_field_of_view, default=60.0, help="field of view (default: 60)")
@@ -204,6 +210,26 @@ def _add_basin_parser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--range", metavar="RAD", type=_positive_float, default=0.2, help="grid half-width (rad)")
     parser.add_argument("--iterations", metavar="N", type=_int_at_least(1), default=1000, help="per level")
     parser.add_argument("--threshold", metavar="RAD", type=_positive_float, default=0.07, help="success threshold")
+    parser.add_argument(
+        "--stall",
+        metavar="F",
+        type=_stall,
+        default=0.5,
+        help="stop a start that creeps slower than F grid widths per iteration cap ('none': off; default 0.5)",
+    )
+    parser.add_argument(
+        "--pairs",
+        choices=("all", "distinct"),
+        default="all",
+        help="all ordered pairs, a frame with itself included (default), or only pairs of different frames",
+    )
+    parser.add_argument(
+        "--blur",
+        metavar="SIGMA",
+        type=_positive_float,
+        default=None,
+        help="instead: each frame against a copy blurred by a Gaussian of SIGMA pixels, both ways",
+    )
     parser.add_argument("--weights", default="hed", help="VGG-16 weights: hed, imagenet, none or a file")
     parser.add_argument("--out", metavar="DIR", required=True, help="output folder")
     parser.set_defaults(handler=run_basin)
@@ -430,10 +456,10 @@ def run_basin(args: argparse.Namespace) -> int:
     import torch.nn.functional as F
     from tqdm import tqdm
 
-    from kornia_lk.evaluation.study import basin_study
+    from kornia_lk.evaluation.study import basin_study, study_pyramids
 
-    if len(args.frames) < 2:
-        raise CliError("FRAMES: give at least two image files")
+    if len(args.frames) < (1 if args.blur else 2):
+        raise CliError("FRAMES: give at least two image files (or one with --blur)")
     names = [item.strip() for item in args.pyramids.split(",") if item.strip()]
     unknown = [name for name in names if name not in PYRAMID_NAMES]
     if not names or unknown:
@@ -446,12 +472,13 @@ def run_basin(args: argparse.Namespace) -> int:
         frames[Path(path).stem] = F.interpolate(image, size=size, mode="bilinear", antialias=True).clamp(0, 1)
     if len(frames) < len(args.frames):
         raise CliError("FRAMES: two frames share a file name; give distinct files")
+    pairs = _basin_pairs(frames, args)
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise CliError(f"--out {args.out}: exists and is not a directory")
     warp = Rotation(intrinsics_from_fov(args.fov, *size))
-    pyramids = {name: make_pyramid(name, **({"weights": weights} if name == "vgg16" else {})) for name in names}
-    total = len(pyramids) * len(frames) * (len(frames) - 1)
+    pyramids = study_pyramids(names, weights)
+    total = len(pyramids) * len(pairs)
     bar = tqdm(total=total, desc="basins", unit="pair")
 
     started = [0]
@@ -469,10 +496,13 @@ def run_basin(args: argparse.Namespace) -> int:
             torch.zeros(3),
             out,
             progress=step,
+            pairs=pairs,
+            settings={"size": args.size, "fov": args.fov, "blur": args.blur},
             range=args.range,
             n=args.grid,
             iterations=args.iterations,
             threshold=args.threshold,
+            stall=args.stall,
         )
     except KeyboardInterrupt:
         bar.close()
@@ -486,28 +516,23 @@ def run_basin(args: argparse.Namespace) -> int:
     return 0
 
 
-def _save_basin_figures(document: dict[str, Any], out: Path) -> None:
-    """A bar chart of basin area per level and method for every pair."""
-    import matplotlib
+def _basin_pairs(frames: dict[str, Tensor], args: argparse.Namespace) -> list[tuple[str, str]]:
+    """The ordered (template, reference) pairs of a basin study; ``--blur`` adds the blurred copies to ``frames``."""
+    from kornia_lk.evaluation.study import blurred_pairs
 
-    matplotlib.use("Agg")
+    if args.blur is not None:
+        return blurred_pairs(frames, args.blur)
+    return [(t, r) for t in frames for r in frames if args.pairs == "all" or t != r]
+
+
+def _save_basin_figures(document: dict[str, Any], out: Path) -> None:
+    """The study's figure: per pair, per level, one bar per method."""
+    from kornia_lk.evaluation.study_report import plot_basin_study
+
+    figure = plot_basin_study(document, out / "basins.png")
     import matplotlib.pyplot as plt
 
-    colours = {"rgb": "tab:red", "gray": "tab:orange", "sift": "tab:green", "vgg16": "tab:blue"}
-    for pair, methods in document["pairs"].items():
-        figure, axis = plt.subplots(figsize=(8, 3))
-        offset = 0
-        for method, record in methods.items():
-            areas = [entry["area"] for entry in record["levels"]]
-            axis.bar([offset + i for i in range(len(areas))], areas, color=colours.get(method, "gray"), label=method)
-            offset += len(areas) + 1
-        axis.set_ylim(0, 1)
-        axis.set_ylabel("basin area (fraction of grid)")
-        axis.set_title(f"{pair}: per-level basins (finest first within each method)")
-        axis.legend(fontsize=8)
-        figure.tight_layout()
-        figure.savefig(out / f"basins_{pair.replace('->', '_to_')}.png", dpi=100)
-        plt.close(figure)
+    plt.close(figure)
 
 
 def _basin_table(document: dict[str, Any]) -> str:

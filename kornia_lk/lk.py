@@ -46,7 +46,7 @@ class LucasKanade(nn.Module):
         detach: run without building an autograd graph (pure inference).
         K: intrinsics for ``warp="rotation"``.
         **options: further :class:`~kornia_lk.solver.SolverOptions` fields (``gradient``, ``min_eigenvalue``,
-            ``check_every``).
+            ``check_every``, ``stall_window``, ``stall_tol``).
 
     Shape:
         - template, reference: ``(B, C, H, W)`` images of the same size (a template batch of 1 is broadcast).
@@ -166,7 +166,9 @@ class LucasKanade(nn.Module):
 
         Args:
             template_levels: levels of the template, finest first; a batch of 1 broadcasts over the references.
-            reference_levels: levels of the reference, same geometry and channels per level.
+            reference_levels: levels of the reference, same geometry and channels per level; a batch of 1 with an
+                ``init`` of batch ``B > 1`` aligns ``B`` starting warps against the one reference (it is never
+                copied per start).
             init: as in :meth:`forward`.
         """
         if len(template_levels) != len(reference_levels) or not template_levels:
@@ -179,6 +181,8 @@ class LucasKanade(nn.Module):
             raise ValueError(f"channels has {len(self.channels)} entries, the pyramid {len(template_levels)} levels")
         first = reference_levels[0].features
         batch = first.shape[0]
+        if batch == 1 and isinstance(init, Tensor) and init.ndim in (2, 3):
+            batch = init.shape[0]  # many starts against one reference
         warp = self.warp.to(device=first.device, dtype=first.dtype)
         params = self.initial_params(init, batch, first, warp)
         num_levels = len(template_levels)
@@ -224,6 +228,8 @@ class LucasKanade(nn.Module):
             raise ValueError(f"level {level + 1}: template and reference levels have different geometry")
         if tpl.shape[0] not in (1, batch):
             raise ValueError(f"level {level + 1}: template batch {tpl.shape[0]} must be 1 or {batch}")
+        if ref.shape[0] not in (1, batch):
+            raise ValueError(f"level {level + 1}: reference batch {ref.shape[0]} must be 1 or {batch}")
         if self.channels is not None and self.channels[level] is not None:
             subset = torch.as_tensor(self.channels[level], device=tpl.device, dtype=torch.long)
             if subset.ndim != 1 or subset.numel() == 0 or subset.min() < 0 or subset.max() >= tpl.shape[1]:

@@ -46,6 +46,9 @@ class Status(IntEnum):
     LEFT_IMAGE = 3
     #: Residuals or parameters became non-finite (e.g. NaN features): the warp was left at its last finite value.
     NON_FINITE = 4
+    #: The warp moved less than ``stall_tol`` level pixels over the last ``stall_window`` iterations (an early stop
+    #: for samples that creep; off unless ``SolverOptions.stall_window`` is set). The warp is kept.
+    STALLED = 5
 
 
 @dataclass
@@ -68,6 +71,11 @@ class SolverOptions:
         check_every: iterations between the checks that end the loop when every sample has stopped and drop
             stopped samples from the batch (each check synchronises with the device once); ``None`` checks every
             iteration on the CPU, where a check costs nothing, and every 4 iterations on accelerators.
+        stall_window: ``None`` (off), or a number of iterations: every ``stall_window`` iterations a sample whose
+            warp moved no corner of the level by more than ``stall_tol`` pixels since the last such check stops with
+            :attr:`Status.STALLED`. It ends samples that creep far from any minimum (common on fine levels started
+            far away) long before the iteration cap.
+        stall_tol: the progress, in level pixels per ``stall_window`` iterations, below which a sample stalls.
     """
 
     tol: float = 1e-2
@@ -78,6 +86,8 @@ class SolverOptions:
     min_eigenvalue: float = 1e-7
     gradient: str = "sobel"
     check_every: int | None = None
+    stall_window: int | None = None
+    stall_tol: float = 0.5
 
     def __post_init__(self) -> None:
         if not self.tol >= 0:
@@ -92,6 +102,10 @@ class SolverOptions:
             raise ValueError(f"gradient must be 'sobel' or 'diff', got {self.gradient!r}")
         if self.check_every is not None and self.check_every < 1:
             raise ValueError(f"check_every must be >= 1, got {self.check_every}")
+        if self.stall_window is not None and self.stall_window < 1:
+            raise ValueError(f"stall_window must be None or >= 1, got {self.stall_window}")
+        if not self.stall_tol >= 0:
+            raise ValueError(f"stall_tol must be >= 0, got {self.stall_tol}")
 
 
 @dataclass
@@ -119,7 +133,8 @@ class LevelSolver:
     Args:
         warp: the warp model expressed in this level's normalised frame.
         template: ``(B, C, H, W)`` or ``(1, C, H, W)`` template features.
-        reference: ``(B, C, H, W)`` reference features (same ``C, H, W``).
+        reference: ``(B, C, H, W)`` reference features (same ``C, H, W``), or ``(1, C, H, W)``: one reference for
+            every sample (many starting warps on one image pair), never copied per sample.
         options: :class:`SolverOptions`.
     """
 
@@ -159,32 +174,57 @@ class LevelSolver:
 
     # -- one evaluation -------------------------------------------------------------------------------------------
     def _sample(self, reference: Tensor, grid: Tensor) -> Tensor:
-        """Bilinear samples of ``(b, C, H', W')`` features at a ``(b, H, W, 2)`` normalised grid."""
-        b, channels = reference.shape[:2]
+        """Bilinear samples ``(b, C, H, W)`` of ``(b|1, C, H', W')`` features at a ``(b, H, W, 2)`` normalised grid."""
+        b = grid.shape[0]
+        channels = reference.shape[1]
+        options = dict(mode="bilinear", padding_mode="zeros", align_corners=True)
+        if reference.shape[0] == 1 and b > 1:
+            # One reference for all samples: their grids stacked into one tall grid, so the reference is read as it
+            # is (an expanded reference would be copied per sample by the sampler).
+            tall = grid.reshape(1, b * self.height, self.width, 2)
+            sampled = F.grid_sample(reference, tall, **options)  # (1, C, b H, W)
+            return sampled.view(channels, b, self.height, self.width).transpose(0, 1)
         if b == 1 and reference.device.type == "cpu" and channels > 1:
             # Channels as the batch, the grid broadcast (a view): each channel plane is then gathered on its own,
             # which keeps the CPU sampler in cache (2-3x faster for many channels).
             planes = reference.reshape(channels, 1, *reference.shape[-2:])
-            sampled = F.grid_sample(
-                planes, grid.expand(channels, -1, -1, -1), mode="bilinear", padding_mode="zeros", align_corners=True
-            )
+            sampled = F.grid_sample(planes, grid.expand(channels, -1, -1, -1), **options)
             return sampled.view(1, channels, self.height, self.width)
-        return F.grid_sample(reference, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
+        return F.grid_sample(reference, grid, **options)
 
     def _residual_reductions(
         self, reference: Tensor, template: Tensor, gradient: Tensor, grid: Tensor
     ) -> tuple[Tensor, Tensor]:
         """``sum_c e^2`` ``(b, N)`` and ``sum_c g e`` ``(b, 2, N)`` of the residual ``e = V_r(W(x)) - V_t(x)``.
 
-        On the CPU the channels are processed in blocks of about ``CPU_BLOCK_ELEMENTS`` values, so that every
-        temporary stays in cache and the allocator reuses it (one pass over whole volumes allocates and
-        page-faults tens of megabytes per iteration); on accelerators all channels go at once.
+        On the CPU the work is tiled so that every temporary holds about ``CPU_BLOCK_ELEMENTS`` values and stays in
+        cache (whole volumes would allocate and page-fault tens of megabytes per iteration): chunks of samples with
+        all their channels, or, where one sample is already larger, one sample at a time in channel blocks. On
+        accelerators everything goes at once.
         """
-        b, channels = reference.shape[:2]
+        b, channels = grid.shape[0], reference.shape[1]
         n = self.height * self.width
-        block = channels if reference.device.type != "cpu" else max(1, CPU_BLOCK_ELEMENTS // (b * n))
+        if reference.device.type != "cpu":
+            return self._reduce_channels(reference, template, gradient, grid, channels)
+        chunk = max(1, CPU_BLOCK_ELEMENTS // (n * channels))
+        block = channels if chunk > 1 else max(1, CPU_BLOCK_ELEMENTS // n)
+        if chunk >= b:
+            return self._reduce_channels(reference, template, gradient, grid, block)
+        squared, vector = [], []
+        for first in range(0, b, chunk):
+            rows = slice(first, first + chunk)
+            parts = [t if t.shape[0] == 1 else t[rows] for t in (reference, template, gradient)]
+            squared_rows, vector_rows = self._reduce_channels(*parts, grid[rows], block)
+            squared.append(squared_rows)
+            vector.append(vector_rows)
+        return torch.cat(squared), torch.cat(vector)
+
+    def _reduce_channels(
+        self, reference: Tensor, template: Tensor, gradient: Tensor, grid: Tensor, block: int
+    ) -> tuple[Tensor, Tensor]:
+        """The reductions of :meth:`_residual_reductions` for one chunk of samples, ``block`` channels at a time."""
         squared = vector = None
-        for start in range(0, channels, block):
+        for start in range(0, reference.shape[1], block):
             part = slice(start, start + block)
             residual = self._sample(reference[:, part], grid) - template[:, part]
             squared_part = (residual * residual).sum(1)
@@ -289,6 +329,7 @@ class LevelSolver:
             "status": torch.zeros(batch, device=device, dtype=torch.long),
             "done": torch.zeros(batch, device=device, dtype=torch.bool),
             "iterations": torch.zeros(batch, device=device, dtype=torch.long),
+            "anchor": params,
         }
         full = dict(state)
         index: Tensor | None = None  # None: all samples, in order
@@ -306,11 +347,22 @@ class LevelSolver:
                     state = {key: value.index_select(0, keep) for key, value in state.items()}
                     self.active_warp = self.warp.select(index)
             state = self._iterate(state, index, lm)
+            if opts.stall_window is not None and (it + 1) % opts.stall_window == 0:
+                state = self._stall(state)
         full = self._scatter(full, state, index)
         self.active_warp = self.warp
         converged = full["status"] == Status.CONVERGED
         params_out = full["trial"] if not lm else torch.where(converged[:, None], full["trial"], full["accepted"])
         return LevelOutcome(params_out, full["status"], full["iterations"], full["cost"], full["overlap"])
+
+    def _stall(self, s: dict[str, Tensor]) -> dict[str, Tensor]:
+        """Stop running samples whose accepted warp moved at most ``stall_tol`` level pixels since the anchor."""
+        moved = apply_matrix(self.active_warp.matrix(s["accepted"]), self.corners) - apply_matrix(
+            self.active_warp.matrix(s["anchor"]), self.corners
+        )
+        stalled = ((moved * self.half_tensor).norm(dim=-1).amax(dim=-1) <= self.options.stall_tol) & ~s["done"]
+        status = s["status"].masked_fill(stalled, int(Status.STALLED))
+        return {**s, "status": status, "done": s["done"] | stalled, "anchor": s["accepted"]}
 
     @staticmethod
     def _scatter(full: dict[str, Tensor], state: dict[str, Tensor], index: Tensor | None) -> dict[str, Tensor]:
@@ -364,4 +416,5 @@ class LevelSolver:
             "status": status,
             "done": done | stop,
             "iterations": s["iterations"] + (~done).long(),
+            "anchor": s["anchor"],
         }

@@ -47,7 +47,7 @@ def test_identical_frames_have_a_full_basin(twin_frames, tmp_path, capsys):
     out = tmp_path / "study"
     assert main(_basin_argv(twin_frames, out, "--threshold", "0.01")) == 0
     document = json.loads((out / "basins.json").read_text())
-    assert set(document["pairs"]) == {"first->second", "second->first"}
+    assert set(document["pairs"]) == {"first->second", "second->first", "first->first", "second->second"}
     record = document["pairs"]["first->second"]["rgb"]
     assert [entry["level"] for entry in record["levels"]] == list(range(1, len(record["levels"]) + 1))
     for entry in record["levels"]:
@@ -55,7 +55,7 @@ def test_identical_frames_have_a_full_basin(twin_frames, tmp_path, capsys):
         assert len(entry["success"]) == 3 and all(len(row) == 3 for row in entry["success"])
     assert record["whole"]["area"] == 1.0
     assert all(entry["area"] == 1.0 for entry in record["levels"])
-    assert list(out.glob("basins_*.png"))
+    assert (out / "basins.png").stat().st_size > 0
     assert "whole: 1.00" in capsys.readouterr().out
 
 
@@ -73,7 +73,7 @@ def test_interrupted_study_keeps_finished_pairs_and_no_partial_file(twin_frames,
     out = tmp_path / "study"
     assert main(_basin_argv(twin_frames, out)) == 130
     document = json.loads((out / "basins.json").read_text())
-    assert list(document["pairs"]) == ["first->second"]
+    assert list(document["pairs"]) == ["first->first"]
     assert not [path for path in out.iterdir() if path.name.endswith(".tmp")]
 
 
@@ -90,3 +90,15 @@ def test_bad_input(argv, word, capsys, tmp_path, monkeypatch):
     assert main(argv) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and word in err[0]
+
+
+def test_distinct_pairs_and_blur_experiment(twin_frames, tmp_path):
+    out = tmp_path / "distinct"
+    assert main(_basin_argv(twin_frames, out, "--pairs", "distinct", "--stall", "none")) == 0
+    assert set(json.loads((out / "basins.json").read_text())["pairs"]) == {"first->second", "second->first"}
+    out = tmp_path / "blur"
+    assert main(_basin_argv(twin_frames[:1], out, "--blur", "2")) == 0
+    document = json.loads((out / "basins.json").read_text())
+    assert set(document["pairs"]) == {"first->first_blur2", "first_blur2->first"}
+    assert document["settings"]["blur"] == 2.0 and document["settings"]["stall"] == 0.5
+    assert document["timing"]["rgb"]["frames"] == 2 and document["timing"]["rgb"]["basins_s"] > 0

@@ -17,6 +17,7 @@ from kornia_lk.evaluation import (
     plot_basin,
     plot_landscape,
 )
+from kornia_lk.evaluation.study_report import mean_areas, plot_basin_study, study_markdown
 from kornia_lk.geometry import normalization_frame
 from kornia_lk.io import load_image
 from kornia_lk.pyramids import ImagePyramid
@@ -194,3 +195,46 @@ class TestPlots:
         import matplotlib.pyplot as plt
 
         plt.close("all")
+
+
+def _record(areas, whole, strides):
+    levels = [
+        {"level": i + 1, "name": f"l{i + 1}", "stride": [s, s], "area": a, "success": [[a > 0.5]]}
+        for i, (a, s) in enumerate(zip(areas, strides, strict=True))
+    ]
+    return {"levels": levels, "whole": {"area": whole, "success": [[whole > 0.5]]}}
+
+
+@pytest.fixture
+def study_document():
+    pairs = {}
+    for t in ("a", "b"):
+        for r in ("a", "b"):
+            same = t == r
+            pairs[f"{t}->{r}"] = {
+                "rgb": _record([1.0, 1.0] if same else [0.0, 0.5], 1.0 if same else 0.25, [1, 2]),
+                "vgg16": _record([1.0, 1.0, 1.0] if same else [0.2, 0.4, 1.0], 1.0, [1, 1, 2]),
+            }
+    return {"settings": {"size": 64}, "pairs": pairs}
+
+
+class TestStudyReport:
+    def test_mean_areas(self, study_document):
+        rows = {(r["method"], r["level"]): r for r in mean_areas(study_document)}
+        assert rows[("rgb", 2)]["mean"] == pytest.approx(0.5) and rows[("rgb", 2)]["pairs"] == 2
+        assert rows[("rgb", 0)]["name"] == "whole" and rows[("rgb", 0)]["mean"] == pytest.approx(0.25)
+        assert rows[("vgg16", 2)]["group"] == 0 and rows[("vgg16", 3)]["group"] == 1
+        same = {(r["method"], r["level"]): r for r in mean_areas(study_document, same_frame=True)}
+        assert all(row["mean"] == 1.0 for row in same.values())
+
+    def test_markdown_and_figure(self, study_document, tmp_path):
+        table = study_markdown({"scene": study_document, "again": study_document})
+        assert "| rgb | l2 | 2 | 0.50 | 0.50 | 0.50 |" in table
+        assert "| vgg16 | whole | - | 1.00 | 1.00 | 1.00 |" in table
+        figure = plot_basin_study(study_document, tmp_path / "study.png", title="t")
+        assert (tmp_path / "study.png").stat().st_size > 0
+        assert len([axis for axis in figure.axes if axis.get_visible()]) == 4
+        # One bar per level and method plus one per method for the whole schedule, in every pair.
+        assert len(figure.axes[0].patches) == 2 + 3 + 2
+        with pytest.raises(ValueError, match="no pairs"):
+            plot_basin_study({"pairs": {}})

@@ -95,3 +95,46 @@ def test_evaluate_cost_is_mean_squared_residual_inside():
     cost, _, _, overlap = solver.evaluate(torch.zeros(1, 2, dtype=torch.float64), None)
     assert overlap.item() == pytest.approx(1.0)
     assert cost.item() == pytest.approx(2 * 0.1**2)
+
+
+@pytest.mark.parametrize("channels", [1, 5])
+def test_one_reference_for_many_starts_equals_expanded_batch(channels, monkeypatch):
+    """A reference of batch 1 with several starting warps gives what the reference copied per start gives."""
+    generator = torch.Generator().manual_seed(2)
+    template = torch.rand(1, channels, 16, 18, generator=generator)
+    reference = template.roll(1, dims=-1)
+    params = torch.randn(4, 8, generator=generator) * 1e-2
+    options = SolverOptions()
+    copied = LevelSolver(Homography(), template, reference.expand(4, -1, -1, -1).contiguous(), options)
+    shared = LevelSolver(Homography(), template, reference, options)
+    for a, b in zip(copied.evaluate(params, None), shared.evaluate(params, None), strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+    monkeypatch.setattr(solver_module, "CPU_BLOCK_ELEMENTS", 16 * 18 * 2)  # chunks of samples, channel blocks
+    tiled = LevelSolver(Homography(), template, reference, options)
+    for a, b in zip(copied.evaluate(params, None), tiled.evaluate(params, None), strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+    index = torch.tensor([3, 1])
+    for a, b in zip(copied.evaluate(params[index], index), shared.evaluate(params[index], index), strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+
+
+def test_stall_rule_stops_samples_that_no_longer_move():
+    """With ``tol=0`` a sample runs until its step is exactly zero; the stall rule stops it as soon as it moves
+    less than ``stall_tol`` pixels over a window, at the same warp."""
+    generator = torch.Generator().manual_seed(3)
+    template = kornia.filters.gaussian_blur2d(
+        torch.rand(1, 2, 24, 24, generator=generator, dtype=torch.float64), (5, 5), (1.5, 1.5)
+    )
+    reference = template.roll(1, dims=-1)  # one pixel to the right
+    start = torch.tensor([[0.1, -0.1]], dtype=torch.float64)
+    plain = LevelSolver(Translation(), template, reference, SolverOptions(tol=0.0)).run(start, 60)
+    assert plain.status.tolist() == [int(solver_module.Status.CONVERGED)] and plain.iterations.item() > 6
+    options = SolverOptions(tol=0.0, stall_window=3, stall_tol=0.2)
+    outcome = LevelSolver(Translation(), template, reference, options).run(start, 60)
+    assert outcome.status.tolist() == [int(solver_module.Status.STALLED)]
+    assert outcome.iterations.item() % 3 == 0 and outcome.iterations.item() < plain.iterations.item()
+    torch.testing.assert_close(outcome.params, plain.params, atol=1e-4, rtol=0)
+    with pytest.raises(ValueError, match="stall_window"):
+        SolverOptions(stall_window=0)
+    with pytest.raises(ValueError, match="stall_tol"):
+        SolverOptions(stall_tol=-1.0)

@@ -18,6 +18,7 @@ from kornia_lk.evaluation.landscape import (
     level_names,
     parameter_grid,
 )
+from kornia_lk.geometry import apply_matrix, image_corners
 from kornia_lk.lk import LucasKanade
 from kornia_lk.pyramids import PyramidLevel
 from kornia_lk.warps import Warp
@@ -83,6 +84,13 @@ def _span(values: Tensor) -> float:
     return float(values.max() - values.min())
 
 
+def _reach(warp: Warp, starts: Tensor, truth: Tensor, image_size: tuple[int, int]) -> float:
+    """Largest displacement, in input pixels, of an image corner between a grid start and the truth."""
+    corners = image_corners(*image_size, device=starts.device, dtype=starts.dtype)
+    moved = apply_matrix(warp.matrix(starts), corners) - apply_matrix(warp.matrix(truth[None]), corners)
+    return float(moved.norm(dim=-1).amax())
+
+
 def _progress(progress: bool | Progress | None, total: int) -> tuple[Progress | None, Callable[[], None]]:
     """A callback and a closer from ``progress``: ``True`` shows a tqdm bar over the runs."""
     if progress is None or progress is False:
@@ -120,13 +128,23 @@ def convergence_basin(
     image_size: tuple[int, int] | None = None,
     chunk_size: int | None = None,
     progress: bool | Progress | None = None,
+    stall: float | None = 0.5,
+    stall_window: int = 25,
     **lk_options,
 ) -> ConvergenceBasin:
     """Run Lucas-Kanade from every point of a 2-D grid around the ground truth, per level and coarse-to-fine.
 
     Every grid point is one batch element of a single :meth:`~kornia_lk.LucasKanade.align_levels` call per run
-    (or of a few, with ``chunk_size``); samples that stop (step below ``tol``, warp left the image, ...) are
-    dropped from the batch as they finish. Run (a) is each level in ``levels`` alone (a schedule with iterations
+    (or of a few, with ``chunk_size``); samples that stop (step below ``tol``, warp left the image, stalled, ...)
+    are dropped from the batch as they finish.
+
+    Stalling: fine levels started far away often creep, a few hundredths of a pixel per iteration, until the cap.
+    With ``stall`` set, a sample stops (:attr:`~kornia_lk.solver.Status.STALLED`, counted as where it stands) when
+    over ``stall_window`` iterations it moved less than ``stall * reach * stall_window / iterations`` level pixels,
+    ``reach`` being the largest corner displacement between a grid start and the truth: at that pace it could not
+    cross ``stall`` times the grid within the iteration cap. Per-level runs use their level's pixels; the whole
+    schedule uses the coarsest level's (the smallest) tolerance on every level. ``None`` runs every sample to
+    ``tol`` or the cap. Run (a) is each level in ``levels`` alone (a schedule with iterations
     on that level only), run (b) the whole schedule with ``iterations`` on every level. A point succeeds when
     ``warp.error(final, truth) < threshold``. ``KeyboardInterrupt`` propagates (a progress bar is closed first).
 
@@ -149,6 +167,8 @@ def convergence_basin(
         image_size: ``(H, W)`` for corner errors; default from the finest level's geometry.
         chunk_size: grid points per batched run (``None``: all at once).
         progress: ``True`` for a tqdm bar, or a callback ``progress(done, total, name)`` after each run.
+        stall: the stalling rule's fraction of the grid's reach (see above); ``None`` turns it off.
+        stall_window: iterations between stall checks.
         **lk_options: further :class:`~kornia_lk.LucasKanade` arguments (``robust``, ``damping``, ``border``, ...).
 
     Returns:
@@ -191,15 +211,27 @@ def convergence_basin(
     template_levels = [level.with_features(level.features.detach()) for level in template_levels]
     reference_levels = [level.with_features(level.features.detach()) for level in reference_levels]
 
-    def run(schedule: int | list[int]) -> tuple[Tensor, Tensor, Tensor]:
-        lk = LucasKanade(warp, pyramid=None, iterations=schedule, tol=tol, detach=True, **lk_options)
+    strides = [max(level.stride) for level in template_levels]
+    if stall is not None and not stall > 0:
+        raise ValueError(f"stall must be None or > 0, got {stall}")
+    if stall_window < 1:
+        raise ValueError(f"stall_window must be >= 1, got {stall_window}")
+    reach = _reach(warp, starts, truth, image_size)
+
+    def stall_options(stride: float) -> dict:
+        if stall is None:
+            return {}
+        return {"stall_window": stall_window, "stall_tol": stall * reach / stride * stall_window / iterations}
+
+    def run(schedule: int | list[int], stride: float) -> tuple[Tensor, Tensor, Tensor]:
+        options = {**stall_options(stride), **lk_options}
+        lk = LucasKanade(warp, pyramid=None, iterations=schedule, tol=tol, detach=True, **options)
         size = starts.shape[0] if chunk_size is None else chunk_size
         errors, counts = [], []
         for first in builtins.range(0, starts.shape[0], size):
             init = starts[first : first + size]
             batch = init.shape[0]
-            refs = [level.with_features(level.features.expand(batch, -1, -1, -1)) for level in reference_levels]
-            result = lk.align_levels(template_levels, refs, init)
+            result = lk.align_levels(template_levels, reference_levels, init)
             errors.append(warp.error(result.params, truth.expand(batch, -1), *image_size))
             counts.append(result.iterations.sum(dim=1))
         error = torch.cat(errors).view(grid_shape)
@@ -216,11 +248,11 @@ def convergence_basin(
         for done, level in enumerate(run_levels, start=1):
             schedule = [0] * num_levels
             schedule[level] = iterations
-            success[level], final_error[level], counts[level] = run(schedule)
+            success[level], final_error[level], counts[level] = run(schedule, strides[level])
             if callback is not None:
                 callback(done, total, names[level])
         if whole:
-            whole_result = run(iterations)
+            whole_result = run(iterations, max(strides))
             if callback is not None:
                 callback(total, total, "whole")
     finally:
