@@ -23,7 +23,6 @@ the measured copy bandwidth, and lists its most expensive operators (torch.profi
 from __future__ import annotations
 
 import argparse
-import itertools
 import json
 import math
 import os
@@ -41,6 +40,7 @@ import kornia
 import numpy as np
 import torch
 import torch.nn.functional as F
+from ecc import ECC_EPS, ECC_GAUSS, ECC_ITERATIONS, ECC_MIN_SIDE, ecc_align, ecc_levels, gray_numpy, resize_frame
 from kornia.filters import gaussian_blur2d
 from kornia.geometry.transform import HomographyWarper, ImageRegistrator
 from kornia.geometry.transform.image_registrator import Homography as RegistratorHomography
@@ -58,8 +58,6 @@ OXFORD = DATA_ROOT / "oxford"
 DEFAULT_PAIRS = ("graf", "boat", "leuven", "bikes")
 #: Each corner coordinate of the initial homography is moved by up to this fraction of the image width.
 PERTURBATION = 0.04
-#: OpenCV ECC settings (per pyramid level).
-ECC_ITERATIONS, ECC_EPS, ECC_GAUSS, ECC_MIN_SIDE = 50, 1e-5, 5, 32
 #: Tuned kornia_lk settings: a looser step tolerance and no iterations on the coarsest level.
 FAST_TOL = 0.03
 FAST_LABEL = f"kornia_lk tuned (tol={FAST_TOL})"
@@ -178,12 +176,6 @@ def homography_from_corners(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
     return np.append(h, 1.0).reshape(3, 3)
 
 
-def resize_frame(width_from: int, height_from: int, width_to: int, height_to: int) -> np.ndarray:
-    """Matrix mapping pixels of a ``(height_to, width_to)`` resized image to pixels of the original (centres)."""
-    sx, sy = width_from / width_to, height_from / height_to
-    return np.array([[sx, 0.0, (sx - 1) / 2], [0.0, sy, (sy - 1) / 2], [0.0, 0.0, 1.0]])
-
-
 def pixel_error(estimate: np.ndarray | Tensor, truth: np.ndarray, height: int, width: int) -> float:
     """Mean corner error in pixels (``kornia_lk.geometry.corner_error``) of a template -> reference matrix."""
     est = torch.as_tensor(np.asarray(estimate.detach().cpu() if isinstance(estimate, Tensor) else estimate))
@@ -196,47 +188,6 @@ def pixel_error(estimate: np.ndarray | Tensor, truth: np.ndarray, height: int, w
 # ---------------------------------------------------------------------------------------------------------------------
 # part 1: the methods
 # ---------------------------------------------------------------------------------------------------------------------
-def gray_numpy(image: Tensor) -> np.ndarray:
-    """``(1, 3, H, W)`` RGB tensor in [0, 1] -> ``(H, W)`` float32 luminance (ITU-R 601, as OpenCV)."""
-    rgb = image[0].detach().cpu().double().numpy()
-    return np.ascontiguousarray((0.299 * rgb[0] + 0.587 * rgb[1] + 0.114 * rgb[2]).astype(np.float32))
-
-
-def ecc_levels(height: int, width: int) -> int:
-    """Number of ECC pyramid levels: halve while the smaller side stays >= ``ECC_MIN_SIDE``."""
-    levels, side = 1, min(height, width)
-    while side // 2 >= ECC_MIN_SIDE:
-        side //= 2
-        levels += 1
-    return levels
-
-
-def ecc_align(template: np.ndarray, image: np.ndarray, init: np.ndarray, levels: int) -> np.ndarray:
-    """Coarse-to-fine ``cv2.findTransformECC`` (``MOTION_HOMOGRAPHY``) on ``cv2.pyrDown`` pyramids.
-
-    ``findTransformECC(template, input, W)`` finds ``W`` with ``input(W x) ~ template(x)``: it maps template pixels
-    to input pixels, the convention of the Oxford ``H1to2p`` with template = image 1 and input = image 2.
-    Raises ``cv2.error`` when ECC does not converge.
-    """
-    tpl, img = [template], [image]
-    for _ in range(levels - 1):
-        tpl.append(cv2.pyrDown(tpl[-1]))
-        img.append(cv2.pyrDown(img[-1]))
-    steps = [resize_frame(a.shape[1], a.shape[0], b.shape[1], b.shape[0]) for a, b in itertools.pairwise(tpl)]
-    warp = init.astype(np.float64)
-    for step in steps:  # into the coarsest level's pixels
-        warp = np.linalg.inv(step) @ warp @ step
-    criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, ECC_ITERATIONS, ECC_EPS)
-    for level in reversed(range(levels)):
-        w32 = (warp / warp[2, 2]).astype(np.float32)
-        _, w32 = cv2.findTransformECC(tpl[level], img[level], w32, cv2.MOTION_HOMOGRAPHY, criteria, None, ECC_GAUSS)
-        warp = w32.astype(np.float64)
-        if level > 0:
-            step = steps[level - 1]
-            warp = step @ warp @ np.linalg.inv(step)
-    return warp / warp[2, 2]
-
-
 def registrator_normalization(height: int, width: int) -> np.ndarray:
     """Pixels -> ``ImageRegistrator``'s normalised coordinates (``[-1, 1]``, ``align_corners=False``)."""
     return np.array([[2.0 / width, 0.0, 1.0 / width - 1.0], [0.0, 2.0 / height, 1.0 / height - 1.0], [0, 0, 1.0]])

@@ -1,0 +1,227 @@
+"""The paper's convergence-basin experiments on real data: lighting (webcam time-lapses) and blur.
+
+Usage::
+
+    .venv/bin/python benchmarks/bench_basins.py [--only lighting|blur] [--scenes chamonix,courbevoie,mexico]
+                                                [--pyramids rgb,sift,vgg16] [--grid 11] [--iterations 1000]
+                                                [--stall 0.5|none] [--ecc out/ecc/ecc_basins.json]
+                                                [--out out/basins] [--markdown FILE] [--threads T]
+
+Lighting: for each webcam scene, three frames of clearly different lighting (``FRAMES``), resized to 224x224,
+every ordered pair (a frame with itself included, as a control), rotation warp with ``K`` from a 60 degree field
+of view, 11x11 pan/tilt starts over +-0.2 rad, up to 1000 iterations per level, success within 0.07 rad: the
+basin per level alone and for the whole coarse-to-fine schedule (``kornia-lk basin`` does the same for any frames).
+
+Blur: the courbevoie midday frame against a copy blurred by a Gaussian of sigma 4 px, both ways (rotation warp as
+above); and ``oxford/bikes`` image 1 against image 6 (defocus) at 320x224 with the homography warp, 11x11 starts
+offsetting the ground truth's translation by +-40 px, success below 3 px mean corner error.
+
+Each study writes ``OUT/<name>/basins.json`` and the figure ``OUT/<name>/basins.png``; an ECC run of
+``benchmarks/bench_basin_ecc.py`` on the same grids is merged into the figures and tables when ``--ecc`` names its
+JSON. Times are wall-clock seconds of this process (feature extraction and basins, per method). Ctrl-C stops after
+writing what finished.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+from tqdm import tqdm
+
+from kornia_lk.evaluation import grid_values
+from kornia_lk.evaluation.study import basin_study, blurred_pairs, study_pyramids
+from kornia_lk.evaluation.study_report import mean_areas, plot_basin_study, study_markdown
+from kornia_lk.io import load_image, load_matrix
+from kornia_lk.warps import Homography, Rotation, intrinsics_from_fov
+
+DATA_ROOT = Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
+#: Three frames per scene, of clearly different lighting.
+FRAMES = {
+    "chamonix": {"20130630_081600": "morning sun", "20130602_174600": "dull evening", "20130721_062000": "dawn"},
+    "courbevoie": {"20140402_132703": "sunny midday", "20140428_185701": "dusk, lamps on", "20140604_025707": "night"},
+    "mexico": {"20130123_091713": "clear morning", "20130123_143213": "orange sky", "20130517_054725": "overcast"},
+}
+BLUR_FRAME = ("courbevoie", "20140402_132703")
+BLUR_SIGMA = 4.0
+SIZE, FOV = 224, 60.0
+BIKES_SIZE = (224, 320)  # H, W
+BIKES_RANGE, BIKES_THRESHOLD = 40.0, 3.0
+
+
+def resize(image: Tensor, height: int, width: int) -> Tensor:
+    return F.interpolate(image, size=(height, width), mode="bilinear", antialias=True).clamp(0, 1)
+
+
+def webcam_frames(scene: str) -> dict[str, Tensor]:
+    return {
+        name: resize(load_image(DATA_ROOT / "webcam" / scene / f"{name}.png"), SIZE, SIZE) for name in FRAMES[scene]
+    }
+
+
+def rotation_study(args: argparse.Namespace, name: str, frames: dict, pairs: list | None, bar: tqdm) -> dict:
+    warp = Rotation(intrinsics_from_fov(FOV, SIZE, SIZE))
+    return basin_study(
+        frames,
+        study_pyramids(args.pyramids, "hed"),
+        warp,
+        torch.zeros(3),
+        args.out / name,
+        progress=lambda label: bar.set_postfix_str(f"{name} {label}"),
+        pairs=pairs,
+        settings={"size": SIZE, "fov": FOV},
+        range=0.2,
+        n=args.grid,
+        iterations=args.iterations,
+        threshold=0.07,
+        stall=args.stall,
+    )
+
+
+def bikes_study(args: argparse.Namespace, bar: tqdm) -> dict:
+    """oxford/bikes 1 -> 6 with the homography warp, starts offsetting the truth's translation."""
+    folder = DATA_ROOT / "oxford" / "bikes"
+    first, sixth = load_image(folder / "img1.ppm"), load_image(folder / "img6.ppm")
+    height, width = BIKES_SIZE
+    scale = torch.diag(torch.tensor([width / first.shape[-1], height / first.shape[-2], 1.0], dtype=torch.float64))
+    truth = (scale @ load_matrix(folder / "H1to6p") @ torch.linalg.inv(scale)).float()
+    frames = {"bikes1": resize(first, height, width), "bikes6": resize(sixth, height, width)}
+    warp = Homography()
+    return basin_study(
+        frames,
+        study_pyramids(args.pyramids, "hed"),
+        warp,
+        warp.from_matrix(truth[None])[0],
+        args.out / "blur_bikes",
+        progress=lambda label: bar.set_postfix_str(f"bikes {label}"),
+        pairs=[("bikes1", "bikes6")],
+        settings={"size": width},
+        axes=(2, 5),
+        values=grid_values(None, BIKES_RANGE, args.grid),
+        iterations=args.iterations,
+        threshold=BIKES_THRESHOLD,
+        stall=args.stall,
+    )
+
+
+#: ECC benchmark pair names of the blur experiment -> this study's.
+ECC_PAIR_NAMES = {
+    "courbevoie_sharp->courbevoie_blur": f"{BLUR_FRAME[1]}->{BLUR_FRAME[1]}_blur{BLUR_SIGMA:g}",
+    "courbevoie_blur->courbevoie_sharp": f"{BLUR_FRAME[1]}_blur{BLUR_SIGMA:g}->{BLUR_FRAME[1]}",
+}
+
+
+def merge_ecc(document: dict, ecc: dict | None) -> dict:
+    """The study with the ECC records of the same pairs added (figures and tables compare them side by side)."""
+    if not ecc:
+        return document
+    merged = json.loads(json.dumps(document))
+    records = {ECC_PAIR_NAMES.get(pair, pair): record for pair, record in ecc.get("pairs", {}).items()}
+    for pair, record in merged["pairs"].items():
+        record.update(records.get(pair, {}))
+    return merged
+
+
+def timing_lines(name: str, document: dict, seconds: float) -> list[str]:
+    parts = [
+        f"{method} {t['features_s']:.1f} s features + {t['basins_s']:.0f} s basins"
+        for method, t in document.get("timing", {}).items()
+    ]
+    return [f"- {name}: {seconds / 60:.1f} min in all ({'; '.join(parts)})"]
+
+
+def whole_and_best(document: dict) -> list[str]:
+    """One line per method: mean coarse-to-fine basin and the best single level, over pairs of different frames."""
+    lines = []
+    rows = mean_areas(document)
+    for method in dict.fromkeys(row["method"] for row in rows):
+        mine = [row for row in rows if row["method"] == method]
+        whole = next((row["mean"] for row in mine if row["level"] == 0), float("nan"))
+        best = max((row for row in mine if row["level"] != 0), key=lambda row: row["mean"])
+        lines.append(f"  {method}: whole {whole:.2f}, best level {best['name']} {best['mean']:.2f}")
+    return lines
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--only", choices=("lighting", "blur"), default=None)
+    parser.add_argument("--scenes", default=",".join(FRAMES))
+    parser.add_argument("--pyramids", default="rgb,sift,vgg16")
+    parser.add_argument("--grid", type=int, default=11)
+    parser.add_argument("--iterations", type=int, default=1000)
+    parser.add_argument("--stall", default="0.5", help="stall fraction, or 'none'")
+    parser.add_argument("--ecc", type=Path, default=Path("out/ecc/ecc_basins.json"))
+    parser.add_argument("--out", type=Path, default=Path("out/basins"))
+    parser.add_argument("--markdown", type=Path, default=None)
+    parser.add_argument("--threads", type=int, default=None)
+    args = parser.parse_args(argv)
+    if not DATA_ROOT.exists():
+        print(f"skipped: {DATA_ROOT} not found (the shared data folder beside the checkout is absent)")
+        return 0
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    args.pyramids = [name.strip() for name in args.pyramids.split(",") if name.strip()]
+    args.stall = None if args.stall == "none" else float(args.stall)
+    scenes = [scene.strip() for scene in args.scenes.split(",") if scene.strip()]
+    ecc = json.loads(args.ecc.read_text()) if args.ecc and args.ecc.is_file() else None
+    studies: dict[str, tuple[dict, float]] = {}
+    jobs: list[tuple[str, Any]] = []
+    if args.only in (None, "lighting"):
+        jobs += [(scene, lambda bar, s=scene: rotation_study(args, s, webcam_frames(s), None, bar)) for scene in scenes]
+    if args.only in (None, "blur"):
+        scene, frame = BLUR_FRAME
+
+        def blur_webcam(bar: tqdm) -> dict:
+            frames = {frame: webcam_frames(scene)[frame]}
+            return rotation_study(args, "blur_webcam", frames, blurred_pairs(frames, BLUR_SIGMA), bar)
+
+        jobs += [("blur_webcam", blur_webcam), ("blur_bikes", lambda bar: bikes_study(args, bar))]
+    lines = [
+        f"Machine: {platform.processor() or platform.machine()}, torch {torch.__version__}, "
+        f"{torch.get_num_threads()} threads, load {os.getloadavg()[0]:.1f} at start; grid {args.grid}x{args.grid}, "
+        f"{args.iterations} iterations, stall {args.stall}"
+    ]
+    bar = tqdm(total=len(jobs), desc="studies", unit="study")
+    try:
+        for name, job in jobs:
+            started = time.perf_counter()
+            document = job(bar)
+            studies[name] = (document, time.perf_counter() - started)
+            merged = merge_ecc(document, ecc)
+            figure = plot_basin_study(merged, args.out / name / "basins.png", title=name)
+            import matplotlib.pyplot as plt
+
+            plt.close(figure)
+            bar.update(1)
+    except KeyboardInterrupt:
+        print("interrupted: finished studies are reported below", file=sys.stderr)
+    bar.close()
+    lines.append("")
+    for name, (document, seconds) in studies.items():
+        lines += timing_lines(name, document, seconds) + whole_and_best(merge_ecc(document, ecc))
+    lighting = {name: merge_ecc(doc, ecc) for name, (doc, _) in studies.items() if name in FRAMES}
+    blur = {name: merge_ecc(doc, ecc) for name, (doc, _) in studies.items() if name.startswith("blur")}
+    for title, group in (
+        ("Lighting: mean basin area over the 6 pairs of different frames", lighting),
+        ("Blur: mean basin area over the blur pairs", blur),
+    ):
+        if group:
+            lines += ["", f"### {title}", "", study_markdown(group, methods=[*args.pyramids, "ecc"])]
+    text = "\n".join(lines)
+    print(text)
+    if args.markdown:
+        args.markdown.write_text(text + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
