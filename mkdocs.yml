@@ -42,6 +42,7 @@ nav:
       - kornia_lk.pyramids: api/pyramids.md
       - kornia_lk.weights: api/weights.md
       - kornia_lk.evaluation: api/evaluation.md
+      - kornia_lk.mosaic: api/mosaic.md
       - kornia_lk.robust: api/robust.md
       - kornia_lk.solver: api/solver.md
       - kornia_lk.normal_equations: api/normal_equations.md

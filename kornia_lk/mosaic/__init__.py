@@ -1,0 +1,52 @@
+"""Spherical mosaicing: rotation tracking against a keyframe map, equirectangular projection, feather blending.
+
+The stages are separate, as in a stitching pipeline: :class:`RotationTracker` estimates world-from-camera rotations
+(:mod:`~kornia_lk.mosaic.tracker`, map in :mod:`~kornia_lk.mosaic.keyframes`), :func:`project_to_panorama` warps
+images onto the sphere (:mod:`~kornia_lk.mosaic.projection`, which also states the axes), and
+:func:`feather_composite` blends them (:mod:`~kornia_lk.mosaic.compositing`); :func:`render_panorama` chains the
+last two. :func:`render_rotation_sequence` renders test sequences of a camera rotating in front of a real image.
+"""
+
+from __future__ import annotations
+
+from kornia_lk.mosaic.compositing import Panorama, feather_composite, feather_weights, render_panorama
+from kornia_lk.mosaic.keyframes import Keyframe, KeyframeMap
+from kornia_lk.mosaic.projection import (
+    camera_rays,
+    equirectangular_rays,
+    footprint_extent,
+    lonlat_to_rays,
+    pan_tilt_rotation,
+    panorama_size,
+    project_to_panorama,
+    rays_to_lonlat,
+    sample_panorama,
+    view_overlap,
+)
+from kornia_lk.mosaic.synthetic import render_rotation_sequence
+from kornia_lk.mosaic.tracker import MOTION_MODELS, QUALITY_SOURCES, RotationTracker, TrackedFrame, warped_gradient_ncc
+
+__all__ = [
+    "MOTION_MODELS",
+    "QUALITY_SOURCES",
+    "Keyframe",
+    "KeyframeMap",
+    "Panorama",
+    "RotationTracker",
+    "TrackedFrame",
+    "camera_rays",
+    "equirectangular_rays",
+    "feather_composite",
+    "feather_weights",
+    "footprint_extent",
+    "lonlat_to_rays",
+    "pan_tilt_rotation",
+    "panorama_size",
+    "project_to_panorama",
+    "rays_to_lonlat",
+    "render_panorama",
+    "render_rotation_sequence",
+    "sample_panorama",
+    "view_overlap",
+    "warped_gradient_ncc",
+]

@@ -1,0 +1,192 @@
+"""Feather blending of images projected onto a panorama, and the panorama renderer built on it."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from kornia_lk.mosaic.projection import (
+    Extent,
+    check_extent,
+    check_images,
+    check_intrinsics,
+    check_rotations,
+    check_size,
+    equirectangular_rays,
+    footprint_extent,
+    panorama_size,
+    project_to_panorama,
+    sample_panorama,
+)
+
+__all__ = ["Panorama", "feather_composite", "feather_weights", "render_panorama"]
+
+#: Values (images x channels x panorama pixels) projected at once by :func:`render_panorama`.
+CHUNK_ELEMENTS = 1 << 25
+
+
+def feather_weights(
+    height: int, width: int, device: torch.device | None = None, dtype: torch.dtype | None = None
+) -> Tensor:
+    """Feathering weights of an image: the product of the normalised distances to the image's edges.
+
+    ``w(x, y) = min(x, W - 1 - x) / ((W - 1) / 2) * min(y, H - 1 - y) / ((H - 1) / 2)`` (pixel centres at
+    integers): 1 at the centre, falling linearly to 0 on the outermost pixels along each axis. A side of 1 pixel
+    has weight 1 along it.
+
+    Shape:
+        - Output: ``(1, H, W)``.
+
+    Example:
+        >>> feather_weights(3, 5)
+        tensor([[[0.0000, 0.0000, 0.0000, 0.0000, 0.0000],
+                 [0.0000, 0.5000, 1.0000, 0.5000, 0.0000],
+                 [0.0000, 0.0000, 0.0000, 0.0000, 0.0000]]])
+    """
+    height, width = check_size((height, width), "(height, width)")
+
+    def ramp(n: int) -> Tensor:
+        if n == 1:
+            return torch.ones(1, device=device, dtype=dtype)
+        x = torch.arange(n, device=device, dtype=dtype)
+        return torch.minimum(x, (n - 1) - x) / ((n - 1) / 2)
+
+    return (ramp(height)[:, None] * ramp(width)[None, :])[None]
+
+
+def _check_composite(values: Tensor, weights: Tensor) -> None:
+    check_images(values, "values")
+    check_images(weights, "weights")
+    n, _, h, w = values.shape
+    if weights.shape != (n, 1, h, w):
+        raise ValueError(f"weights must be (N, 1, Hp, Wp) = {(n, 1, h, w)} for values {tuple(values.shape)}")
+
+
+def _accumulate(values: Tensor, weights: Tensor) -> tuple[Tensor, Tensor]:
+    """Weighted sum ``(C, Hp, Wp)`` and total weight ``(1, Hp, Wp)``; non-finite values count as weight 0."""
+    finite = torch.isfinite(values).all(1, keepdim=True) & torch.isfinite(weights)
+    weights = torch.where(finite, weights.clamp_min(0.0), torch.zeros_like(weights))
+    values = torch.where(finite, values, torch.zeros_like(values))
+    return (values * weights).sum(0), weights.sum(0)
+
+
+def _normalise(total: Tensor, weight: Tensor) -> Tensor:
+    covered = weight > 0
+    return torch.where(covered, total / torch.where(covered, weight, torch.ones_like(weight)), torch.zeros_like(total))
+
+
+def feather_composite(values: Tensor, weights: Tensor) -> Tensor:
+    """Weighted mean of ``N`` projected images: ``sum_n w_n v_n / sum_n w_n`` where ``sum_n w_n > 0``, else 0.
+
+    Negative weights count as 0; a sample whose value or weight is not finite is left out.
+
+    Args:
+        values: ``(N, C, Hp, Wp)`` images on the panorama (e.g. from :func:`project_to_panorama`).
+        weights: ``(N, 1, Hp, Wp)`` their weights (0 where an image does not project).
+
+    Returns:
+        ``(C, Hp, Wp)`` composite.
+
+    Example:
+        >>> values = torch.stack([torch.zeros(1, 1, 3), torch.ones(1, 1, 3)])
+        >>> weights = torch.tensor([[[[1.0, 1.0, 0.0]]], [[[0.0, 3.0, 0.0]]]])
+        >>> feather_composite(values, weights)
+        tensor([[[0.0000, 0.7500, 0.0000]]])
+    """
+    _check_composite(values, weights)
+    return _normalise(*_accumulate(values, weights))
+
+
+@dataclass
+class Panorama:
+    """An equirectangular panorama (see :mod:`kornia_lk.mosaic.projection` for the axes).
+
+    Attributes:
+        image: ``(C, Hp, Wp)`` feather-blended colours, 0 where nothing projects.
+        weight: ``(1, Hp, Wp)`` total feathering weight, 0 where nothing projects.
+        extent: ``(lon_min, lon_max, lat_min, lat_max)`` in radians, the canvas' outer edges.
+    """
+
+    image: Tensor
+    weight: Tensor
+    extent: Extent
+
+    @property
+    def size(self) -> tuple[int, int]:
+        """``(Hp, Wp)``."""
+        return int(self.image.shape[-2]), int(self.image.shape[-1])
+
+    def view(self, rotations: Tensor, K: Tensor, size: tuple[int, int]) -> tuple[Tensor, Tensor]:
+        """Pinhole views ``(N, C, H, W)`` of the panorama and their validity ``(N, 1, H, W)`` (covered pixels).
+
+        Args:
+            rotations: ``(N, 3, 3)`` or ``(3, 3)`` world-from-camera rotations.
+            K: ``(3, 3)`` or ``(N, 3, 3)`` intrinsics.
+            size: ``(H, W)``.
+        """
+        both = torch.cat([self.image, self.weight], dim=0)
+        views, valid = sample_panorama(both, self.extent, rotations, K, size)
+        covered = valid & (views[:, -1:] > 0)
+        return views[:, :-1] * covered.to(views.dtype), covered
+
+
+def render_panorama(
+    images: Tensor,
+    rotations: Tensor,
+    K: Tensor,
+    size: tuple[int, int] | None = None,
+    extent: Extent | None = None,
+    *,
+    max_size: int = 4096,
+    margin: float = math.radians(2.0),
+) -> Panorama:
+    """Project images taken by a camera rotating in place onto an equirectangular panorama and feather-blend them.
+
+    Each image is sampled at the panorama's rays (:func:`project_to_panorama`) together with its
+    :func:`feather_weights`, and the samples are blended with :func:`feather_composite`. Images are projected in
+    chunks of about ``CHUNK_ELEMENTS`` values, so memory stays bounded for long sequences.
+
+    Args:
+        images: ``(N, C, H, W)`` images (e.g. the keyframes).
+        rotations: ``(N, 3, 3)`` world-from-camera rotations (``R_wc``: camera rays to world rays).
+        K: ``(3, 3)`` or ``(N, 3, 3)`` intrinsics in pixels of ``images``.
+        size: ``(Hp, Wp)``, or ``None`` for :func:`panorama_size` (about ``f`` pixels per radian, the longer side
+            at most ``max_size``).
+        extent: ``(lon_min, lon_max, lat_min, lat_max)`` radians, or ``None`` for :func:`footprint_extent` (the
+            images' bounding box on the sphere plus ``margin``).
+        max_size: cap on the longer side when ``size`` is ``None``.
+        margin: radians around the footprints when ``extent`` is ``None``.
+
+    Returns:
+        :class:`Panorama` with ``image (C, Hp, Wp)``, ``weight (1, Hp, Wp)`` and the ``extent`` used.
+
+    Example:
+        >>> K = torch.tensor([[40.0, 0.0, 23.5], [0.0, 40.0, 23.5], [0.0, 0.0, 1.0]])
+        >>> from kornia_lk.mosaic import pan_tilt_rotation
+        >>> pano = render_panorama(torch.rand(2, 3, 48, 48), pan_tilt_rotation(torch.tensor([0.0, 0.4])), K)
+        >>> pano.image.shape, pano.weight.shape
+        (torch.Size([3, 46, 62]), torch.Size([1, 46, 62]))
+    """
+    images = check_images(images, "images")
+    count, channels, height, width = images.shape
+    rotations = check_rotations(rotations, "rotations", batch=count)
+    K = check_intrinsics(K, batch=count)
+    extent = footprint_extent(rotations, K, (height, width), margin) if extent is None else check_extent(extent)
+    size = panorama_size(extent, K, max_size) if size is None else check_size(size)
+    rays = equirectangular_rays(extent, size, device=images.device, dtype=images.dtype)
+    feather = feather_weights(height, width, device=images.device, dtype=images.dtype)
+    chunk = max(1, CHUNK_ELEMENTS // ((channels + 1) * size[0] * size[1]))
+    total = images.new_zeros(channels, *size)
+    weight = images.new_zeros(1, *size)
+    for start in range(0, count, chunk):
+        part = slice(start, start + chunk)
+        block = images[part]
+        stacked = torch.cat([block, feather.expand(block.shape[0], -1, -1, -1)], dim=1)
+        k_part = K if K.shape[0] == 1 else K[part]
+        values, valid = project_to_panorama(stacked, rotations[part], k_part, rays)
+        part_total, part_weight = _accumulate(values[:, :channels], values[:, channels:] * valid.to(values.dtype))
+        total, weight = total + part_total, weight + part_weight
+    return Panorama(_normalise(total, weight), weight, extent)

@@ -1,0 +1,106 @@
+"""The keyframe map of a rotation tracker: keyframe images, their pyramids (computed once) and rotations."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from kornia_lk.mosaic.projection import view_overlap
+from kornia_lk.pyramids import PyramidLevel
+
+__all__ = ["Keyframe", "KeyframeMap"]
+
+
+@dataclass
+class Keyframe:
+    """A frame kept as an alignment template.
+
+    Attributes:
+        image: ``(1, 3, H, W)`` the frame.
+        levels: its pyramid levels (finest first), computed once when the frame was tracked.
+        rotation: ``(3, 3)`` world-from-camera rotation ``R_wk`` (camera rays to world rays).
+        frame_index: index of the frame in the tracked sequence.
+        score_level: the level on which alignments to this keyframe are scored (``None`` if none is kept).
+    """
+
+    image: Tensor
+    levels: list[PyramidLevel]
+    rotation: Tensor
+    frame_index: int
+    score_level: PyramidLevel | None = None
+
+
+class KeyframeMap(Sequence[Keyframe]):
+    """An ordered list of :class:`Keyframe` objects sharing one camera, with batched overlap queries.
+
+    Args:
+        K: ``(3, 3)`` intrinsics of the frames.
+        size: ``(H, W)`` of the frames.
+        grid: points per side of the grid on which overlaps are measured (:func:`view_overlap`).
+    """
+
+    def __init__(self, K: Tensor, size: tuple[int, int], grid: int = 16) -> None:
+        self.K = K
+        self.size = size
+        self.grid = grid
+        self._keyframes: list[Keyframe] = []
+        self._rotations: Tensor | None = None
+
+    def __len__(self) -> int:
+        return len(self._keyframes)
+
+    def __getitem__(self, index):  # type: ignore[override]
+        return self._keyframes[index]
+
+    def __iter__(self) -> Iterator[Keyframe]:
+        return iter(self._keyframes)
+
+    @property
+    def rotations(self) -> Tensor:
+        """``(N, 3, 3)`` world-from-camera rotations of the keyframes."""
+        if self._rotations is None:
+            if not self._keyframes:
+                return self.K.new_zeros(0, 3, 3)
+            self._rotations = torch.stack([keyframe.rotation for keyframe in self._keyframes])
+        return self._rotations
+
+    @property
+    def images(self) -> Tensor:
+        """``(N, 3, H, W)`` keyframe images."""
+        return torch.cat([keyframe.image for keyframe in self._keyframes])
+
+    def add(self, keyframe: Keyframe) -> int:
+        """Append a keyframe; returns its index."""
+        self._keyframes.append(keyframe)
+        self._rotations = None
+        return len(self._keyframes) - 1
+
+    def overlaps(self, rotation: Tensor) -> Tensor:
+        """Fraction of a view of rotation ``(3, 3)`` (or ``(B, 3, 3)``) seen by each keyframe: ``(N,)`` (``(B, N)``)."""
+        if not self._keyframes:
+            return rotation.new_zeros(*rotation.shape[:-2], 0)
+        return view_overlap(self.K, rotation, self.rotations, self.size, self.grid)
+
+    def template_levels(self, indices: Sequence[int]) -> list[PyramidLevel]:
+        """The pyramids of keyframes ``indices`` batched level by level (batch ``len(indices)``)."""
+        return [_batched([self._keyframes[i].levels[depth] for i in indices]) for depth in range(self._depth(indices))]
+
+    def score_levels(self, indices: Sequence[int]) -> PyramidLevel:
+        """The score levels of keyframes ``indices`` as one batched level."""
+        levels = [self._keyframes[i].score_level for i in indices]
+        if any(level is None for level in levels):
+            raise ValueError("these keyframes keep no score level")
+        return _batched(levels)
+
+    def _depth(self, indices: Sequence[int]) -> int:
+        return len(self._keyframes[indices[0]].levels)
+
+
+def _batched(levels: list[PyramidLevel]) -> PyramidLevel:
+    """Levels of the same geometry as one level whose batch is theirs in order."""
+    if len(levels) == 1:
+        return levels[0]
+    return levels[0].with_features(torch.cat([level.features for level in levels]))
