@@ -58,6 +58,18 @@ BIKES_SIZE = (224, 320)  # H, W
 BIKES_RANGE, BIKES_THRESHOLD = 40.0, 3.0
 
 
+def frame_labels() -> dict[str, str]:
+    """Panel labels: each frame's lighting, and that of the blurred copy."""
+    labels = {name: text for frames in FRAMES.values() for name, text in frames.items()}
+    name = BLUR_FRAME[1]
+    return {
+        **labels,
+        f"{name}_blur{BLUR_SIGMA:g}": f"{labels[name]}, blurred",
+        "bikes1": "bikes 1",
+        "bikes6": "bikes 6",
+    }
+
+
 def resize(image: Tensor, height: int, width: int) -> Tensor:
     return F.interpolate(image, size=(height, width), mode="bilinear", antialias=True).clamp(0, 1)
 
@@ -85,6 +97,15 @@ def rotation_study(args: argparse.Namespace, name: str, frames: dict, pairs: lis
         threshold=0.07,
         stall=args.stall,
     )
+
+
+def speed_study(args: argparse.Namespace, bar: tqdm) -> dict:
+    """The timing case: one pair (courbevoie midday -> night), VGG-16 alone, all 13 levels and the whole schedule
+    (with ``--grid`` and ``--iterations``, 11 and 1000 by default)."""
+    frames = webcam_frames("courbevoie")
+    pair = ("20140402_132703", "20140604_025707")
+    args = argparse.Namespace(**{**vars(args), "pyramids": ["vgg16"]})
+    return rotation_study(args, "speed", {name: frames[name] for name in pair}, [pair], bar)
 
 
 def bikes_study(args: argparse.Namespace, bar: tqdm) -> dict:
@@ -153,7 +174,8 @@ def whole_and_best(document: dict) -> list[str]:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--only", choices=("lighting", "blur"), default=None)
+    parser.add_argument("--only", choices=("lighting", "blur", "speed"), default=None)
+    parser.add_argument("--pairs", choices=("all", "distinct"), default="all", help="lighting pairs (all: with self)")
     parser.add_argument("--scenes", default=",".join(FRAMES))
     parser.add_argument("--pyramids", default="rgb,sift,vgg16")
     parser.add_argument("--grid", type=int, default=11)
@@ -176,7 +198,15 @@ def main(argv: list[str] | None = None) -> int:
     studies: dict[str, tuple[dict, float]] = {}
     jobs: list[tuple[str, Any]] = []
     if args.only in (None, "lighting"):
-        jobs += [(scene, lambda bar, s=scene: rotation_study(args, s, webcam_frames(s), None, bar)) for scene in scenes]
+
+        def lighting(bar: tqdm, scene: str) -> dict:
+            frames = webcam_frames(scene)
+            pairs = [(t, r) for t in frames for r in frames if args.pairs == "all" or t != r]
+            return rotation_study(args, scene, frames, pairs, bar)
+
+        jobs += [(scene, lambda bar, s=scene: lighting(bar, s)) for scene in scenes]
+    if args.only == "speed":
+        jobs += [("speed", lambda bar: speed_study(args, bar))]
     if args.only in (None, "blur"):
         scene, frame = BLUR_FRAME
 
@@ -197,7 +227,7 @@ def main(argv: list[str] | None = None) -> int:
             document = job(bar)
             studies[name] = (document, time.perf_counter() - started)
             merged = merge_ecc(document, ecc)
-            figure = plot_basin_study(merged, args.out / name / "basins.png", title=name)
+            figure = plot_basin_study(merged, args.out / name / "basins.png", title=name, labels=frame_labels())
             import matplotlib.pyplot as plt
 
             plt.close(figure)
@@ -208,7 +238,7 @@ def main(argv: list[str] | None = None) -> int:
     lines.append("")
     for name, (document, seconds) in studies.items():
         lines += timing_lines(name, document, seconds) + whole_and_best(merge_ecc(document, ecc))
-    lighting = {name: merge_ecc(doc, ecc) for name, (doc, _) in studies.items() if name in FRAMES}
+    lighting = {name: merge_ecc(doc, ecc) for name, (doc, _) in studies.items() if name in FRAMES or name == "speed"}
     blur = {name: merge_ecc(doc, ecc) for name, (doc, _) in studies.items() if name.startswith("blur")}
     for title, group in (
         ("Lighting: mean basin area over the 6 pairs of different frames", lighting),

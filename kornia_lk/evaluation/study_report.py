@@ -73,6 +73,7 @@ def plot_basin_study(
     path: str | Path | None = None,
     methods: Sequence[str] | None = None,
     title: str | None = None,
+    labels: Mapping[str, str] | None = None,
 ) -> Any:
     """The paper's figure: per ordered pair, per level, one bar per method (basin area as a fraction of the grid).
 
@@ -86,6 +87,7 @@ def plot_basin_study(
         path: where to save the figure (PNG, PDF, ...); ``None`` only returns it.
         methods: methods to draw, in order; default all found.
         title: figure title.
+        labels: frame name -> label for the panel titles (e.g. the lighting of each frame).
 
     Returns:
         The matplotlib figure.
@@ -109,7 +111,8 @@ def plot_basin_study(
         axis = axes[templates.index(template)][references.index(reference)]
         axis.set_visible(True)
         _draw_pair(axis, document["pairs"][pair], methods, size)
-        axis.set_title(pair, fontsize=8)
+        names = (labels.get(template, template), labels.get(reference, reference)) if labels else (template, reference)
+        axis.set_title(" -> ".join(names), fontsize=8)
     for row in axes:
         row[0].set_ylabel("basin area", fontsize=8)
     handles = [plt.Rectangle((0, 0), 1, 1, color=METHOD_COLOURS.get(m, "tab:gray")) for m in methods]
