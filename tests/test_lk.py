@@ -117,6 +117,24 @@ class TestBatching:
         repeated = kl.align(image.expand(2, -1, -1, -1), references, warp="homography")
         torch.testing.assert_close(broadcast.matrix, repeated.matrix, atol=1e-5, rtol=1e-5)
 
+    def test_one_reference_for_many_starts(self, image):
+        """A reference pyramid of batch 1 with a batch of starts equals the reference repeated per start."""
+        height, width = image.shape[-2:]
+        truth = perturbed_corners(torch.eye(3)[None], height, width, pixels=5.0, seed=5)
+        starts = perturbed_corners(truth.expand(3, 3, 3), height, width, pixels=3.0, seed=6)
+        lk = kl.LucasKanade("homography", pyramid="gray", iterations=30)
+        template, reference = lk.levels(image), lk.levels(render(image, truth))
+        shared = lk.align_levels(template, reference, starts)
+        repeated = [level.with_features(level.features.expand(3, -1, -1, -1)) for level in reference]
+        copied = lk.align_levels(template, repeated, starts)
+        assert shared.matrix.shape == (3, 3, 3)
+        torch.testing.assert_close(shared.matrix, copied.matrix, atol=1e-5, rtol=1e-5)
+        assert torch.equal(shared.iterations, copied.iterations)
+        with pytest.raises(ValueError, match="batch"):
+            lk.align_levels(
+                template, [level.with_features(level.features.expand(2, -1, -1, -1)) for level in reference], starts
+            )
+
     def test_batched_intrinsics(self, image):
         height, width = image.shape[-2:]
         K = torch.stack([intrinsics_from_fov(fov, height, width) for fov in (50.0, 70.0)])
