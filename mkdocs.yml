@@ -33,6 +33,8 @@ nav:
   - Command line: cli.md
   - Benchmarks: benchmarks.md
   - "Lighting: RGB vs SIFT vs VGG-16": lighting.md
+  - "Convergence basins": basins.md
+  - "Mosaicing: rotation tracking and panoramas": mosaic.md
   - API reference:
       - kornia_lk: api/index.md
       - kornia_lk.align: api/align.md

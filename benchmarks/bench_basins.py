@@ -185,6 +185,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=Path("out/basins"))
     parser.add_argument("--markdown", type=Path, default=None)
     parser.add_argument("--threads", type=int, default=None)
+    parser.add_argument("--report-only", action="store_true", help="tables and figures from OUT/*/basins.json")
+    parser.add_argument("--reverse", action="store_true", help="run the lighting pairs in reverse order")
     args = parser.parse_args(argv)
     if not DATA_ROOT.exists():
         print(f"skipped: {DATA_ROOT} not found (the shared data folder beside the checkout is absent)")
@@ -202,6 +204,7 @@ def main(argv: list[str] | None = None) -> int:
         def lighting(bar: tqdm, scene: str) -> dict:
             frames = webcam_frames(scene)
             pairs = [(t, r) for t in frames for r in frames if args.pairs == "all" or t != r]
+            pairs = pairs[::-1] if args.reverse else pairs
             return rotation_study(args, scene, frames, pairs, bar)
 
         jobs += [(scene, lambda bar, s=scene: lighting(bar, s)) for scene in scenes]
@@ -220,6 +223,9 @@ def main(argv: list[str] | None = None) -> int:
         f"{torch.get_num_threads()} threads, load {os.getloadavg()[0]:.1f} at start; grid {args.grid}x{args.grid}, "
         f"{args.iterations} iterations, stall {args.stall}"
     ]
+    if args.report_only:
+        jobs = [(name, lambda bar, n=name: json.loads((args.out / n / "basins.json").read_text())) for name, _ in jobs]
+        jobs = [(name, job) for name, job in jobs if (args.out / name / "basins.json").is_file()]
     bar = tqdm(total=len(jobs), desc="studies", unit="study")
     try:
         for name, job in jobs:
@@ -237,7 +243,13 @@ def main(argv: list[str] | None = None) -> int:
     bar.close()
     lines.append("")
     for name, (document, seconds) in studies.items():
-        lines += timing_lines(name, document, seconds) + whole_and_best(merge_ecc(document, ecc))
+        pairs = {method for record in document["pairs"].values() for method in record}
+        counts = ", ".join(f"{m} {sum(m in r for r in document['pairs'].values())}" for m in sorted(pairs))
+        seconds = (
+            sum(t["features_s"] + t["basins_s"] for t in document["timing"].values()) if args.report_only else seconds
+        )
+        lines += [*timing_lines(name, document, seconds), f"  pairs per method: {counts}"]
+        lines += whole_and_best(merge_ecc(document, ecc))
     lighting = {name: merge_ecc(doc, ecc) for name, (doc, _) in studies.items() if name in FRAMES or name == "speed"}
     blur = {name: merge_ecc(doc, ecc) for name, (doc, _) in studies.items() if name.startswith("blur")}
     for title, group in (

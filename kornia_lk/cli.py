@@ -188,6 +188,9 @@ def build_parser() -> argparse.ArgumentParser:
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     _add_align_parser(subparsers)
     _add_basin_parser(subparsers)
+    from kornia_lk.mosaic.command import add_mosaic_parser  # imports kornia_lk.cli helpers: not at module level
+
+    add_mosaic_parser(subparsers)
     return parser
 
 

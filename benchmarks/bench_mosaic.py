@@ -1,0 +1,536 @@
+"""Benchmark: rotation tracking with a keyframe map against ground truth under changing lighting, and its speed.
+
+Usage::
+
+    .venv/bin/python benchmarks/bench_mosaic.py [--scene panorama|courbevoie] [--frames 40] [--pan 50] [--tilt 3]
+                                                [--pyramids rgb,vgg16] [--vgg-levels relu3_3,relu4_3,relu5_3]
+                                                [--lighting constant,sweep] [--speed-frames 20] [--threads T]
+                                                [--plot FILE] [--json FILE] [--markdown FILE] [--only truth|speed]
+
+Part 1 (ground truth): a virtual pinhole camera (224x224, 60 degree horizontal field of view) turns in place in
+front of a real image of one webcam scene: it pans ``--pan`` degrees from left to right at constant speed while
+tilting up and down by ``--tilt`` degrees (one sine period), over ``--frames`` frames rendered with
+:func:`kornia_lk.mosaic.render_rotation_sequence`, which is exact for a camera that only rotates. The source image
+is a frame of the scene seen by a pinhole camera at the same centre (focal length ``--source-focal`` pixels,
+principal point at its centre). With ``sweep`` lighting the frames blend the scene's frames taken at different
+hours and days, in file-name (date) order, linearly along the sequence (the first frame shows the first, the last
+frame the last); ``constant`` lighting shows the first only, which separates drift from lighting failures. Each
+pyramid tracks the sequence with :class:`kornia_lk.mosaic.RotationTracker` (its defaults, intrinsics known) and is
+scored by the angle between its world-from-camera rotation and the truth (world = the first camera) on every frame;
+a lost frame is scored at the pose the tracker reports for it (the last tracked pose).
+
+Part 2 (speed): the tracker on the first ``--speed-frames`` frames of the constant-lighting sequence, 224x224;
+the pyramid is wrapped in a timer, so the time of feature extraction inside :meth:`RotationTracker.track` is
+measured on the same calls, and the rest (overlaps, alignment, checks) is the difference. The pyramid alone is
+also timed on one frame (median of repeats).
+
+``--json`` writes every measured number, ``--markdown`` the printed tables as Markdown, ``--plot`` a figure of the
+error against the frame index. Skipped with a message when ``../shared/data/webcam`` is absent.
+"""
+
+from __future__ import annotations
+
+import argparse
+import inspect
+import json
+import math
+import os
+import platform
+import statistics
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+from bench_align import Report, synchronize, time_call
+from torch import Tensor, nn
+from tqdm import tqdm
+
+import kornia_lk
+from kornia_lk.io import load_image
+from kornia_lk.mosaic import RotationTracker, pan_tilt_rotation, render_rotation_sequence
+from kornia_lk.pyramids import ImagePyramid, PyramidLevel, VGG16Pyramid, as_levels
+from kornia_lk.solver import Status
+from kornia_lk.warps import intrinsics_from_fov
+
+DATA_ROOT = Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
+#: Scene folder under ``webcam`` -> (default pan in degrees, default source focal length in source pixels).
+SCENES = {"panorama": (50.0, 140.0), "courbevoie": (40.0, 200.0)}
+SIZE, FOV = (224, 224), 60.0
+DEFAULT_VGG_LEVELS = "relu3_3,relu4_3,relu5_3"
+STATUS_SHORT = {"CONVERGED": "conv", "MAX_ITERATIONS": "max", "LEFT_IMAGE": "left", "NONE": "-"}
+
+
+# ---------------------------------------------------------------------------------------------------------------------
+# the sequence
+# ---------------------------------------------------------------------------------------------------------------------
+@dataclass
+class Sequence:
+    """A rendered sequence: frames ``(T, 3, H, W)``, true world-from-camera rotations ``(T, 3, 3)`` (world = the
+    first camera), the lighting value of each frame and the source files."""
+
+    frames: Tensor
+    truth: Tensor
+    lighting: Tensor
+    sources: list[str]
+    valid_fraction: float
+    K: Tensor
+
+
+def load_sources(scene: str, count: int | None = None) -> tuple[Tensor, list[str]]:
+    """The scene's frames ``(S, 3, Hs, Ws)`` in file-name order, pixel-identical duplicates left out; with
+    ``count``, that many spread evenly over the list (the first and the last included)."""
+    images, names = [], []
+    for path in sorted((DATA_ROOT / "webcam" / scene).glob("*.png")):
+        image = load_image(path)
+        if any(image.shape == other.shape and torch.equal(image, other) for other in images):
+            continue
+        images.append(image)
+        names.append(path.name)
+    if count is not None and count < len(images):
+        keep = sorted({round(i * (len(images) - 1) / max(count - 1, 1)) for i in range(count)})
+        images, names = [images[i] for i in keep], [names[i] for i in keep]
+    return torch.cat(images), names
+
+
+def trajectory(frames: int, pan: float, tilt: float) -> Tensor:
+    """World-from-camera rotations ``(T, 3, 3)``: a pan from ``-pan/2`` to ``pan/2`` and one sine period of tilt
+    of amplitude ``tilt`` (degrees in, float64 out)."""
+    steps = torch.linspace(0.0, 1.0, frames, dtype=torch.float64)
+    pans = torch.deg2rad(pan * (steps - 0.5))
+    tilts = torch.deg2rad(tilt * torch.sin(2.0 * math.pi * steps))
+    return pan_tilt_rotation(pans, tilts)
+
+
+def render(args: argparse.Namespace, sources: Tensor, names: list[str], lighting: str) -> Sequence:
+    """The sequence of ``args`` under ``lighting`` (``"constant"`` or ``"sweep"``)."""
+    count, _, height, width = sources.shape
+    K_source = torch.tensor(
+        [[args.source_focal, 0.0, (width - 1) / 2], [0.0, args.source_focal, (height - 1) / 2], [0.0, 0.0, 1.0]]
+    )
+    K = intrinsics_from_fov(FOV, *SIZE)
+    rotations = trajectory(args.frames, args.pan, args.tilt).float()
+    light = torch.linspace(0.0, count - 1, args.frames) if lighting == "sweep" else torch.zeros(args.frames)
+    frames, rotations, valid = render_rotation_sequence(
+        sources, K_source, K, rotations, SIZE, lighting=light, return_valid=True
+    )
+    truth = rotations[0].T.double() @ rotations.double()
+    used = names if lighting == "sweep" else names[:1]
+    return Sequence(frames, truth, light, used, float(valid.float().mean((1, 2, 3)).min()), K)
+
+
+def rotation_angle(estimate: Tensor, truth: Tensor) -> float:
+    """Angle in degrees of the rotation between two ``(3, 3)`` rotations (atan2: precise for small angles)."""
+    relative = estimate.double().T @ truth.double()
+    skew = relative - relative.T
+    sin = float(torch.stack([skew[2, 1], skew[0, 2], skew[1, 0]]).norm()) / 2.0
+    return math.degrees(math.atan2(sin, (float(relative.trace()) - 1.0) / 2.0))
+
+
+# ---------------------------------------------------------------------------------------------------------------------
+# tracking
+# ---------------------------------------------------------------------------------------------------------------------
+class TimedPyramid(nn.Module):
+    """A pyramid module that records the wall time of every call (after synchronising the device)."""
+
+    def __init__(self, inner: nn.Module) -> None:
+        super().__init__()
+        self.inner = inner
+        self.seconds: list[float] = []
+
+    def forward(self, images: Tensor) -> list:
+        """The inner pyramid's levels of ``images``; the call's time is appended to :attr:`seconds`."""
+        synchronize(images.device)
+        start = time.perf_counter()
+        levels = self.inner(images)
+        synchronize(images.device)
+        self.seconds.append(time.perf_counter() - start)
+        return levels
+
+
+class CroppedPyramid(nn.Module):
+    """A pyramid whose levels lose ``crop`` level pixels on every side, geometry kept exact (the offsets move).
+
+    Convolution features near an image's edge depend on the zero padding, not only on the scene, so they differ
+    between two views of the same scene; cropping them keeps only features that move with the scene.
+    """
+
+    def __init__(self, inner: nn.Module, crop: int) -> None:
+        super().__init__()
+        self.inner = inner
+        self.crop = crop
+
+    def forward(self, images: Tensor) -> list[PyramidLevel]:
+        """The inner pyramid's levels of ``images``, cropped."""
+        k = self.crop
+        levels = as_levels(self.inner(images), images.shape[-2], images.shape[-1])
+        return [
+            PyramidLevel(
+                level.features[..., k:-k, k:-k],
+                level.stride,
+                (level.offset[0] + k * level.stride[0], level.offset[1] + k * level.stride[1]),
+                level.name,
+            )
+            for level in levels
+        ]
+
+
+def make_pyramid(name: str, args: argparse.Namespace) -> nn.Module:
+    """The pyramid module of a method name: ``rgb`` (5 levels) or ``vgg16`` (hed weights, ``--vgg-levels``,
+    cropped by ``--vgg-crop`` level pixels)."""
+    if name == "rgb":
+        return ImagePyramid(mode="rgb")
+    if name == "vgg16":
+        pyramid = VGG16Pyramid(levels=[level.strip() for level in args.vgg_levels.split(",")], weights="hed")
+        return CroppedPyramid(pyramid, args.vgg_crop) if args.vgg_crop > 0 else pyramid
+    raise ValueError(f"unknown pyramid {name!r}: choose rgb or vgg16")
+
+
+def method_label(name: str, args: argparse.Namespace) -> str:
+    """The pyramid's name with its non-default settings."""
+    label = name
+    if name == "vgg16" and args.vgg_levels != DEFAULT_VGG_LEVELS:
+        label += " " + args.vgg_levels.replace("relu", "")
+    if name == "vgg16" and args.vgg_crop > 0:
+        label += f" crop {args.vgg_crop}"
+    if args.min_quality is not None:
+        label += f" q>={args.min_quality:g}"
+    return label
+
+
+@dataclass
+class Track:
+    """One tracking run: per-frame records and timings."""
+
+    method: str
+    lighting: str
+    errors: list[float] = field(default_factory=list)
+    tracked: list[bool] = field(default_factory=list)
+    keyframe: list[bool] = field(default_factory=list)
+    quality: list[float] = field(default_factory=list)
+    attempts: list[int] = field(default_factory=list)
+    status: list[str] = field(default_factory=list)
+    frame_seconds: list[float] = field(default_factory=list)
+    feature_seconds: list[float] = field(default_factory=list)
+
+
+def track(method: str, sequence: Sequence, lighting: str, args: argparse.Namespace, frames: int | None = None) -> Track:
+    """Track the first ``frames`` frames (all by default) with a fresh tracker; time each frame and its features."""
+    device = torch.device(args.device)
+    pyramid = TimedPyramid(make_pyramid(method, args))
+    options = {} if args.min_quality is None else {"min_quality": args.min_quality}
+    tracker = RotationTracker(pyramid=pyramid, K=sequence.K, device=device, **options)
+    run = Track(method_label(method, args), lighting)
+    count = sequence.frames.shape[0] if frames is None else frames
+    bar = tqdm(range(count), desc=f"{method}, {lighting} lighting", unit="frame", leave=False)
+    for index in bar:
+        frame = sequence.frames[index : index + 1].to(device)
+        calls = len(pyramid.seconds)
+        synchronize(device)
+        start = time.perf_counter()
+        result = tracker.track(frame)
+        synchronize(device)
+        run.frame_seconds.append(time.perf_counter() - start)
+        run.feature_seconds.append(sum(pyramid.seconds[calls:]))
+        run.errors.append(rotation_angle(result.rotation.cpu(), sequence.truth[index]))
+        run.tracked.append(bool(result.tracked))
+        run.keyframe.append(bool(result.keyframe))
+        run.quality.append(float(result.quality))
+        run.attempts.append(int(result.attempts))
+        run.status.append(Status(int(result.status)).name if int(result.status) >= 0 else "NONE")
+        bar.set_postfix(error=f"{run.errors[-1]:.2f}", lost=run.tracked.count(False), refresh=False)
+    bar.close()
+    return run
+
+
+def summary_row(run: Track) -> list[object]:
+    """The part-1 table row of a run."""
+    lost = [i for i, ok in enumerate(run.tracked) if not ok]
+    tracked_errors = [e for e, ok in zip(run.errors, run.tracked, strict=True) if ok]
+    return [
+        run.method,
+        run.lighting,
+        len(run.errors),
+        len(run.errors) - len(lost),
+        len(lost),
+        lost[0] if lost else "-",
+        sum(run.keyframe),
+        statistics.median(tracked_errors) if tracked_errors else math.nan,
+        max(tracked_errors) if tracked_errors else math.nan,
+        run.errors[-1],
+        "met" if run.errors[-1] < 0.5 else "missed",
+    ]
+
+
+# ---------------------------------------------------------------------------------------------------------------------
+# figure
+# ---------------------------------------------------------------------------------------------------------------------
+def save_plot(runs: list[Track], path: Path, title: str) -> None:
+    """Error against frame index, one panel per lighting, one line per method; lost frames marked with x."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    lightings = list(dict.fromkeys(run.lighting for run in runs))
+    figure, axes = plt.subplots(1, len(lightings), figsize=(4.2 * len(lightings), 3.0), squeeze=False, sharey=True)
+    colours = {"rgb": "tab:red", "vgg16": "tab:blue"}
+    for axis, lighting in zip(axes[0], lightings, strict=True):
+        for run in (r for r in runs if r.lighting == lighting):
+            colour = colours.get(run.method.split()[0], "gray")
+            errors = [max(e, 1e-3) for e in run.errors]
+            axis.plot(range(len(errors)), errors, color=colour, linewidth=1.2, label=run.method)
+            lost = [i for i, ok in enumerate(run.tracked) if not ok]
+            axis.scatter(lost, [errors[i] for i in lost], marker="x", s=12, color=colour, linewidths=0.8)
+            keys = [i for i, key in enumerate(run.keyframe) if key]
+            axis.scatter(keys, [errors[i] for i in keys], marker="o", s=14, facecolors="none", edgecolors=colour)
+        axis.axhline(0.5, color="black", linewidth=0.6, linestyle="--")
+        axis.set_yscale("log")
+        axis.set_xlabel("frame", fontsize=8)
+        axis.set_title(f"{lighting} lighting", fontsize=9)
+        axis.tick_params(labelsize=7)
+        axis.grid(True, which="major", alpha=0.3)
+        axis.legend(fontsize=7)
+    axes[0][0].set_ylabel("rotation error (degrees)", fontsize=8)
+    figure.suptitle(title + "  (o keyframe, x lost, dashed 0.5 degree; errors below 0.001 drawn at 0.001)", fontsize=8)
+    figure.tight_layout()
+    figure.savefig(path, dpi=80)
+    plt.close(figure)
+
+
+# ---------------------------------------------------------------------------------------------------------------------
+# parts
+# ---------------------------------------------------------------------------------------------------------------------
+def tracker_settings(args: argparse.Namespace) -> str:
+    """The RotationTracker settings in use, from its signature's defaults and the options."""
+    defaults = {p.name: p.default for p in inspect.signature(RotationTracker).parameters.values()}
+    quality = defaults["min_quality"] if args.min_quality is None else args.min_quality
+    return (
+        f"RotationTracker: {defaults['iterations']} iterations per level, keyframe_overlap "
+        f"{defaults['keyframe_overlap']:g}, min_overlap {defaults['min_overlap']:g}, min_quality {quality:g} "
+        f"(quality_source {defaults['quality_source']!r}, level {defaults['quality_level']}), require_convergence "
+        f"{defaults['require_convergence']}, {defaults['motion_model']} prediction."
+    )
+
+
+def frame_cell(run: Track, index: int) -> str:
+    """One cell of the per-frame table: the error, and for a lost frame its quality and LK status."""
+    if run.tracked[index]:
+        return f"{run.errors[index]:.3f}"
+    status = STATUS_SHORT.get(run.status[index], run.status[index].lower())
+    return f"{run.errors[index]:.3f} lost q {run.quality[index]:.2f} {status}"
+
+
+def part_truth(args: argparse.Namespace, sources: Tensor, names: list[str], report: Report) -> list[Track]:
+    """Part 1: every pyramid under every lighting."""
+    runs, sequences = [], {}
+    for lighting in args.lighting:
+        sequences[lighting] = sequence = render(args, sources, names, lighting)
+        for method in args.pyramids:
+            runs.append(track(method, sequence, lighting, args))
+    sequence = next(iter(sequences.values()))
+    report.line(
+        f"Scene webcam/{args.scene}: {len(names)} source frames {sources.shape[-1]}x{sources.shape[-2]} "
+        f"(focal {args.source_focal:g} px); {args.frames} frames {SIZE[1]}x{SIZE[0]}, fov {FOV:g} degrees (focal "
+        f"{float(sequence.K[0, 0]):.1f} px), pan {args.pan:g} degrees ({args.pan / (args.frames - 1):.2f} per frame), "
+        f"tilt +-{args.tilt:g} degrees; smallest fraction of a frame inside the source: {sequence.valid_fraction:.3f}."
+    )
+    report.table(
+        "Part 1: rotation tracking against ground truth (errors in degrees; median and max over tracked frames; "
+        "final: last frame, as reported; target: final < 0.5)",
+        [
+            "pyramid",
+            "lighting",
+            "frames",
+            "tracked",
+            "lost",
+            "first lost",
+            "keyframes",
+            "median",
+            "max",
+            "final",
+            "target",
+        ],
+        [summary_row(run) for run in runs],
+    )
+    report.note(
+        "sweep lighting blends, in order: " + ", ".join(sequences.get("sweep", sequence).sources),
+        f"pyramids: rgb = ImagePyramid(mode='rgb'), 5 levels; vgg16 = VGG16Pyramid(levels={args.vgg_levels}, "
+        "weights='hed'), raw activations"
+        + (f", {args.vgg_crop} level pixels cropped on every side" if args.vgg_crop else "")
+        + ". "
+        + tracker_settings(args),
+    )
+    per_frame = [[index, *(frame_cell(run, index) for run in runs)] for index in range(len(runs[0].errors))]
+    report.table(
+        "Part 1: error per frame (degrees; 'lost': the tracker reported the frame lost, with the quality and the LK "
+        "status of its best attempt: conv = converged, max = iteration cap, left = left the image)",
+        ["frame", *(f"{run.method} {run.lighting}" for run in runs)],
+        per_frame,
+    )
+    if args.plot is not None:
+        save_plot(runs, args.plot, f"webcam/{args.scene}, {args.frames} frames, pan {args.pan:g} deg")
+        report.line(f"figure: {args.plot}")
+    return runs
+
+
+def part_speed(args: argparse.Namespace, sources: Tensor, names: list[str], report: Report) -> list[dict]:
+    """Part 2: frames per second with and without feature extraction, and the pyramid alone."""
+    sequence = render(args, sources, names, "constant")
+    frames = min(args.speed_frames, args.frames)
+    device = torch.device(args.device)
+    rows = []
+    for method in args.pyramids:
+        run = track(method, sequence, "constant", args, frames=frames)
+        timed = run.frame_seconds[1:]  # the first frame only starts the map
+        features = run.feature_seconds[1:]
+        rest = [total - feature for total, feature in zip(timed, features, strict=True)]
+        pyramid = make_pyramid(method, args).to(device).eval()
+        frame = sequence.frames[:1].to(device)
+        with torch.no_grad():
+            alone_ms, _ = time_call(lambda p=pyramid, f=frame: p(f), args.repeats, device, warmup=1)
+        total_ms, feature_ms, rest_ms = (statistics.median(v) * 1e3 for v in (timed, features, rest))
+        rows.append(
+            {
+                "method": run.method,
+                "frames": len(timed),
+                "tracked": sum(run.tracked[1:]),
+                "total_ms": total_ms,
+                "feature_ms": feature_ms,
+                "rest_ms": rest_ms,
+                "pyramid_alone_ms": alone_ms,
+                "fps": 1e3 / total_ms,
+                "fps_without_features": 1e3 / rest_ms,
+            }
+        )
+    report.table(
+        f"Part 2: tracker speed, {SIZE[1]}x{SIZE[0]} frames, {args.device}, {torch.get_num_threads()} threads "
+        f"(median over frames 2..{frames} of the constant-lighting sequence)",
+        [
+            "pyramid",
+            "frames",
+            "tracked",
+            "ms/frame",
+            "features ms",
+            "rest ms",
+            "pyramid alone ms",
+            "fps",
+            "fps w/o features",
+        ],
+        [
+            [
+                r["method"],
+                r["frames"],
+                r["tracked"],
+                r["total_ms"],
+                r["feature_ms"],
+                r["rest_ms"],
+                r["pyramid_alone_ms"],
+                r["fps"],
+                r["fps_without_features"],
+            ]
+            for r in rows
+        ],
+    )
+    report.note(
+        "features ms: the tracker's own pyramid calls on each frame (one per frame), timed by a wrapper; rest: "
+        "overlaps, alignment and checks. pyramid alone: one frame, median of --repeats calls after a warm-up.",
+        "The paper reports 15-20 fps on a 2017 GPU with the whole VGG pyramid.",
+    )
+    return rows
+
+
+# ---------------------------------------------------------------------------------------------------------------------
+# main
+# ---------------------------------------------------------------------------------------------------------------------
+def _names(text: str, allowed: tuple[str, ...]) -> list[str]:
+    names = [name.strip() for name in text.split(",") if name.strip()]
+    if not names or any(name not in allowed for name in names):
+        raise argparse.ArgumentTypeError(f"expected a comma-separated subset of {', '.join(allowed)}, got {text!r}")
+    return names
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    """The benchmark's options."""
+    parser = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=argparse.RawTextHelpFormatter
+    )
+    parser.add_argument("--scene", choices=tuple(SCENES), default="panorama", help="webcam scene of the sources")
+    parser.add_argument("--frames", type=int, default=40, help="frames of the sequence (default: 40)")
+    parser.add_argument("--pan", type=float, default=None, help="pan in degrees (default: 50 panorama, 40 courbevoie)")
+    parser.add_argument("--tilt", type=float, default=3.0, help="tilt amplitude in degrees (default: 3)")
+    parser.add_argument("--source-focal", type=float, default=None, help="focal length of the sources in pixels")
+    parser.add_argument("--pyramids", type=lambda s: _names(s, ("rgb", "vgg16")), default=["rgb", "vgg16"])
+    parser.add_argument("--vgg-levels", default=DEFAULT_VGG_LEVELS, help="VGG-16 levels (default: %(default)s)")
+    parser.add_argument(
+        "--lighting", type=lambda s: _names(s, ("constant", "sweep")), default=["constant", "sweep"], help="lightings"
+    )
+    parser.add_argument("--sources", type=int, default=None, help="use this many source frames, spread evenly")
+    parser.add_argument("--min-quality", type=float, default=None, help="RotationTracker min_quality (default: its)")
+    parser.add_argument("--vgg-crop", type=int, default=0, help="crop VGG-16 levels by this many level pixels")
+    parser.add_argument("--speed-frames", type=int, default=20, help="frames timed in part 2 (default: 20)")
+    parser.add_argument("--repeats", type=int, default=5, help="timed calls of the pyramid alone (default: 5)")
+    parser.add_argument("--device", choices=("cpu", "cuda"), default="cpu", help="device (default: cpu)")
+    parser.add_argument("--threads", type=int, default=None, help="torch.set_num_threads (default: torch's)")
+    parser.add_argument("--plot", type=Path, default=None, help="write the error-per-frame figure to this PNG")
+    parser.add_argument("--json", type=Path, default=None, help="write every measured number to this JSON file")
+    parser.add_argument("--markdown", type=Path, default=None, help="write the printed tables to this Markdown file")
+    parser.add_argument("--only", choices=("truth", "speed"), default=None, help="run one part only")
+    args = parser.parse_args(argv)
+    default_pan, default_focal = SCENES[args.scene]
+    args.pan = default_pan if args.pan is None else args.pan
+    args.source_focal = default_focal if args.source_focal is None else args.source_focal
+    if args.frames < 2 or args.speed_frames < 2:
+        parser.error("--frames and --speed-frames must be >= 2")
+    if args.sources is not None and args.sources < 1:
+        parser.error("--sources must be >= 1")
+    return args
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the benchmark and print its tables; returns the exit status."""
+    args = parse_args(argv)
+    scene = DATA_ROOT / "webcam" / args.scene
+    if not scene.is_dir():
+        print(f"SKIPPED: webcam scene not found under {scene.resolve()} (the shared data folder is absent)")
+        return 0
+    if args.device == "cuda" and not torch.cuda.is_available():
+        print("SKIPPED: --device cuda requested but torch.cuda.is_available() is False")
+        return 0
+    if args.threads is not None:
+        torch.set_num_threads(args.threads)
+    started = time.perf_counter()
+    load = os.getloadavg()
+    report = Report()
+    report.heading("kornia_lk mosaic benchmark: rotation tracking")
+    report.note(
+        f"kornia_lk {kornia_lk.__version__}, torch {torch.__version__}, python {platform.python_version()}",
+        f"device {args.device}, {os.cpu_count()} CPU cores, torch threads {torch.get_num_threads()}, load average "
+        f"at start {load[0]:.2f} / {load[1]:.2f} / {load[2]:.2f} (1 / 5 / 15 min)",
+    )
+    sources, names = load_sources(args.scene, args.sources)
+    output: dict = {"settings": {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()}}
+    try:
+        with torch.no_grad():
+            if args.only in (None, "truth"):
+                output["truth"] = [run.__dict__ for run in part_truth(args, sources, names, report)]
+            if args.only in (None, "speed"):
+                output["speed"] = part_speed(args, sources, names, report)
+    except KeyboardInterrupt:
+        print("interrupted: the tables printed above are complete; no JSON or Markdown written", file=sys.stderr)
+        return 130
+    end_load = os.getloadavg()
+    output["seconds"] = time.perf_counter() - started
+    report.line(f"total {output['seconds']:.0f} s; load average at end {end_load[0]:.2f} / {end_load[1]:.2f}")
+    if args.json is not None:
+        args.json.write_text(json.dumps(output, indent=1))
+        print(f"wrote {args.json}")
+    if args.markdown is not None:
+        report.write_markdown(args.markdown)
+        print(f"wrote {args.markdown}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,251 @@
+"""Example: spherical panoramas of real image sequences with :class:`kornia_lk.mosaic.RotationTracker`.
+
+The sequences come from ``../shared/data/panoramas`` and have no calibration, so the horizontal field of view is
+searched: the sequence is tracked once per candidate field of view (``--fovs``, then ``--refine`` degrees either
+side of the best), and the candidate that tracks the most frames wins, ties broken by the mean quality of the
+tracked frames (the tracker's normalised cross-correlation of image gradients after the warp, which drops when
+the rotation warp ``K R K^-1`` does not fit the images, as it does with a wrong ``K``). A field of view is an
+angle, so it does not depend on the image scale: the Adobe sequences (gray, downscaled 0.25x, see their
+``NOTE_SCALE.txt``) need no correction, and the weir photographs are downscaled to ``--max-side`` pixels first.
+
+Every tracked frame of the winning run is projected onto an equirectangular panorama and feather-blended
+(:func:`kornia_lk.mosaic.render_panorama`). Writes ``OUT/<name>.png`` (``<name>_vgg16.png`` with ``--pyramid vgg16``)
+and ``OUT/<name>_poses.json`` (the field-of-view search, ``K``, and per frame the file, world-from-camera rotation,
+keyframe and tracked flags, cost and quality), and prints a table.
+
+Run: ``python examples/mosaic_panorama.py [--sequences halfdome,goldengate,weir] [--pyramid rgb|vgg16]
+[--fovs 30,40,50,60,70,80] [--refine 5] [--fov DEG] [--max-side 480] [--keyframe-overlap 0.9] [--out out/mosaic]
+[--threads N]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from PIL import Image
+from torch import Tensor
+from tqdm import tqdm
+
+from kornia_lk.io import load_image
+from kornia_lk.mosaic import RotationTracker, TrackedFrame, render_panorama
+from kornia_lk.mosaic.command import DEFAULT_VGG_LEVELS, frame_size
+from kornia_lk.pyramids import VGG16Pyramid
+
+__all__ = ["SEQUENCES", "FovTrial", "Sequence", "load_frames", "main", "search_fov", "track"]
+
+PANORAMAS = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "panoramas"
+
+
+class Sequence(NamedTuple):
+    """An image sequence under ``../shared/data/panoramas``: folder, file pattern (sorted order), whether its
+    frames are large (downscaled to ``--max-side``) and what it is."""
+
+    folder: str
+    pattern: str
+    large: bool
+    note: str
+
+
+SEQUENCES = {
+    "halfdome": Sequence("adobe_lowres/halfdome", "halfdome-*.png", False, "14 gray frames 256x171 (0.25x)"),
+    "goldengate": Sequence("adobe_lowres/goldengate", "goldengate-*.png", False, "6 gray frames 150x225 (0.25x)"),
+    "weir": Sequence("openstitching", "weir_*.jpg", True, "3 colour photographs 1333x750, hand-held"),
+}
+
+
+class FovTrial(NamedTuple):
+    """One tracking run at one field of view."""
+
+    fov: float
+    frames: list[TrackedFrame]
+    tracker: RotationTracker
+    seconds: float
+
+    @property
+    def tracked(self) -> int:
+        """Frames tracked (the first included)."""
+        return sum(frame.tracked for frame in self.frames)
+
+    @property
+    def quality(self) -> float:
+        """Mean quality of the tracked frames after the first (0 when none)."""
+        scores = [frame.quality for frame in self.frames[1:] if frame.tracked]
+        return sum(scores) / len(scores) if scores else 0.0
+
+
+def load_frames(sequence: Sequence, max_side: int | None) -> tuple[list[Path], Tensor]:
+    """The sequence's files and frames ``(N, 3, H, W)`` (gray read as RGB), downscaled to ``max_side``."""
+    paths = sorted((PANORAMAS / sequence.folder).glob(sequence.pattern))
+    frames = torch.cat([load_image(path) for path in paths])
+    size = frame_size(*frames.shape[-2:], max_side)
+    if size != tuple(frames.shape[-2:]):
+        frames = F.interpolate(frames, size=size, mode="bilinear", align_corners=False, antialias=True).clamp(0, 1)
+    return paths, frames
+
+
+def _pyramid(name: str) -> str | torch.nn.Module:
+    if name == "vgg16":
+        return VGG16Pyramid(levels=DEFAULT_VGG_LEVELS.split(","), weights="hed")
+    return name
+
+
+def track(frames: Tensor, fov: float, args: argparse.Namespace, label: str) -> FovTrial:
+    """Track ``frames`` with a fresh tracker at horizontal field of view ``fov`` degrees."""
+    tracker = RotationTracker(pyramid=_pyramid(args.pyramid), fov=fov, keyframe_overlap=args.keyframe_overlap)
+    start = time.perf_counter()
+    results = tracker.track_sequence(list(frames[:, None]), progress=False)
+    tqdm.write(
+        f"  {label}: fov {fov:5.1f}  tracked {sum(r.tracked for r in results)}/{len(results)}  "
+        f"keyframes {len(tracker.keyframes)}"
+    )
+    return FovTrial(fov, results, tracker, time.perf_counter() - start)
+
+
+def search_fov(frames: Tensor, args: argparse.Namespace, label: str) -> list[FovTrial]:
+    """Track at every candidate of ``--fovs``, then ``--refine`` degrees either side of the best (or at ``--fov``
+    only); the best trial first."""
+    fovs, refine = ([args.fov], 0.0) if args.fov is not None else (args.fovs, args.refine)
+    trials = [track(frames, fov, args, label) for fov in tqdm(fovs, desc=f"{label}: fov", unit="fov", leave=False)]
+    best = max(trials, key=lambda trial: (trial.tracked, trial.quality))
+    if refine > 0:
+        tried = {trial.fov for trial in trials}
+        extra = [fov for fov in (best.fov - refine, best.fov + refine) if 0 < fov < 180 and fov not in tried]
+        trials += [track(frames, fov, args, label) for fov in extra]
+    return sorted(trials, key=lambda trial: (trial.tracked, trial.quality), reverse=True)
+
+
+def _save_png(path: Path, image: Tensor) -> None:
+    array = (image.clamp(0, 1).permute(1, 2, 0).cpu().double().numpy() * 255.0).round().astype(np.uint8)
+    Image.fromarray(array).save(path)
+
+
+def _poses(paths: list[Path], trials: list[FovTrial], pyramid: str) -> dict[str, Any]:
+    best = trials[0]
+    return {
+        "convention": "rotation: 3x3 world-from-camera (camera rays to world rays), world = the first frame",
+        "pyramid": pyramid,
+        "fov": best.fov,
+        "K": best.tracker.K.double().cpu().tolist(),
+        "fov_search": [
+            {"fov": t.fov, "tracked": t.tracked, "mean_quality": t.quality, "seconds": t.seconds} for t in trials
+        ],
+        "frames": [
+            {
+                "file": path.name,
+                "rotation": frame.rotation.double().cpu().tolist(),
+                "keyframe": frame.keyframe,
+                "tracked": frame.tracked,
+                "cost": frame.cost if math.isfinite(frame.cost) else None,
+                "quality": frame.quality,
+            }
+            for path, frame in zip(paths, best.frames, strict=True)
+        ],
+    }
+
+
+def build(name: str, args: argparse.Namespace) -> dict[str, Any]:
+    """Search the field of view of one sequence, render its panorama and write the files; returns a table row."""
+    sequence = SEQUENCES[name]
+    paths, frames = load_frames(sequence, args.max_side if sequence.large else None)
+    trials = search_fov(frames, args, name)
+    best = trials[0]
+    chosen = [i for i, frame in enumerate(best.frames) if frame.tracked]
+    rotations = torch.stack([best.frames[i].rotation for i in chosen])
+    with torch.no_grad():
+        panorama = render_panorama(frames[chosen], rotations.to(frames), best.tracker.K.to(frames))
+    suffix = "" if args.pyramid == "rgb" else f"_{args.pyramid}"
+    image_path, poses_path = args.out / f"{name}{suffix}.png", args.out / f"{name}{suffix}_poses.json"
+    _save_png(image_path, panorama.image)
+    poses_path.write_text(json.dumps(_poses(paths, trials, args.pyramid), indent=1) + "\n")
+    return {
+        "sequence": name,
+        "frames": len(best.frames),
+        "size": f"{frames.shape[-1]}x{frames.shape[-2]}",
+        "fov": best.fov,
+        "tracked": best.tracked,
+        "keyframes": len(best.tracker.keyframes),
+        "quality": best.quality,
+        "panorama": f"{panorama.size[1]}x{panorama.size[0]}",
+        "seconds": sum(trial.seconds for trial in trials),
+        "file": image_path,
+    }
+
+
+def _table(rows: list[dict[str, Any]]) -> str:
+    header = f"{'sequence':<11} {'frames':>6} {'size':>8} {'fov':>5} {'tracked':>7} {'keyfr.':>6} {'quality':>7}  "
+    header += f"{'panorama':>9} {'search s':>8}  file"
+    lines = [header, "-" * len(header)]
+    for r in rows:
+        lines.append(
+            f"{r['sequence']:<11} {r['frames']:>6} {r['size']:>8} {r['fov']:>5.1f} {r['tracked']:>7} "
+            f"{r['keyframes']:>6} {r['quality']:>7.3f}  {r['panorama']:>9} {r['seconds']:>8.1f}  {r['file']}"
+        )
+    return "\n".join(lines)
+
+
+def _floats(text: str) -> list[float]:
+    try:
+        values = [float(item) for item in text.split(",") if item.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated degrees, got {text!r}") from None
+    if not values or any(not 0 < v < 180 for v in values):
+        raise argparse.ArgumentTypeError(f"fields of view must be in (0, 180) degrees, got {text!r}")
+    return values
+
+
+def _sequences(text: str) -> list[str]:
+    names = [item.strip() for item in text.split(",") if item.strip()]
+    if not names or any(name not in SEQUENCES for name in names):
+        raise argparse.ArgumentTypeError(f"choose from {', '.join(SEQUENCES)} (comma-separated), got {text!r}")
+    return names
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Command line of the example; returns the exit status."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--sequences", type=_sequences, default=list(SEQUENCES), help="comma-separated sequences")
+    parser.add_argument("--pyramid", choices=("rgb", "vgg16"), default="rgb", help="features (default: rgb)")
+    parser.add_argument("--fovs", type=_floats, default=_floats("30,40,50,60,70,80"), help="candidate fovs")
+    parser.add_argument("--refine", type=float, default=5.0, help="also try the best fov +- this (default: 5)")
+    parser.add_argument("--fov", type=float, default=None, help="use this fov, no search")
+    parser.add_argument("--max-side", type=int, default=480, help="longest side of the weir photographs")
+    parser.add_argument(
+        "--keyframe-overlap",
+        type=float,
+        default=0.9,
+        help="RotationTracker keyframe_overlap (default: 0.9, every photograph of a sparse set becomes a keyframe)",
+    )
+    parser.add_argument("--out", type=Path, default=Path("out/mosaic"), help="output folder (default: out/mosaic)")
+    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
+    args = parser.parse_args(argv)
+    if args.fov is not None and not 0 < args.fov < 180:
+        parser.error(f"--fov must be in (0, 180) degrees, got {args.fov}")
+    if not PANORAMAS.is_dir():
+        print(f"error: {PANORAMAS.resolve()} not found: this example needs the shared data folder", file=sys.stderr)
+        return 1
+    if args.threads is not None:
+        torch.set_num_threads(args.threads)
+    args.out.mkdir(parents=True, exist_ok=True)
+    rows: list[dict[str, Any]] = []
+    try:
+        for name in args.sequences:
+            rows.append(build(name, args))
+    except KeyboardInterrupt:
+        written = ", ".join(str(row["file"]) for row in rows) or "none"
+        print(f"interrupted: panoramas written so far: {written}", file=sys.stderr)
+        return 130
+    print(_table(rows))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

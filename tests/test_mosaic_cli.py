@@ -1,0 +1,182 @@
+"""The ``kornia-lk mosaic`` command: a rendered sequence with known rotations through ``main``, and its errors."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from helpers import bundled_image
+from PIL import Image
+
+import kornia_lk.cli as cli
+import kornia_lk.mosaic as mosaic
+from kornia_lk.mosaic import pan_tilt_rotation, render_rotation_sequence
+from kornia_lk.mosaic.command import add_mosaic_parser
+from kornia_lk.warps import intrinsics_from_fov
+
+#: The sequence: frames of this size and field of view, panning and tilting in front of graf1.jpg.
+SIZE, FOV, FRAMES = (96, 96), 40.0, 12
+PAN, TILT = math.radians(24.0), math.radians(2.0)
+FRAME_KEYS = {"file", "index", "rotation", "keyframe", "tracked", "cost", "keyframe_index", "overlap", "quality"}
+
+
+def _subcommands(parser: argparse.ArgumentParser) -> set[str]:
+    actions = [action for action in parser._actions if isinstance(action, argparse._SubParsersAction)]
+    return set(actions[0].choices) if actions else set()
+
+
+@pytest.fixture
+def main(monkeypatch):
+    """``kornia_lk.cli.main`` with ``mosaic`` registered: as it is once ``build_parser`` adds it, else added here."""
+    if "mosaic" not in _subcommands(cli.build_parser()):
+        add_basin = cli._add_basin_parser
+
+        def add_basin_and_mosaic(subparsers: argparse._SubParsersAction) -> None:
+            add_basin(subparsers)
+            add_mosaic_parser(subparsers)
+
+        monkeypatch.setattr(cli, "_add_basin_parser", add_basin_and_mosaic)
+    return cli.main
+
+
+def _save(path: Path, image: torch.Tensor) -> str:
+    array = (image.clamp(0, 1).permute(1, 2, 0).double().numpy() * 255.0).round().astype(np.uint8)
+    Image.fromarray(array).save(path)
+    return str(path)
+
+
+def _angle_degrees(a: torch.Tensor, b: torch.Tensor) -> float:
+    """Angle of the rotation between ``a`` and ``b`` (3, 3), by atan2: precise for small angles."""
+    relative = a.T @ b
+    skew = relative - relative.T
+    sin = float(torch.stack([skew[2, 1], skew[0, 2], skew[1, 0]]).norm()) / 2.0
+    return math.degrees(math.atan2(sin, (float(relative.trace()) - 1.0) / 2.0))
+
+
+@pytest.fixture(scope="module")
+def sequence(tmp_path_factory) -> dict:
+    """Frames of a camera turning in front of graf1.jpg, saved as PNG, and their true rotations (first = world)."""
+    source = bundled_image("graf1.jpg")
+    K_source = intrinsics_from_fov(100.0, *source.shape[-2:])
+    K = intrinsics_from_fov(FOV, *SIZE)
+    steps = torch.linspace(0.0, 1.0, FRAMES)
+    rotations = pan_tilt_rotation(PAN * (steps - 0.5), TILT * torch.sin(math.pi * steps))
+    frames, rotations, valid = render_rotation_sequence(source, K_source, K, rotations, SIZE, return_valid=True)
+    assert bool(valid.all()), "every frame must see the source image only"
+    folder = tmp_path_factory.mktemp("frames")
+    paths = [_save(folder / f"frame_{t:02d}.png", frame) for t, frame in enumerate(frames)]
+    truth = rotations[0].T.double() @ rotations.double()  # world = the first camera
+    return {"paths": paths, "truth": truth, "K": K.double(), "folder": folder}
+
+
+def test_mosaic_writes_panorama_and_poses(main, sequence, tmp_path, capsys):
+    pano, poses = tmp_path / "pano.png", tmp_path / "poses.json"
+    argv = ["mosaic", *sequence["paths"], "--fov", str(FOV), "--out", str(pano), "--poses", str(poses)]
+    assert main(argv) == 0
+    stdout = capsys.readouterr().out
+    assert f"frames: {FRAMES}" in stdout and "lost: 0" in stdout and "frames/s" in stdout
+
+    width, height = Image.open(pano).size
+    assert SIZE[1] + 10 < width < 3 * SIZE[1] and SIZE[0] <= height < 2 * SIZE[0]
+    document = json.loads(poses.read_text())
+    assert torch.allclose(torch.tensor(document["K"], dtype=torch.float64), sequence["K"])
+    assert document["size"] == list(SIZE) and document["panorama"]["size"] == [height, width]
+    frames = document["frames"]
+    assert [entry["file"] for entry in frames] == sequence["paths"]
+    assert all(FRAME_KEYS <= set(entry) for entry in frames)
+    assert all(entry["tracked"] for entry in frames) and frames[0]["keyframe"]
+    assert len(document["keyframes"]) >= 2, "the pan must add keyframes"
+    assert document["keyframes"] == [entry["index"] for entry in frames if entry["keyframe"]]
+    errors = [
+        _angle_degrees(torch.tensor(entry["rotation"], dtype=torch.float64), truth)
+        for entry, truth in zip(frames, sequence["truth"], strict=True)
+    ]
+    assert max(errors) < 0.2, f"rotation errors (degrees): {[round(e, 3) for e in errors]}"
+    assert not list(tmp_path.glob(".*.tmp"))
+
+
+def test_intrinsics_file_with_downscaling(main, sequence, tmp_path):
+    K_file = tmp_path / "K.txt"
+    np.savetxt(K_file, sequence["K"].numpy())
+    pano, poses = tmp_path / "pano.jpg", tmp_path / "poses.json"
+    argv = ["mosaic", *sequence["paths"][:4], "--K", str(K_file), "--size", "64", "--out", str(pano)]
+    assert main([*argv, "--poses", str(poses), "--keyframes-only", "--pano-width", "150"]) == 0
+    document = json.loads(poses.read_text())
+    assert document["size"] == [64, 64] and document["input_size"] == list(SIZE)
+    assert torch.allclose(torch.tensor(document["K"], dtype=torch.float64), intrinsics_from_fov(FOV, 64, 64).double())
+    assert Image.open(pano).size[0] == 150
+    errors = [
+        _angle_degrees(torch.tensor(entry["rotation"], dtype=torch.float64), truth)
+        for entry, truth in zip(document["frames"], sequence["truth"], strict=False)
+    ]
+    assert max(errors) < 0.3, f"rotation errors (degrees) at 64x64: {[round(e, 3) for e in errors]}"
+
+
+def test_interrupt_keeps_the_frames_tracked(main, sequence, tmp_path, monkeypatch, capsys):
+    real, calls = mosaic.RotationTracker.track, []
+
+    def interrupt_third(self, frame):
+        calls.append(1)
+        if len(calls) == 3:
+            raise KeyboardInterrupt
+        return real(self, frame)
+
+    monkeypatch.setattr(mosaic.RotationTracker, "track", interrupt_third)
+    pano, poses = tmp_path / "pano.png", tmp_path / "poses.json"
+    argv = ["mosaic", *sequence["paths"], "--fov", str(FOV), "--out", str(pano), "--poses", str(poses)]
+    assert main(argv) == 130
+    err = capsys.readouterr().err.strip().splitlines()
+    assert f"interrupted after 2 of {FRAMES} frames" in err[-1] and str(poses) in err[-1]
+    assert [entry["index"] for entry in json.loads(poses.read_text())["frames"]] == [0, 1]
+    assert not pano.exists() and not list(tmp_path.glob(".*.tmp"))
+
+
+@pytest.fixture(scope="module")
+def bad_inputs(sequence) -> dict:
+    folder = sequence["folder"]
+    np.savetxt(folder / "K_2x2.txt", np.eye(2))
+    np.savetxt(folder / "K_row.txt", np.array([[100.0, 0, 47.5], [0, 100.0, 47.5], [0, 1.0, 1.0]]))
+    _save(folder / "small.png", torch.rand(3, 48, 64))
+    (folder / "text.png").write_text("not an image")
+    return {"frame": sequence["paths"][0], "folder": folder}
+
+
+@pytest.mark.parametrize(
+    ("extra", "word"),
+    [
+        (["{frame}", "missing.png", "--fov", "40"], "missing.png"),
+        (["{frame}", "{folder}/text.png", "--fov", "40"], "cannot read image"),
+        (["{frame}", "{folder}/small.png", "--fov", "40"], "same size"),
+        (["{frame}", "--K", "{folder}/K_2x2.txt"], "3x3"),
+        (["{frame}", "--K", "{folder}/K_row.txt"], "last row"),
+        (["{frame}", "--K", "missing_K.txt"], "--K"),
+        (["{frame}"], "--fov"),
+        (["{frame}", "--fov", "200"], "field of view"),
+        (["{frame}", "--fov", "40", "--K", "{folder}/K_2x2.txt"], "not allowed"),
+        (["--fov", "40"], "FRAMES"),
+        (["{frame}", "--fov", "40", "--pyramid", "hog"], "--pyramid"),
+        (["{frame}", "--fov", "40", "--keyframe-overlap", "1.5"], "--keyframe-overlap"),
+        (["{frame}", "--fov", "40", "--poses", "no_dir/poses.json"], "--poses"),
+        (["{frame}", "--fov", "40", "--pyramid", "vgg16", "--weights", "missing.pt"], "--weights"),
+    ],
+)
+def test_bad_input_is_one_line_and_exit_2(main, bad_inputs, extra, word, tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    argv = ["mosaic", *(item.format(**bad_inputs) for item in extra), "--out", "pano.png"]
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and word in err[0], err
+    assert not (tmp_path / "pano.png").exists()
+
+
+@pytest.mark.parametrize(("out", "word"), [("no_dir/pano.png", "does not exist"), ("pano.xyz", "extension")])
+def test_bad_output_path(main, bad_inputs, out, word, tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    assert main(["mosaic", bad_inputs["frame"], "--fov", "40", "--out", out]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--out" in err[0] and word in err[0], err
