@@ -224,6 +224,7 @@ def main(argv: list[str] | None = None) -> int:
         f"{args.iterations} iterations, stall {args.stall}"
     ]
     if args.report_only:
+        lines = ["Settings of each study: see its basins.json (`settings`)."]
         jobs = [(name, lambda bar, n=name: json.loads((args.out / n / "basins.json").read_text())) for name, _ in jobs]
         jobs = [(name, job) for name, job in jobs if (args.out / name / "basins.json").is_file()]
     bar = tqdm(total=len(jobs), desc="studies", unit="study")
