@@ -305,9 +305,11 @@ class LevelSolver:
         delta = delta.masked_fill(degenerate[:, None], 0.0)
         return delta, degenerate
 
-    def _step_size(self, delta: Tensor) -> Tensor:
-        """Largest displacement, in level pixels, of the level's corners under the update ``W(dp)``."""
-        moved = apply_matrix(self.active_warp.matrix(delta), self.corners) - self.corners
+    def _step_size(self, delta: Tensor, start: Tensor | None = None) -> Tensor:
+        """Largest displacement, in level pixels, of the level's corners under the update ``W(dp)``, or between the
+        warps ``start`` and ``delta`` when ``start`` is given."""
+        origin = self.corners if start is None else apply_matrix(self.active_warp.matrix(start), self.corners)
+        moved = apply_matrix(self.active_warp.matrix(delta), self.corners) - origin
         return (moved * self.half_tensor).norm(dim=-1).amax(dim=-1)
 
     # -- the loop -------------------------------------------------------------------------------------------------
@@ -357,10 +359,7 @@ class LevelSolver:
 
     def _stall(self, s: dict[str, Tensor]) -> dict[str, Tensor]:
         """Stop running samples whose accepted warp moved at most ``stall_tol`` level pixels since the anchor."""
-        moved = apply_matrix(self.active_warp.matrix(s["accepted"]), self.corners) - apply_matrix(
-            self.active_warp.matrix(s["anchor"]), self.corners
-        )
-        stalled = ((moved * self.half_tensor).norm(dim=-1).amax(dim=-1) <= self.options.stall_tol) & ~s["done"]
+        stalled = (self._step_size(s["accepted"], s["anchor"]) <= self.options.stall_tol) & ~s["done"]
         status = s["status"].masked_fill(stalled, int(Status.STALLED))
         return {**s, "status": status, "done": s["done"] | stalled, "anchor": s["accepted"]}
 
