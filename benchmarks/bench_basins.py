@@ -34,7 +34,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from bench_lighting import resize
+import torch.nn.functional as F
 from torch import Tensor
 from tqdm import tqdm
 
@@ -68,6 +68,10 @@ def frame_labels() -> dict[str, str]:
         "bikes1": "bikes 1",
         "bikes6": "bikes 6",
     }
+
+
+def resize(image: Tensor, height: int, width: int) -> Tensor:
+    return F.interpolate(image, size=(height, width), mode="bilinear", antialias=True).clamp(0, 1)
 
 
 def webcam_frames(scene: str) -> dict[str, Tensor]:
