@@ -155,6 +155,7 @@ def merge_ecc(document: dict, ecc: dict | None) -> dict:
 def timing_lines(name: str, document: dict, seconds: float) -> list[str]:
     parts = [
         f"{method} {t['features_s']:.1f} s features + {t['basins_s']:.0f} s basins"
+        + (f" (CPU {t['features_cpu_s']:.1f} + {t['basins_cpu_s']:.0f} s)" if "basins_cpu_s" in t else "")
         for method, t in document.get("timing", {}).items()
     ]
     return [f"- {name}: {seconds / 60:.1f} min in all ({'; '.join(parts)})"]

@@ -3,8 +3,8 @@
 Usage::
 
     .venv/bin/python benchmarks/bench_mosaic.py [--scene panorama|courbevoie] [--frames 40] [--pan 50] [--tilt 3]
-                                                [--pyramids rgb,vgg16] [--vgg-levels relu3_3,relu4_3,relu5_3]
-                                                [--lighting constant,sweep] [--speed-frames 20] [--threads T]
+                                                [--pyramids rgb,vgg16] [--vgg-levels relu2_2,relu3_3,relu4_3,relu5_3]
+                                                [--lighting constant,sweep,relight] [--speed-frames 20] [--threads T]
                                                 [--plot FILE] [--json FILE] [--markdown FILE] [--only truth|speed]
 
 Part 1 (ground truth): a virtual pinhole camera (224x224, 60 degree horizontal field of view) turns in place in
@@ -14,7 +14,10 @@ tilting up and down by ``--tilt`` degrees (one sine period), over ``--frames`` f
 is a frame of the scene seen by a pinhole camera at the same centre (focal length ``--source-focal`` pixels,
 principal point at its centre). With ``sweep`` lighting the frames blend the scene's frames taken at different
 hours and days, in file-name (date) order, linearly along the sequence (the first frame shows the first, the last
-frame the last); ``constant`` lighting shows the first only, which separates drift from lighting failures. Each
+frame the last); ``constant`` lighting shows the first only, which separates drift from lighting failures;
+``relight`` shows the first only under :func:`kornia_lk.mosaic.relight` growing from none to its strongest along the
+sequence (darker, warmer, a shadow in one corner): a lighting change without the few pixels that the webcam itself
+moves between its frames, which limit how well ``sweep`` can be scored. Each
 pyramid tracks the sequence with :class:`kornia_lk.mosaic.RotationTracker` (its defaults, intrinsics known) and is
 scored by the angle between its world-from-camera rotation and the truth (world = the first camera) on every frame;
 a lost frame is scored at the pose the tracker reports for it (the last tracked pose).
@@ -49,8 +52,9 @@ from tqdm import tqdm
 
 import kornia_lk
 from kornia_lk.io import load_image
-from kornia_lk.mosaic import RotationTracker, pan_tilt_rotation, render_rotation_sequence
-from kornia_lk.pyramids import ImagePyramid, PyramidLevel, VGG16Pyramid, as_levels
+from kornia_lk.mosaic import RotationTracker, pan_tilt_rotation, relight, render_rotation_sequence
+from kornia_lk.mosaic.tracker import CNN_BORDER_CROP, TRACKER_VGG16_LEVELS
+from kornia_lk.pyramids import ImagePyramid, VGG16Pyramid
 from kornia_lk.solver import Status
 from kornia_lk.warps import intrinsics_from_fov
 
@@ -58,7 +62,8 @@ DATA_ROOT = Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
 #: Scene folder under ``webcam`` -> (default pan in degrees, default source focal length in source pixels).
 SCENES = {"panorama": (50.0, 140.0), "courbevoie": (40.0, 200.0)}
 SIZE, FOV = (224, 224), 60.0
-DEFAULT_VGG_LEVELS = "relu3_3,relu4_3,relu5_3"
+LIGHTINGS = ("constant", "sweep", "relight")
+DEFAULT_VGG_LEVELS = ",".join(TRACKER_VGG16_LEVELS)
 STATUS_SHORT = {"CONVERGED": "conv", "MAX_ITERATIONS": "max", "LEFT_IMAGE": "left", "NONE": "-"}
 
 
@@ -104,7 +109,7 @@ def trajectory(frames: int, pan: float, tilt: float) -> Tensor:
 
 
 def render(args: argparse.Namespace, sources: Tensor, names: list[str], lighting: str) -> Sequence:
-    """The sequence of ``args`` under ``lighting`` (``"constant"`` or ``"sweep"``)."""
+    """The sequence of ``args`` under ``lighting`` (``"constant"``, ``"sweep"`` or ``"relight"``)."""
     count, _, height, width = sources.shape
     K_source = torch.tensor(
         [[args.source_focal, 0.0, (width - 1) / 2], [0.0, args.source_focal, (height - 1) / 2], [0.0, 0.0, 1.0]]
@@ -115,6 +120,8 @@ def render(args: argparse.Namespace, sources: Tensor, names: list[str], lighting
     frames, rotations, valid = render_rotation_sequence(
         sources, K_source, K, rotations, SIZE, lighting=light, return_valid=True
     )
+    if lighting == "relight":
+        frames = relight(frames, torch.linspace(0.0, 1.0, args.frames))
     truth = rotations[0].T.double() @ rotations.double()
     used = names if lighting == "sweep" else names[:1]
     return Sequence(frames, truth, light, used, float(valid.float().mean((1, 2, 3)).min()), K)
@@ -149,41 +156,12 @@ class TimedPyramid(nn.Module):
         return levels
 
 
-class CroppedPyramid(nn.Module):
-    """A pyramid whose levels lose ``crop`` level pixels on every side, geometry kept exact (the offsets move).
-
-    Convolution features near an image's edge depend on the zero padding, not only on the scene, so they differ
-    between two views of the same scene; cropping them keeps only features that move with the scene.
-    """
-
-    def __init__(self, inner: nn.Module, crop: int) -> None:
-        super().__init__()
-        self.inner = inner
-        self.crop = crop
-
-    def forward(self, images: Tensor) -> list[PyramidLevel]:
-        """The inner pyramid's levels of ``images``, cropped."""
-        k = self.crop
-        levels = as_levels(self.inner(images), images.shape[-2], images.shape[-1])
-        return [
-            PyramidLevel(
-                level.features[..., k:-k, k:-k],
-                level.stride,
-                (level.offset[0] + k * level.stride[0], level.offset[1] + k * level.stride[1]),
-                level.name,
-            )
-            for level in levels
-        ]
-
-
 def make_pyramid(name: str, args: argparse.Namespace) -> nn.Module:
-    """The pyramid module of a method name: ``rgb`` (5 levels) or ``vgg16`` (hed weights, ``--vgg-levels``,
-    cropped by ``--vgg-crop`` level pixels)."""
+    """The pyramid module of a method name: ``rgb`` (5 levels) or ``vgg16`` (hed weights, ``--vgg-levels``)."""
     if name == "rgb":
         return ImagePyramid(mode="rgb")
     if name == "vgg16":
-        pyramid = VGG16Pyramid(levels=[level.strip() for level in args.vgg_levels.split(",")], weights="hed")
-        return CroppedPyramid(pyramid, args.vgg_crop) if args.vgg_crop > 0 else pyramid
+        return VGG16Pyramid(levels=[level.strip() for level in args.vgg_levels.split(",")], weights="hed")
     raise ValueError(f"unknown pyramid {name!r}: choose rgb or vgg16")
 
 
@@ -192,11 +170,20 @@ def method_label(name: str, args: argparse.Namespace) -> str:
     label = name
     if name == "vgg16" and args.vgg_levels != DEFAULT_VGG_LEVELS:
         label += " " + args.vgg_levels.replace("relu", "")
-    if name == "vgg16" and args.vgg_crop > 0:
+    if name == "vgg16" and args.vgg_crop is not None:
         label += f" crop {args.vgg_crop}"
     if args.min_quality is not None:
         label += f" q>={args.min_quality:g}"
+    if args.keyframe_overlap is not None:
+        label += f" kf<{args.keyframe_overlap:g}"
     return label
+
+
+def border_crop(name: str, args: argparse.Namespace) -> int:
+    """Level pixels cropped for a method: ``--vgg-crop`` for VGG-16 (the tracker's default when not given)."""
+    if name != "vgg16":
+        return 0
+    return CNN_BORDER_CROP if args.vgg_crop is None else args.vgg_crop
 
 
 @dataclass
@@ -220,6 +207,10 @@ def track(method: str, sequence: Sequence, lighting: str, args: argparse.Namespa
     device = torch.device(args.device)
     pyramid = TimedPyramid(make_pyramid(method, args))
     options = {} if args.min_quality is None else {"min_quality": args.min_quality}
+    if args.keyframe_overlap is not None:
+        options["keyframe_overlap"] = args.keyframe_overlap
+    # The timer hides the VGG-16 module from the tracker's border-crop default: pass it on.
+    options["border_crop"] = border_crop(method, args)
     tracker = RotationTracker(pyramid=pyramid, K=sequence.K, device=device, **options)
     run = Track(method_label(method, args), lighting)
     count = sequence.frames.shape[0] if frames is None else frames
@@ -308,7 +299,8 @@ def tracker_settings(args: argparse.Namespace) -> str:
     quality = defaults["min_quality"] if args.min_quality is None else args.min_quality
     return (
         f"RotationTracker: {defaults['iterations']} iterations per level, keyframe_overlap "
-        f"{defaults['keyframe_overlap']:g}, min_overlap {defaults['min_overlap']:g}, min_quality {quality:g} "
+        f"{defaults['keyframe_overlap']:g}, refresh_ratio {defaults['refresh_ratio']}, keyframe_quality "
+        f"{defaults['keyframe_quality']:g}, min_overlap {defaults['min_overlap']:g}, min_quality {quality:g} "
         f"(quality_source {defaults['quality_source']!r}, level {defaults['quality_level']}), require_convergence "
         f"{defaults['require_convergence']}, {defaults['motion_model']} prediction."
     )
@@ -358,7 +350,7 @@ def part_truth(args: argparse.Namespace, sources: Tensor, names: list[str], repo
         "sweep lighting blends, in order: " + ", ".join(sequences.get("sweep", sequence).sources),
         f"pyramids: rgb = ImagePyramid(mode='rgb'), 5 levels; vgg16 = VGG16Pyramid(levels={args.vgg_levels}, "
         "weights='hed'), raw activations"
-        + (f", {args.vgg_crop} level pixels cropped on every side" if args.vgg_crop else "")
+        + f", {border_crop('vgg16', args)} level pixels cropped on every side"
         + ". "
         + tracker_settings(args),
     )
@@ -464,11 +456,17 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--pyramids", type=lambda s: _names(s, ("rgb", "vgg16")), default=["rgb", "vgg16"])
     parser.add_argument("--vgg-levels", default=DEFAULT_VGG_LEVELS, help="VGG-16 levels (default: %(default)s)")
     parser.add_argument(
-        "--lighting", type=lambda s: _names(s, ("constant", "sweep")), default=["constant", "sweep"], help="lightings"
+        "--lighting",
+        type=lambda s: _names(s, LIGHTINGS),
+        default=list(LIGHTINGS),
+        help="lightings (default: constant,sweep,relight)",
     )
     parser.add_argument("--sources", type=int, default=None, help="use this many source frames, spread evenly")
     parser.add_argument("--min-quality", type=float, default=None, help="RotationTracker min_quality (default: its)")
-    parser.add_argument("--vgg-crop", type=int, default=0, help="crop VGG-16 levels by this many level pixels")
+    parser.add_argument("--keyframe-overlap", type=float, default=None, help="RotationTracker keyframe_overlap")
+    parser.add_argument(
+        "--vgg-crop", type=int, default=None, help="crop VGG-16 levels by this many level pixels (default: tracker's)"
+    )
     parser.add_argument("--speed-frames", type=int, default=20, help="frames timed in part 2 (default: 20)")
     parser.add_argument("--repeats", type=int, default=5, help="timed calls of the pyramid alone (default: 5)")
     parser.add_argument("--device", choices=("cpu", "cuda"), default="cpu", help="device (default: cpu)")

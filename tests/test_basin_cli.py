@@ -102,3 +102,4 @@ def test_distinct_pairs_and_blur_experiment(twin_frames, tmp_path):
     assert set(document["pairs"]) == {"first->first_blur2", "first_blur2->first"}
     assert document["settings"]["blur"] == 2.0 and document["settings"]["stall"] == 0.5
     assert document["timing"]["rgb"]["frames"] == 2 and document["timing"]["rgb"]["basins_s"] > 0
+    assert document["timing"]["rgb"]["basins_cpu_s"] > 0 and document["timing"]["rgb"]["features_cpu_s"] >= 0

@@ -89,6 +89,34 @@ class TestRecovery:
         assert (result.iterations <= 2).all()
 
 
+class TestCroppedLevels:
+    def test_geometry_is_kept(self, image):
+        levels = ImagePyramid(3, mode="rgb")(image)
+        for level in levels:
+            cropped = level.cropped(3)
+            torch.testing.assert_close(cropped.features, level.features[..., 3:-3, 3:-3])
+            # Level pixel (u, v) of the crop is pixel (u + 3, v + 3) of the level: the same input-image point.
+            point = torch.tensor([5.0, 7.0, 1.0])
+            torch.testing.assert_close(cropped.frame() @ point, level.frame() @ (point + torch.tensor([3.0, 3.0, 0.0])))
+        assert levels[0].cropped(0) is levels[0]
+        small = PyramidLevel(torch.zeros(1, 1, 9, 9))
+        assert small.cropped(3) is small  # fewer than 4 pixels would be left
+        with pytest.raises(ValueError, match="margin"):
+            levels[0].cropped(-1)
+
+    def test_alignment_on_cropped_levels(self, image):
+        """Cropped levels (template and reference alike) still give the input-image warp."""
+        height, width = image.shape[-2:]
+        truth = perturbed_corners(torch.eye(3)[None], height, width, pixels=6.0, seed=3)
+        pyramid = ImagePyramid(3, mode="rgb")
+        template = [level.cropped(4) for level in pyramid(image)]
+        reference = [level.cropped(4) for level in pyramid(render(image, truth))]
+        lk = kl.LucasKanade("homography", pyramid=None, iterations=50)
+        result = lk.align_levels(template, reference)
+        assert result.converged.all()
+        assert corner_error(result.matrix, truth, height, width).max() < 0.05
+
+
 class TestBatching:
     def test_batch_equals_single(self, image):
         height, width = image.shape[-2:]

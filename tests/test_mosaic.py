@@ -22,12 +22,15 @@ from kornia_lk.mosaic import (
     panorama_size,
     project_to_panorama,
     rays_to_lonlat,
+    relight,
     render_panorama,
     render_rotation_sequence,
     view_overlap,
     warped_gradient_ncc,
 )
-from kornia_lk.pyramids import PyramidLevel
+from kornia_lk.mosaic.tracker import CNN_BORDER_CROP, TRACKER_VGG16_LEVELS
+from kornia_lk.pyramids import VGG16_LEVEL_NAMES, PyramidLevel, VGG16Pyramid
+from kornia_lk.solver import Status
 from kornia_lk.warps import intrinsics_from_fov
 
 SIZE = (96, 96)
@@ -129,6 +132,23 @@ class TestRenderRotationSequence:
         torch.testing.assert_close(frames[0], sources[0], atol=1e-4, rtol=0)
         torch.testing.assert_close(frames[1], 0.75 * sources[0] + 0.25 * sources[1], atol=1e-4, rtol=0)
         torch.testing.assert_close(frames[2], sources[1], atol=1e-4, rtol=0)
+
+    def test_relight(self):
+        frames = torch.rand(1, 3, 8, 10, generator=torch.Generator().manual_seed(0)).expand(3, -1, -1, -1)
+        relit = relight(frames, torch.tensor([0.0, 0.5, 1.0]))
+        assert torch.equal(relit[0], frames[0])
+        assert relit.shape == frames.shape and float(relit.min()) >= 0 and float(relit.max()) <= 1
+        # Monotone darkening, strongest in the bottom-right corner and in the blue channel.
+        assert bool((relit[2] <= relit[1] + 1e-6).all()) and bool((relit[1] <= relit[0] + 1e-6).all())
+        flat = relight(torch.full((1, 3, 8, 10), 0.5), 1.0)[0]
+        assert float(flat[:, -1, -1].max()) < float(flat[:, 0, 0].min()) + 1e-6
+        assert float(flat[2, 0, 0]) == pytest.approx(0.6 * 0.5**2.5)
+        with pytest.raises(ValueError, match="amount"):
+            relight(frames, torch.tensor([0.0, 2.0, 0.0]))
+        with pytest.raises(ValueError, match="amount"):
+            relight(frames, torch.zeros(2))
+        with pytest.raises(ValueError, match="3, H, W"):
+            relight(frames[:, :1], 0.5)
 
     def test_bad_input(self, camera):
         sources, K_s, K = camera["sources"], camera["K_source"], camera["K"]
@@ -385,11 +405,14 @@ class TestRotationTracker:
             assert isinstance(keyframe, Keyframe)
             assert keyframe.image.shape == (1, 3, *SIZE) and keyframe.levels[0].features.shape[-2:] == SIZE
             torch.testing.assert_close(keyframe.rotation, results[keyframe.frame_index].rotation)
-        # A frame becomes a keyframe exactly when it overlaps every earlier keyframe less than the threshold.
+        # A frame becomes a keyframe exactly when it overlaps every earlier keyframe less than the threshold (the
+        # lighting is constant: no keyframe is refreshed).
         for r in results[1:]:
             assert r.keyframe == (r.map_overlap < tracker.keyframe_overlap)
             assert r.overlap >= tracker.keyframe_overlap or r.keyframe
-        assert all(r.keyframe_index == 1 for r in results[7:])  # the nearest keyframe, not the first
+        for r in results[1:]:  # the nearest keyframe (on this one-way pan the newest), not the first
+            assert r.keyframe_index == sum(q.keyframe for q in results[: r.index]) - 1
+        assert len(keyframes) >= 3
         assert tracker.keyframe_images.shape == (len(keyframes), 3, *SIZE)
         assert tracker.keyframe_rotations.shape == (len(keyframes), 3, 3)
 
@@ -403,6 +426,55 @@ class TestRotationTracker:
         assert all(r.tracked for r in results)
         assert len(tracker.keyframes) == 1 and [r.keyframe for r in results] == [True, False, False, False, False]
         assert float(angle_degrees(tracker.rotations, torch.eye(3)).max()) < 0.05
+
+    def test_relit_view_refreshes_the_keyframe(self, sweep):
+        """A still camera while the light changes (darker, warmer, a shadow growing into a corner): the score
+        against the first keyframe fades, so fresh keyframes are taken at the same pose and later frames align to
+        the newest; without refresh the map keeps one keyframe and the scores keep falling."""
+        frames = relight(sweep[0][6:7].expand(9, -1, -1, -1), torch.linspace(0.0, 1.0, 9))
+        options = {"pyramid": "sift", "K": intrinsics_from_fov(FOV, *SIZE), "refresh_ratio": 0.95}
+        tracker = RotationTracker(**options)
+        results = tracker.track_sequence(frames, progress=False)
+        assert all(r.tracked for r in results)
+        assert float(angle_degrees(tracker.rotations, torch.eye(3)).max()) < 0.05
+        refreshed = [r for r in results[1:] if r.keyframe]
+        assert refreshed and all(r.map_overlap >= tracker.keyframe_overlap for r in refreshed)
+        assert all(r.quality >= tracker.keyframe_quality for r in refreshed)
+        assert results[refreshed[0].index + 1].keyframe_index == 1  # the newest of the keyframes at this pose
+        plain = RotationTracker(**{**options, "refresh_ratio": None})
+        plain_results = plain.track_sequence(frames, progress=False)
+        assert len(plain.keyframes) == 1
+        assert min(r.quality for r in plain_results) < min(r.quality for r in results) - 0.03
+
+    def test_iteration_cap_is_judged_by_the_score(self, camera, sweep):
+        """Alignments stopped by the iteration cap are accepted on their score by default, rejected with
+        ``require_convergence``."""
+        pan = torch.deg2rad(torch.tensor([0.0, 0.5, 1.0]))
+        frames, rotations = render_rotation_sequence(
+            camera["sources"][:1], camera["K_source"], camera["K"], pan_tilt_rotation(pan), SIZE
+        )
+        tracker = RotationTracker(K=camera["K"], iterations=2)
+        results = tracker.track_sequence(frames, progress=False)
+        assert [r.status for r in results[1:]] == [Status.MAX_ITERATIONS] * 2
+        assert all(r.tracked for r in results)
+        assert float(angle_degrees(tracker.rotations, rotations).max()) < 0.1
+        strict = RotationTracker(K=camera["K"], iterations=2, require_convergence=True)
+        assert [r.tracked for r in strict.track_sequence(frames, progress=False)] == [True, False, False]
+
+    def test_border_crop(self, camera, sweep):
+        frames, _ = sweep
+        vgg = RotationTracker(pyramid=VGG16Pyramid(levels=["relu1_2", "relu2_2"], weights=None), K=camera["K"])
+        assert vgg.border_crop == CNN_BORDER_CROP and RotationTracker(K=camera["K"]).border_crop == 0
+        vgg.track(frames[0])
+        first, second = vgg.keyframes[0].levels
+        assert first.features.shape[-2:] == (SIZE[0] - 4, SIZE[1] - 4) and first.offset == (2.0, 2.0)
+        assert second.features.shape[-2:] == (SIZE[0] // 2 - 4, SIZE[1] // 2 - 4) and second.offset == (4.5, 4.5)
+        named = RotationTracker(pyramid="vgg16", K=camera["K"], pyramid_options={"weights": None})
+        assert [VGG16_LEVEL_NAMES[i] for i in named.pyramid.levels] == list(TRACKER_VGG16_LEVELS)
+        assert named.border_crop == CNN_BORDER_CROP
+        rgb = RotationTracker(K=camera["K"], border_crop=1)
+        rgb.track(frames[0])
+        assert rgb.keyframes[0].levels[0].features.shape[-2:] == (SIZE[0] - 2, SIZE[1] - 2)
 
     @pytest.mark.parametrize("intruder", ["graf1.jpg", "leuven4.jpg"])
     def test_other_scene_is_lost_and_tracking_continues(self, camera, sweep, intruder):
@@ -429,6 +501,26 @@ class TestRotationTracker:
         assert jumped.tracked and jumped.keyframe_index == 0 and jumped.attempts > 1
         truth = relative_truth(rotations)[1]
         assert float(angle_degrees(jumped.rotation, truth)) < 0.1
+
+    def test_pose_guess(self, camera, sweep):
+        """A guessed pose replaces the prediction: the jump back is tracked by the first alignment; the first
+        frame's guess is its keyframe's pose."""
+        frames, rotations = sweep
+        truth = relative_truth(rotations)
+        tracker = RotationTracker(K=camera["K"])
+        tracker.track_sequence(frames, progress=False)
+        guess = truth[1] @ pan_tilt_rotation(torch.tensor(math.radians(1.0)))[0]  # one degree off
+        jumped = tracker.track(frames[1], rotation=guess)
+        assert jumped.tracked and jumped.attempts == 1
+        assert float(angle_degrees(jumped.rotation, truth[1])) < 0.1
+        start = pan_tilt_rotation(torch.tensor(0.3), torch.tensor(-0.1))[0]
+        anchored = RotationTracker(K=camera["K"])
+        first = anchored.track(frames[0], rotation=start)
+        second = anchored.track(frames[1])
+        torch.testing.assert_close(first.rotation, start)
+        assert float(angle_degrees(second.rotation, start @ truth[1])) < 0.1
+        with pytest.raises(ValueError, match="rotation"):
+            anchored.track(frames[2], rotation=torch.eye(4))
 
     def test_recovery_with_two_candidates(self, camera, sweep):
         frames, rotations = sweep
@@ -500,6 +592,12 @@ class TestRotationTracker:
             RotationTracker(K=K, keyframe_overlap=1.5)
         with pytest.raises(ValueError, match="motion_model"):
             RotationTracker(K=K, motion_model="teleport")
+        with pytest.raises(ValueError, match="refresh_ratio"):
+            RotationTracker(K=K, refresh_ratio=0.0)
+        with pytest.raises(ValueError, match="keyframe_quality"):
+            RotationTracker(K=K, min_quality=0.6, keyframe_quality=0.5)
+        with pytest.raises(ValueError, match="border_crop"):
+            RotationTracker(K=K, border_crop=-1)
         with pytest.raises(ValueError, match="pyramid"):
             RotationTracker(K=K, pyramid="nope")
         tracker = RotationTracker(K=K)

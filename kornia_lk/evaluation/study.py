@@ -113,7 +113,8 @@ def basin_study(
 
     The JSON document ``out/basins.json`` is rewritten atomically after every pair and method, so an interrupted
     study keeps what it finished and never leaves a half-written file. It also records, per method, the seconds
-    spent extracting features and running the basins (``timing``).
+    spent extracting features and running the basins (``timing``: wall-clock ``*_s`` and this process's CPU time
+    ``*_cpu_s``, all threads, which other jobs on a shared machine inflate less).
 
     Args:
         frames: name -> ``(1, 3, H, W)`` image in ``[0, 1]``, all the same size.
@@ -148,17 +149,24 @@ def basin_study(
         for method, pyramid in pyramids.items():
             lk = LucasKanade(warp, pyramid=pyramid)
             used = {name for pair in pairs for name in pair}
-            started = time.perf_counter()
+            started, cpu = time.perf_counter(), time.process_time()
             levels = {name: lk.levels(image) for name, image in frames.items() if name in used}
-            timing = {"features_s": time.perf_counter() - started, "frames": len(levels), "basins_s": 0.0}
+            timing = {
+                "features_s": time.perf_counter() - started,
+                "features_cpu_s": time.process_time() - cpu,
+                "frames": len(levels),
+                "basins_s": 0.0,
+                "basins_cpu_s": 0.0,
+            }
             document["timing"][method] = timing
             for template, reference in pairs:
                 pair = f"{template}->{reference}"
                 if progress is not None:
                     progress(f"{pair} {method}")
-                started = time.perf_counter()
+                started, cpu = time.perf_counter(), time.process_time()
                 basin = convergence_basin(levels[template], levels[reference], warp, truth, **basin_options)
                 timing["basins_s"] += time.perf_counter() - started
+                timing["basins_cpu_s"] += time.process_time() - cpu
                 document["pairs"].setdefault(pair, {})[method] = basin_record(basin)
                 write_json_atomic(out / "basins.json", document)
     return document

@@ -23,7 +23,7 @@ from kornia_lk.mosaic.projection import (
     sample_panorama,
     view_overlap,
 )
-from kornia_lk.mosaic.synthetic import render_rotation_sequence
+from kornia_lk.mosaic.synthetic import relight, render_rotation_sequence
 from kornia_lk.mosaic.tracker import MOTION_MODELS, QUALITY_SOURCES, RotationTracker, TrackedFrame, warped_gradient_ncc
 
 __all__ = [
@@ -44,6 +44,7 @@ __all__ = [
     "panorama_size",
     "project_to_panorama",
     "rays_to_lonlat",
+    "relight",
     "render_panorama",
     "render_rotation_sequence",
     "sample_panorama",

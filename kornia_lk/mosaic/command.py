@@ -25,10 +25,12 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from kornia_lk.mosaic.tracker import TRACKER_VGG16_LEVELS
+
 __all__ = ["add_mosaic_parser", "frame_size", "run_mosaic", "scale_intrinsics"]
 
 #: Pyramid levels the tracker aligns on when ``--pyramid vgg16`` is given without ``--levels``.
-DEFAULT_VGG_LEVELS = "relu3_3,relu4_3,relu5_3"
+DEFAULT_VGG_LEVELS = ",".join(TRACKER_VGG16_LEVELS)
 
 
 # -- parser ---------------------------------------------------------------------------------------------------------

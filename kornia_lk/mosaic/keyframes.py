@@ -24,6 +24,7 @@ class Keyframe:
         rotation: ``(3, 3)`` world-from-camera rotation ``R_wk`` (camera rays to world rays).
         frame_index: index of the frame in the tracked sequence.
         score_level: the level on which alignments to this keyframe are scored (``None`` if none is kept).
+        best_quality: highest quality of a frame tracked against this keyframe so far (0 before the first).
     """
 
     image: Tensor
@@ -31,6 +32,7 @@ class Keyframe:
     rotation: Tensor
     frame_index: int
     score_level: PyramidLevel | None = None
+    best_quality: float = 0.0
 
 
 class KeyframeMap(Sequence[Keyframe]):

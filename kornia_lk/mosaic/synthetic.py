@@ -16,7 +16,7 @@ from kornia_lk.mosaic.projection import (
     pixel_coordinates,
 )
 
-__all__ = ["render_rotation_sequence"]
+__all__ = ["relight", "render_rotation_sequence"]
 
 
 def _antialiased(sources: Tensor, K_source: Tensor, focal: float) -> tuple[Tensor, Tensor]:
@@ -136,3 +136,41 @@ def render_rotation_sequence(
     if return_valid:
         return frames, rotations, valid
     return frames, rotations
+
+
+def relight(frames: Tensor, amount: Tensor | float) -> Tensor:
+    """A photometric change that leaves the geometry exact: darker (a gamma up to 2.5), warmer (blue down to 60%,
+    green to 80%) and a shadow that darkens the bottom-right corner of the frame by up to 80%, all growing with
+    ``amount`` (0: unchanged, 1: the strongest). Lighting from real frames of a webcam taken at other hours moves
+    a little with the camera's own shake; this one does not, so a tracker's error under it is its own.
+
+    Args:
+        frames: ``(T, 3, H, W)`` images, values in [0, 1].
+        amount: one value, or one per frame ``(T,)``, in [0, 1].
+
+    Returns:
+        ``(T, 3, H, W)`` relit frames in [0, 1].
+
+    Example:
+        >>> frames = torch.full((2, 3, 4, 4), 0.5)
+        >>> relit = relight(frames, torch.tensor([0.0, 1.0]))
+        >>> torch.equal(relit[0], frames[0]), round(float(relit[1, 0, 0, 0]), 4)
+        (True, 0.1768)
+    """
+    frames = check_images(frames, "frames")
+    count, channels, height, width = frames.shape
+    if channels != 3:
+        raise ValueError(f"frames must be (T, 3, H, W) RGB images, got {channels} channels")
+    like = dict(device=frames.device, dtype=frames.dtype)
+    amount = torch.as_tensor(amount, **like).reshape(-1)
+    if amount.numel() == 1:
+        amount = amount.expand(count)
+    if amount.numel() != count:
+        raise ValueError(f"amount must be one value or one per frame ({count}), got {amount.numel()} values")
+    if not bool(((amount >= 0) & (amount <= 1)).all()):
+        raise ValueError(f"amount must be in [0, 1], got {amount.tolist()}")
+    t = amount.view(count, 1, 1, 1)
+    corner = torch.linspace(0.0, 1.0, height, **like).view(-1, 1) * torch.linspace(0.0, 1.0, width, **like).view(1, -1)
+    tint = torch.tensor([1.0, 0.8, 0.6], **like).view(1, 3, 1, 1)
+    shaded = frames.clamp(0.0, 1.0) ** (1.0 + 1.5 * t) * (1.0 - 0.8 * t * corner)
+    return (shaded * (1.0 - t + t * tint)).clamp(0.0, 1.0)

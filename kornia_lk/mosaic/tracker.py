@@ -14,18 +14,44 @@ from tqdm.auto import tqdm
 
 from kornia_lk.lk import LucasKanade
 from kornia_lk.mosaic.keyframes import Keyframe, KeyframeMap
-from kornia_lk.mosaic.projection import check_intrinsics
-from kornia_lk.pyramids import ImagePyramid, PyramidLevel, as_levels, make_pyramid
+from kornia_lk.mosaic.projection import check_intrinsics, check_rotations
+from kornia_lk.pyramids import (
+    ImagePyramid,
+    PyramidLevel,
+    TorchvisionPyramid,
+    VGG16Pyramid,
+    as_levels,
+    make_pyramid,
+)
 from kornia_lk.solver import Status
 from kornia_lk.warps import Rotation, intrinsics_from_fov
 
-__all__ = ["MOTION_MODELS", "QUALITY_SOURCES", "RotationTracker", "TrackedFrame", "warped_gradient_ncc"]
+__all__ = [
+    "CNN_BORDER_CROP",
+    "MOTION_MODELS",
+    "OVERLAP_TIE",
+    "QUALITY_SOURCES",
+    "TRACKER_VGG16_LEVELS",
+    "RotationTracker",
+    "TrackedFrame",
+    "warped_gradient_ncc",
+]
 
 #: Pose predictions accepted by :class:`RotationTracker`.
 MOTION_MODELS = ("constant_velocity", "constant_pose")
 
 #: What :class:`RotationTracker` scores alignments on.
 QUALITY_SOURCES = ("image", "features")
+
+#: Keyframes whose predicted overlap is within this of the largest count as equally good; the newest is used.
+OVERLAP_TIE = 0.05
+
+#: VGG-16 levels of ``pyramid="vgg16"`` when ``pyramid_options`` names none: relu2_2 (112x112 on a 224x224 frame)
+#: makes the rotation precise, relu5_3 (14x14) gives the wide basin; the other levels are not computed.
+TRACKER_VGG16_LEVELS = ("relu2_2", "relu3_3", "relu4_3", "relu5_3")
+
+#: Level pixels cropped from every side of a convolutional backbone's levels when ``border_crop`` is ``None``.
+CNN_BORDER_CROP = 2
 
 
 @dataclass
@@ -136,9 +162,9 @@ class RotationTracker:
     """Track the rotation of a camera turning in place against a map of keyframes.
 
     Conventions: rotations are world-from-camera (``R_wc`` takes camera rays to world rays; axes ``x`` right,
-    ``y`` down, ``z`` forward, see :mod:`kornia_lk.mosaic.projection`); the world frame is the first keyframe's.
-    Each frame is aligned with :meth:`~kornia_lk.lk.LucasKanade.align_levels` and the
-    :class:`~kornia_lk.warps.Rotation` warp,
+    ``y`` down, ``z`` forward, see :mod:`kornia_lk.mosaic.projection`); the world frame is the first keyframe's
+    (unless :meth:`track` is given its pose). Each frame is aligned with
+    :meth:`~kornia_lk.lk.LucasKanade.align_levels` and the :class:`~kornia_lk.warps.Rotation` warp,
     keyframe as template (its pyramid is computed once, when it joins the map) and frame as reference. That warp
     maps template pixels to reference pixels, ``x_f ~ K R K^-1 x_k`` with ``R = R_wf^T R_wk``, so the frame's pose
     is ``R_wf = R_wk R^T``.
@@ -148,34 +174,46 @@ class RotationTracker:
     1. Its pyramid is computed once. A frame that is not finite, or whose gray image has a standard deviation
        below ``min_texture`` (e.g. all black), is reported lost without alignment.
     2. Its pose is predicted from the last tracked frames: ``"constant_velocity"`` (default) applies the last
-       inter-frame rotation again, ``R_pred = R_t-1 (R_t-2^T R_t-1)`` (camera-frame increment), if the previous
-       two frames were tracked, else keeps the last pose; ``"constant_pose"`` always keeps the last pose.
+       inter-frame rotation again, ``R_pred = R_t-1 (R_t-2^T R_t-1)`` (camera-frame increment); after lost frames
+       it goes on turning at that rate from the last tracked pose (``R_pred = R_t0 exp(v)^(t - t0)``) for at most
+       ``coast_frames`` frames, then keeps the last pose. The rate is measured between strong alignments (step 5)
+       only. ``"constant_pose"`` always keeps the last pose.
     3. The overlap of the predicted view with every keyframe is measured at once (:func:`view_overlap`) and the
-       frame is aligned to the keyframe that overlaps most, starting from the prediction.
-    4. The alignment is accepted when its finest level converged (see ``require_convergence``; a good alignment
-       converges in 3-7 iterations per level, so running out of ``iterations`` means trouble), its parameters are
-       finite, at least ``min_overlap`` of the keyframe's pixels land inside the frame, and its
-       :func:`warped_gradient_ncc` is at least ``min_quality``; by default (``quality_source="image"``) the score
-       compares the RGB images themselves on level ``quality_level`` of their Gaussian pyramid, whatever pyramid
-       the alignment used, so that one threshold means the same for every pyramid.
-    5. Recovery: if not, the frame is aligned again in one batch, at most ``max_candidates`` alignments: to the
-       same keyframe from its own pose, to the other keyframes overlapping the prediction by ``min_overlap`` from
-       the prediction and from their own pose, and (at least one slot while ``max_candidates > 1``) to the
+       frame is aligned to the keyframe that overlaps most (of keyframes within ``OVERLAP_TIE`` of the largest
+       overlap, the newest: its lighting is the closest), starting from the prediction.
+    4. The alignment is accepted when its parameters are finite, its finest level did not stop on a failure
+       (a singular system, the warp leaving the image; with ``require_convergence`` it must also have converged
+       rather than run out of ``iterations``), at least ``min_overlap`` of the keyframe's pixels land inside the
+       frame, and its :func:`warped_gradient_ncc` is at least ``min_quality``; by default
+       (``quality_source="image"``) the score compares the RGB images themselves on level ``quality_level`` of
+       their Gaussian pyramid, whatever pyramid the alignment used, so that one threshold means the same for every
+       pyramid.
+    5. Recovery: an alignment is *strong* when it was accepted, converged and scores at least
+       ``keyframe_quality``. If the first is not, the frame is aligned again in one batch, at most
+       ``max_candidates`` alignments: to the same keyframe from its own pose (and from the last tracked pose when
+       the prediction moved away from it), to the other keyframes overlapping the prediction by ``min_overlap``
+       from the prediction and from their own pose, and (at least one slot while ``max_candidates > 1``) to the
        remaining keyframes from their own pose, taken in turn from one recovery to the next so that a lost tracker
        tries the whole map over successive frames. The accepted attempt of highest quality wins. If none is
-       accepted the frame is lost: it keeps the last tracked pose, is not added to the map, and the next frame is
-       predicted from the last tracked pose (the velocity is reset).
-    6. A tracked frame becomes a keyframe when its overlap with every keyframe is below ``keyframe_overlap``.
+       accepted the frame is lost: it keeps the last tracked pose and is not added to the map.
+    6. A tracked frame becomes a keyframe when its overlap with every keyframe is below ``keyframe_overlap``, or
+       (``refresh_ratio``) when its quality fell below ``refresh_ratio`` times the best quality any frame scored
+       against the same keyframe and the alignment is strong: the scene's appearance has drifted (lighting,
+       exposure) and a fresh keyframe keeps the next frames well above ``min_quality``; a weak alignment is never
+       built into the map that way.
 
-    The first frame with texture becomes keyframe 0 with the identity rotation.
+    The first frame with texture becomes keyframe 0 with the identity rotation (or the pose passed with it).
 
     The defaults were set on the bundled webcam scene rendered as rotation sequences (96x96 frames, 30 degree field
-    of view, RGB pyramid of 3 levels): tracked frames converge in 3-7 iterations per level and score at least 0.99
-    (0.94 with the lighting changing from day to night along the sequence); frames of the other bundled scenes
-    score at most 0.26 after alignment, a pan or tilt one degree (3 pixels) off scores 0.53-0.78, two degrees off
-    0.13-0.55 (a roll moves the image less: two degrees of roll still score 0.95).
-    ``min_quality = 0.7`` sits between; lower it for noisy or strongly relit footage, raise it to reject smaller
-    misregistrations. ``keyframe_overlap = 0.6`` adds a keyframe about every 40% of the field of view.
+    of view, RGB pyramid of 3 levels) and checked on 224x224 views of a second webcam scene (60 degree field of
+    view) whose lighting changes along the sequence: tracked frames score 0.70-0.97 against a keyframe up to 8
+    frames (8 degrees) away, frames of the other bundled scenes at most 0.26 after alignment; a pan or tilt one
+    degree off the true pose scores 0.21-0.78, two degrees off at most 0.55 (a roll moves the image less: two
+    degrees of roll still score 0.95). ``min_quality = 0.5`` rejects other scenes and gross misregistrations
+    while accepting correct alignments under a lighting change; ``refresh_ratio = 0.85`` renews the keyframe
+    before relit frames get near it. ``keyframe_overlap = 0.8`` adds a keyframe about every 20% of the field of
+    view: aligning across 40% (0.6) lost a VGG-16 track for good under a strong relighting of a panorama, where
+    0.8 tracked every frame (``benchmarks/bench_mosaic.py``).
 
     Attributes:
         K: ``(3, 3)`` intrinsics in use (``None`` before the first frame when built from ``fov``).
@@ -185,12 +223,15 @@ class RotationTracker:
 
     Args:
         pyramid: ``"rgb"``, ``"gray"``, ``"vgg16"``, ``"sift"`` (built with :func:`~kornia_lk.pyramids.make_pyramid`
-            and ``pyramid_options``) or a module mapping ``(B, 3, H, W)`` images to levels.
+            and ``pyramid_options``; ``"vgg16"`` with ``TRACKER_VGG16_LEVELS`` unless they name ``levels``) or a
+            module mapping ``(B, 3, H, W)`` images to levels.
         K: ``(3, 3)`` intrinsics in pixels of the frames; or ``None`` with ``fov``.
         fov: horizontal field of view in degrees (principal point at the centre, square pixels), from which ``K``
             is built with :func:`~kornia_lk.warps.intrinsics_from_fov` once the first frame's size is known.
         iterations: LK iterations per level, one int or one per level (finest first).
         keyframe_overlap: a tracked frame overlapping every keyframe less than this becomes a keyframe.
+        refresh_ratio: a tracked frame scoring below this fraction of its keyframe's best score becomes a keyframe
+            (step 6); ``None`` adds keyframes on overlap alone.
         min_quality: smallest :func:`warped_gradient_ncc` score of an accepted alignment (see above).
         min_overlap: smallest fraction of the keyframe's pixels inside the frame for an accepted alignment.
         quality_level: level (0-based, finest first) on which the score is computed: of the RGB Gaussian pyramid
@@ -198,12 +239,18 @@ class RotationTracker:
             (clamped to its depth) with ``"features"``.
         quality_source: ``"image"`` or ``"features"`` (see step 4).
         motion_model: ``"constant_velocity"`` or ``"constant_pose"``.
+        coast_frames: lost frames in a row over which ``"constant_velocity"`` keeps predicting motion (step 2).
         max_candidates: alignments tried at most in one recovery batch.
         min_texture: smallest standard deviation of a frame's gray image (values in [0, 1]) for it to be tracked.
         overlap_grid: grid points per side for overlaps.
         tol: LK step tolerance in level pixels.
-        require_convergence: accept only alignments whose finest level converged; with ``False`` one that ran
-            out of iterations is judged by its overlap and score alone.
+        require_convergence: accept only alignments whose finest level converged; with ``False`` (default) one
+            that ran out of iterations is judged by its overlap and score alone (slowly converging features, e.g.
+            VGG-16's, often still creep at the cap, well registered).
+        border_crop: level pixels removed from every side of every level before alignment (see
+            :meth:`~kornia_lk.pyramids.PyramidLevel.cropped`); ``None``: ``CNN_BORDER_CROP`` for the convolutional
+            backbones (:class:`~kornia_lk.pyramids.VGG16Pyramid`, :class:`~kornia_lk.pyramids.TorchvisionPyramid`),
+            whose features near the edge depend on zero padding, else 0.
         device: device of the map; ``None`` for the first frame's.
         dtype: floating dtype of the computations; ``None`` for the first frame's.
         pyramid_options: constructor arguments of a named pyramid (e.g. ``{"levels": [...]}`` for VGG-16).
@@ -227,17 +274,21 @@ class RotationTracker:
         K: Tensor | None = None,
         fov: float | None = None,
         iterations: int | Sequence[int] = 30,
-        keyframe_overlap: float = 0.6,
-        min_quality: float = 0.7,
+        keyframe_overlap: float = 0.8,
+        refresh_ratio: float | None = 0.85,
+        keyframe_quality: float = 0.7,
+        min_quality: float = 0.5,
         min_overlap: float = 0.3,
         quality_level: int = 1,
         quality_source: str = "image",
         motion_model: str = "constant_velocity",
+        coast_frames: int = 5,
         max_candidates: int = 8,
         min_texture: float = 0.01,
         overlap_grid: int = 16,
         tol: float = 1e-3,
-        require_convergence: bool = True,
+        require_convergence: bool = False,
+        border_crop: int | None = None,
         device: torch.device | str | None = None,
         dtype: torch.dtype | None = None,
         pyramid_options: dict | None = None,
@@ -253,8 +304,14 @@ class RotationTracker:
             raise ValueError(f"fov must be in (0, 180) degrees, got {fov}")
         if not 0.0 < keyframe_overlap <= 1.0:
             raise ValueError(f"keyframe_overlap must be in (0, 1], got {keyframe_overlap}")
+        if refresh_ratio is not None and not 0.0 < refresh_ratio <= 1.0:
+            raise ValueError(f"refresh_ratio must be in (0, 1] or None, got {refresh_ratio}")
+        if border_crop is not None and border_crop < 0:
+            raise ValueError(f"border_crop must be >= 0 or None, got {border_crop}")
         if not -1.0 <= min_quality <= 1.0:
             raise ValueError(f"min_quality must be in [-1, 1], got {min_quality}")
+        if not min_quality <= keyframe_quality <= 1.0:
+            raise ValueError(f"keyframe_quality must be in [min_quality={min_quality}, 1], got {keyframe_quality}")
         if not 0.0 <= min_overlap < 1.0:
             raise ValueError(f"min_overlap must be in [0, 1), got {min_overlap}")
         if quality_level < 0:
@@ -263,6 +320,8 @@ class RotationTracker:
             raise ValueError(f"quality_source must be one of {QUALITY_SOURCES}, got {quality_source!r}")
         if motion_model not in MOTION_MODELS:
             raise ValueError(f"motion_model must be one of {MOTION_MODELS}, got {motion_model!r}")
+        if coast_frames < 0:
+            raise ValueError(f"coast_frames must be >= 0, got {coast_frames}")
         if max_candidates < 1:
             raise ValueError(f"max_candidates must be >= 1, got {max_candidates}")
         if overlap_grid < 1:
@@ -271,18 +330,27 @@ class RotationTracker:
             raise ValueError(f"min_texture must be >= 0, got {min_texture}")
         if dtype is not None and not dtype.is_floating_point:
             raise ValueError(f"dtype must be a floating-point dtype, got {dtype}")
-        self.pyramid = make_pyramid(pyramid, **(pyramid_options or {}))
+        pyramid_options = dict(pyramid_options or {})
+        if isinstance(pyramid, str) and pyramid == "vgg16":
+            pyramid_options.setdefault("levels", list(TRACKER_VGG16_LEVELS))
+        self.pyramid = make_pyramid(pyramid, **pyramid_options)
         if isinstance(self.pyramid, nn.Module):
             self.pyramid.eval()
         self.fov = fov
         self.iterations = iterations
         self.keyframe_overlap = keyframe_overlap
+        self.refresh_ratio = refresh_ratio
+        self.keyframe_quality = keyframe_quality
+        if border_crop is None:
+            border_crop = CNN_BORDER_CROP if isinstance(self.pyramid, (VGG16Pyramid, TorchvisionPyramid)) else 0
+        self.border_crop = border_crop
         self.min_quality = min_quality
         self.min_overlap = min_overlap
         self.quality_level = quality_level
         self.quality_source = quality_source
         self._score_pyramid = ImagePyramid(quality_level + 1, mode="rgb", min_size=8)
         self.motion_model = motion_model
+        self.coast_frames = coast_frames
         self.max_candidates = max_candidates
         self.min_texture = min_texture
         self.overlap_grid = overlap_grid
@@ -307,7 +375,7 @@ class RotationTracker:
         self.history: list[TrackedFrame] = []
         self._last_rotation: Tensor | None = None
         self._velocity: Tensor | None = None  # camera-frame axis-angle increment per frame
-        self._previous_tracked = False
+        self._missed = 0  # frames lost since the last tracked one
         self._recovery_offset = 0
 
     @property
@@ -375,7 +443,8 @@ class RotationTracker:
 
     # -- tracking -----------------------------------------------------------------------------------------------
     def _levels(self, frame: Tensor) -> list[PyramidLevel]:
-        return as_levels(self.pyramid(frame), frame.shape[-2], frame.shape[-1])
+        levels = as_levels(self.pyramid(frame), frame.shape[-2], frame.shape[-1])
+        return [level.cropped(self.border_crop) for level in levels]
 
     def _textured(self, frame: Tensor) -> bool:
         if not bool(torch.isfinite(frame).all()):
@@ -385,21 +454,30 @@ class RotationTracker:
 
     def _predict(self) -> Tensor:
         last = self._last_rotation
-        if self.motion_model == "constant_velocity" and self._previous_tracked and self._velocity is not None:
-            return last @ So3.exp(self._velocity[None]).matrix()[0]
+        coasting = self._missed <= self.coast_frames
+        if self.motion_model == "constant_velocity" and coasting and self._velocity is not None:
+            return last @ So3.exp((self._missed + 1) * self._velocity[None]).matrix()[0]
         return last
 
     @torch.no_grad()
-    def track(self, frame: Tensor) -> TrackedFrame:
+    def track(self, frame: Tensor, rotation: Tensor | None = None) -> TrackedFrame:
         """Track one frame.
 
         Args:
             frame: ``(1, 3, H, W)`` or ``(3, H, W)`` RGB image, values in [0, 1], the size of the first frame.
+            rotation: optional ``(3, 3)`` guess of the frame's world-from-camera rotation (e.g. from an IMU or a
+                coarse global search), used instead of the motion model's prediction; recovery still tries the
+                keyframes' own poses. For the frame that starts the map it is that keyframe's pose.
 
         Returns:
             :class:`TrackedFrame`; it is also appended to :attr:`history`.
         """
+        guess = None
+        if rotation is not None:
+            guess = check_rotations(rotation, "rotation", batch=1)[0]
         frame = self._prepare(frame)
+        if guess is not None:
+            guess = guess.to(self.device, self.dtype)
         index = len(self.history)
         assert self.map is not None and self.K is not None
         if not self._textured(frame):
@@ -407,7 +485,7 @@ class RotationTracker:
         levels = self._levels(frame)
         score_level = self._score_level(frame, levels)
         if not len(self.map):
-            rotation = torch.eye(3, device=self.device, dtype=self.dtype)
+            rotation = torch.eye(3, device=self.device, dtype=self.dtype) if guess is None else guess
             self.map.add(Keyframe(frame, levels, rotation, index, score_level))
             result = TrackedFrame(
                 index,
@@ -423,13 +501,13 @@ class RotationTracker:
             self.history.append(result)
             return result
 
-        prediction = self._predict()
+        prediction = self._predict() if guess is None else guess
         overlaps = self.map.overlaps(prediction)
-        order = torch.argsort(overlaps, descending=True).tolist()
+        order = self._keyframe_order(overlaps)
         best = order[0]
         attempt = self._align(levels, score_level, [best], [prediction])
         attempts = 1
-        if not bool(attempt["accepted"][0]):
+        if not bool(attempt["strong"][0]):
             indices, inits = self._recovery_candidates(order, overlaps, prediction)
             recovery = self._align(levels, score_level, indices, inits)
             attempts += len(indices)
@@ -450,10 +528,13 @@ class RotationTracker:
         all_overlaps = self.map.overlaps(rotation)
         overlap = float(all_overlaps[keyframe_index])
         map_overlap = float(all_overlaps.max())
-        is_keyframe = map_overlap < self.keyframe_overlap
+        aligned_to = self.map[keyframe_index]
+        aligned_to.best_quality = max(aligned_to.best_quality, quality)
+        faded = self.refresh_ratio is not None and quality < self.refresh_ratio * aligned_to.best_quality
+        is_keyframe = map_overlap < self.keyframe_overlap or (faded and bool(attempt["strong"][k]))
         if is_keyframe:
             self.map.add(Keyframe(frame, levels, rotation, index, score_level))
-        self._accept(rotation)
+        self._accept(rotation, bool(attempt["strong"][k]))
         result = TrackedFrame(
             index,
             rotation.clone(),
@@ -470,6 +551,13 @@ class RotationTracker:
         self.history.append(result)
         return result
 
+    def _keyframe_order(self, overlaps: Tensor) -> list[int]:
+        """Keyframe indices by decreasing overlap, the newest of those within ``OVERLAP_TIE`` of the best first."""
+        order = torch.argsort(overlaps, descending=True).tolist()
+        close = [j for j in order if float(overlaps[j]) >= float(overlaps[order[0]]) - OVERLAP_TIE]
+        first = max(close)
+        return [first] + [j for j in order if j != first]
+
     def _recovery_candidates(
         self, order: list[int], overlaps: Tensor, prediction: Tensor
     ) -> tuple[list[int], list[Tensor]]:
@@ -484,6 +572,9 @@ class RotationTracker:
         near = [j for j in others if float(overlaps[j]) >= self.min_overlap]
         far = sorted(j for j in others if float(overlaps[j]) < self.min_overlap)
         pairs = [(best, self.map[best].rotation)]  # the keyframe tried first, now from its own pose
+        last = self._last_rotation
+        if last is not None and not torch.equal(last, prediction):
+            pairs.append((best, last))
         for j in near:
             pairs += [(j, prediction), (j, self.map[j].rotation)]
         # At least one slot for the keyframes away from the prediction, taken in turn.
@@ -523,22 +614,28 @@ class RotationTracker:
             status_ok = status_ok | (finest == Status.MAX_ITERATIONS)
         finite = torch.isfinite(result.params).all(-1) & torch.isfinite(result.cost)
         accepted = status_ok & ran & finite & (result.overlap >= self.min_overlap) & (quality >= self.min_quality)
+        strong = accepted & (finest == Status.CONVERGED) & (quality >= self.keyframe_quality)
         return {
             "indices": indices,
             "rotations": rotations,
             "accepted": accepted,
+            "strong": strong,
             "quality": torch.nan_to_num(quality, nan=0.0),
             "cost": result.cost,
             "status": finest,
         }
 
-    def _accept(self, rotation: Tensor) -> None:
-        if self._last_rotation is not None and self._previous_tracked:
-            self._velocity = So3.from_matrix(self._last_rotation.T @ rotation).log()
-        else:
-            self._velocity = None
+    def _accept(self, rotation: Tensor, strong: bool = True) -> None:
+        """Take ``rotation`` as the last tracked pose; a strong alignment also updates the rate of turn (averaged
+        over the lost frames since the last tracked one, forgotten after more than ``coast_frames``)."""
+        if strong:
+            if self._last_rotation is not None and self._missed <= self.coast_frames:
+                step = So3.from_matrix(self._last_rotation.T @ rotation).log()
+                self._velocity = step / (self._missed + 1)
+            else:
+                self._velocity = None
         self._last_rotation = rotation
-        self._previous_tracked = True
+        self._missed = 0
 
     def _record_lost(
         self,
@@ -553,8 +650,7 @@ class RotationTracker:
             rotation = torch.eye(3, device=self.device, dtype=self.dtype)
         else:
             rotation = self._last_rotation.clone()
-        self._previous_tracked = False
-        self._velocity = None
+        self._missed += 1
         result = TrackedFrame(
             index,
             rotation,

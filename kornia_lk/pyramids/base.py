@@ -48,6 +48,27 @@ class PyramidLevel:
         """The same geometry with other features (e.g. a channel subset)."""
         return PyramidLevel(features, self.stride, self.offset, self.name)
 
+    def cropped(self, margin: int) -> PyramidLevel:
+        """The level without ``margin`` level pixels on every side, its geometry kept exact (the offset moves).
+
+        Convolution features near the edge depend on the network's zero padding rather than on the scene, so two
+        views of a scene disagree there; cropping keeps the features that move with the scene. Levels too small
+        to keep at least 4 pixels per side are returned unchanged.
+
+        Example:
+            >>> level = PyramidLevel(torch.zeros(1, 8, 20, 30), stride=4.0, offset=1.5).cropped(2)
+            >>> tuple(level.features.shape), level.offset
+            ((1, 8, 16, 26), (9.5, 9.5))
+        """
+        if margin < 0:
+            raise ValueError(f"margin must be >= 0, got {margin}")
+        height, width = self.features.shape[-2:]
+        if margin == 0 or min(height, width) - 2 * margin < 4:
+            return self
+        features = self.features[..., margin : height - margin, margin : width - margin]
+        offset = (self.offset[0] + margin * self.stride[0], self.offset[1] + margin * self.stride[1])
+        return PyramidLevel(features, self.stride, offset, self.name)
+
 
 def compose_geometry(
     outer: tuple[tuple[float, float], tuple[float, float]], inner: tuple[tuple[float, float], tuple[float, float]]
