@@ -99,8 +99,10 @@ class TestCroppedLevels:
             point = torch.tensor([5.0, 7.0, 1.0])
             torch.testing.assert_close(cropped.frame() @ point, level.frame() @ (point + torch.tensor([3.0, 3.0, 0.0])))
         assert levels[0].cropped(0) is levels[0]
-        small = PyramidLevel(torch.zeros(1, 1, 9, 9))
-        assert small.cropped(3) is small  # fewer than 4 pixels would be left
+        small = PyramidLevel(torch.zeros(1, 1, 15, 40))
+        assert small.cropped(2) is small  # smaller side below min_size
+        assert small.cropped(2, min_size=8).features.shape[-2:] == (11, 36)
+        assert small.cropped(8, min_size=8) is small  # nothing would be left
         with pytest.raises(ValueError, match="margin"):
             levels[0].cropped(-1)
 

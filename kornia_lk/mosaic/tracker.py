@@ -247,8 +247,8 @@ class RotationTracker:
         require_convergence: accept only alignments whose finest level converged; with ``False`` (default) one
             that ran out of iterations is judged by its overlap and score alone (slowly converging features, e.g.
             VGG-16's, often still creep at the cap, well registered).
-        border_crop: level pixels removed from every side of every level before alignment (see
-            :meth:`~kornia_lk.pyramids.PyramidLevel.cropped`); ``None``: ``CNN_BORDER_CROP`` for the convolutional
+        border_crop: level pixels removed from every side of every level of at least 16 pixels before alignment
+            (see :meth:`~kornia_lk.pyramids.PyramidLevel.cropped`); ``None``: ``CNN_BORDER_CROP`` for the convolutional
             backbones (:class:`~kornia_lk.pyramids.VGG16Pyramid`, :class:`~kornia_lk.pyramids.TorchvisionPyramid`),
             whose features near the edge depend on zero padding, else 0.
         device: device of the map; ``None`` for the first frame's.

@@ -48,12 +48,13 @@ class PyramidLevel:
         """The same geometry with other features (e.g. a channel subset)."""
         return PyramidLevel(features, self.stride, self.offset, self.name)
 
-    def cropped(self, margin: int) -> PyramidLevel:
+    def cropped(self, margin: int, min_size: int = 16) -> PyramidLevel:
         """The level without ``margin`` level pixels on every side, its geometry kept exact (the offset moves).
 
         Convolution features near the edge depend on the network's zero padding rather than on the scene, so two
-        views of a scene disagree there; cropping keeps the features that move with the scene. Levels too small
-        to keep at least 4 pixels per side are returned unchanged.
+        views of a scene disagree there; cropping keeps the features that move with the scene. Levels whose
+        smaller side is below ``min_size`` pixels are returned unchanged: there the border is a large part of
+        the level, and cropping it costs more overlap and texture than its bias.
 
         Example:
             >>> level = PyramidLevel(torch.zeros(1, 8, 20, 30), stride=4.0, offset=1.5).cropped(2)
@@ -63,7 +64,7 @@ class PyramidLevel:
         if margin < 0:
             raise ValueError(f"margin must be >= 0, got {margin}")
         height, width = self.features.shape[-2:]
-        if margin == 0 or min(height, width) - 2 * margin < 4:
+        if margin == 0 or min(height, width) < max(min_size, 2 * margin + 1):
             return self
         features = self.features[..., margin : height - margin, margin : width - margin]
         offset = (self.offset[0] + margin * self.stride[0], self.offset[1] + margin * self.stride[1])
