@@ -2,9 +2,9 @@
 
 The sequences come from ``../shared/data/panoramas`` and have no calibration, so the horizontal field of view is
 searched: the sequence is tracked once per candidate field of view (``--fovs``, then ``--refine`` degrees either
-side of the best), and the candidate that tracks the most frames wins, ties broken by the mean quality of the
-tracked frames (the tracker's normalised cross-correlation of image gradients after the warp, which drops when
-the rotation warp ``K R K^-1`` does not fit the images, as it does with a wrong ``K``). A field of view is an
+side of the best), and the candidate with the highest sum of the qualities of its tracked frames wins (the
+tracker's normalised cross-correlation of image gradients after the warp, which drops when the rotation warp
+``K R K^-1`` does not fit the images, as it does with a wrong ``K``; the first frame counts 1). A field of view is an
 angle, so it does not depend on the image scale: the Adobe sequences (gray, downscaled 0.25x, see their
 ``NOTE_SCALE.txt``) need no correction, and the weir photographs are downscaled to ``--max-side`` pixels first.
 
@@ -81,6 +81,12 @@ class FovTrial(NamedTuple):
         scores = [frame.quality for frame in self.frames[1:] if frame.tracked]
         return sum(scores) / len(scores) if scores else 0.0
 
+    @property
+    def score(self) -> float:
+        """Tracked frames weighted by their quality (the first counts 1): a wrong field of view may still track
+        frames, but poorly registered ones."""
+        return sum(frame.quality if index else 1.0 for index, frame in enumerate(self.frames) if frame.tracked)
+
 
 def load_frames(sequence: Sequence, max_side: int | None) -> tuple[list[Path], Tensor]:
     """The sequence's files and frames ``(N, 3, H, W)`` (gray read as RGB), downscaled to ``max_side``."""
@@ -115,12 +121,12 @@ def search_fov(frames: Tensor, args: argparse.Namespace, label: str) -> list[Fov
     only); the best trial first."""
     fovs, refine = ([args.fov], 0.0) if args.fov is not None else (args.fovs, args.refine)
     trials = [track(frames, fov, args, label) for fov in tqdm(fovs, desc=f"{label}: fov", unit="fov", leave=False)]
-    best = max(trials, key=lambda trial: (trial.tracked, trial.quality))
+    best = max(trials, key=lambda trial: trial.score)
     if refine > 0:
         tried = {trial.fov for trial in trials}
         extra = [fov for fov in (best.fov - refine, best.fov + refine) if 0 < fov < 180 and fov not in tried]
         trials += [track(frames, fov, args, label) for fov in extra]
-    return sorted(trials, key=lambda trial: (trial.tracked, trial.quality), reverse=True)
+    return sorted(trials, key=lambda trial: trial.score, reverse=True)
 
 
 def _save_png(path: Path, image: Tensor) -> None:
