@@ -84,13 +84,13 @@ def rotation_study(args: argparse.Namespace, name: str, frames: dict, pairs: lis
     warp = Rotation(intrinsics_from_fov(FOV, SIZE, SIZE))
     return basin_study(
         frames,
-        study_pyramids(args.pyramids, "hed"),
+        study_pyramids(args.pyramids, "hed", crop=args.crop),
         warp,
         torch.zeros(3),
         args.out / name,
         progress=lambda label: bar.set_postfix_str(f"{name} {label}"),
         pairs=pairs,
-        settings={"size": SIZE, "fov": FOV},
+        settings={"size": SIZE, "fov": FOV, "crop": args.crop},
         range=0.2,
         n=args.grid,
         iterations=args.iterations,
@@ -119,13 +119,13 @@ def bikes_study(args: argparse.Namespace, bar: tqdm) -> dict:
     warp = Homography()
     return basin_study(
         frames,
-        study_pyramids(args.pyramids, "hed"),
+        study_pyramids(args.pyramids, "hed", crop=args.crop),
         warp,
         warp.from_matrix(truth[None])[0],
         args.out / "blur_bikes",
         progress=lambda label: bar.set_postfix_str(f"bikes {label}"),
         pairs=[("bikes1", "bikes6")],
-        settings={"size": width},
+        settings={"size": width, "crop": args.crop},
         axes=(2, 5),
         values=grid_values(None, BIKES_RANGE, args.grid),
         iterations=args.iterations,
@@ -186,6 +186,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=Path("out/basins"))
     parser.add_argument("--markdown", type=Path, default=None)
     parser.add_argument("--threads", type=int, default=None)
+    parser.add_argument("--crop", type=int, default=0, help="VGG-16 border crop in level pixels (CroppedPyramid)")
     parser.add_argument("--report-only", action="store_true", help="tables and figures from OUT/*/basins.json")
     parser.add_argument("--reverse", action="store_true", help="run the lighting pairs in reverse order")
     args = parser.parse_args(argv)

@@ -221,6 +221,13 @@ def _add_basin_parser(subparsers: argparse._SubParsersAction) -> None:
         help="stop a start that creeps slower than F grid widths per iteration cap ('none': off; default 0.5)",
     )
     parser.add_argument(
+        "--crop",
+        metavar="N",
+        type=_int_at_least(0),
+        default=0,
+        help="vgg16: drop N pixels of zero-padding border from every level of at least 16 pixels (default 0)",
+    )
+    parser.add_argument(
         "--pairs",
         choices=("all", "distinct"),
         default="all",
@@ -480,7 +487,7 @@ def run_basin(args: argparse.Namespace) -> int:
     if out.exists() and not out.is_dir():
         raise CliError(f"--out {args.out}: exists and is not a directory")
     warp = Rotation(intrinsics_from_fov(args.fov, *size))
-    pyramids = study_pyramids(names, weights)
+    pyramids = study_pyramids(names, weights, crop=args.crop)
     total = len(pyramids) * len(pairs)
     bar = tqdm(total=total, desc="basins", unit="pair")
 
@@ -500,7 +507,7 @@ def run_basin(args: argparse.Namespace) -> int:
             out,
             progress=step,
             pairs=pairs,
-            settings={"size": args.size, "fov": args.fov, "blur": args.blur},
+            settings={"size": args.size, "fov": args.fov, "blur": args.blur, "crop": args.crop},
             range=args.range,
             n=args.grid,
             iterations=args.iterations,

@@ -83,6 +83,7 @@ def test_interrupted_study_keeps_finished_pairs_and_no_partial_file(twin_frames,
         (["basin", str(DAY), "--out", "x"], "FRAMES"),
         (["basin", str(DAY), str(DAY), "--out", "x", "--pyramids", "hog"], "--pyramids"),
         (["basin", str(DAY), "missing.jpg", "--out", "x"], "missing.jpg"),
+        (["basin", str(DAY), str(DAY), "--out", "x", "--crop", "-1"], "--crop"),
     ],
 )
 def test_bad_input(argv, word, capsys, tmp_path, monkeypatch):
@@ -103,3 +104,16 @@ def test_distinct_pairs_and_blur_experiment(twin_frames, tmp_path):
     assert document["settings"]["blur"] == 2.0 and document["settings"]["stall"] == 0.5
     assert document["timing"]["rgb"]["frames"] == 2 and document["timing"]["rgb"]["basins_s"] > 0
     assert document["timing"]["rgb"]["basins_cpu_s"] > 0 and document["timing"]["rgb"]["features_cpu_s"] >= 0
+
+
+def test_study_pyramids_crop_vgg16_levels():
+    import torch
+
+    from kornia_lk.pyramids import CroppedPyramid
+
+    pyramids = study.study_pyramids(["rgb", "vgg16"], weights=None, crop=2)
+    assert isinstance(pyramids["vgg16"], CroppedPyramid) and not isinstance(pyramids["rgb"], CroppedPyramid)
+    with torch.no_grad():
+        levels = pyramids["vgg16"](torch.rand(1, 3, 64, 64))
+    sizes = [tuple(level.features.shape[-2:]) for level in levels]
+    assert sizes[0] == (60, 60) and sizes[-1] == (4, 4)  # 64 px levels cropped, the 4 px ones kept whole

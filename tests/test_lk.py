@@ -11,7 +11,7 @@ from torch import nn
 
 import kornia_lk as kl
 from kornia_lk.geometry import corner_error
-from kornia_lk.pyramids import ImagePyramid, PyramidLevel
+from kornia_lk.pyramids import CroppedPyramid, ImagePyramid, PyramidLevel
 from kornia_lk.solver import Status
 from kornia_lk.warps import intrinsics_from_fov
 
@@ -105,6 +105,16 @@ class TestCroppedLevels:
         assert small.cropped(8, min_size=8) is small  # nothing would be left
         with pytest.raises(ValueError, match="margin"):
             levels[0].cropped(-1)
+
+    def test_cropped_pyramid(self, image):
+        pyramid = ImagePyramid(3, mode="rgb")
+        wrapped = CroppedPyramid(pyramid, 3)
+        for plain, cropped in zip(pyramid(image), wrapped(image), strict=True):
+            expected = plain.cropped(3)
+            torch.testing.assert_close(cropped.features, expected.features)
+            assert (cropped.stride, cropped.offset) == (expected.stride, expected.offset)
+        with pytest.raises(ValueError, match="margin"):
+            CroppedPyramid(pyramid, -1)
 
     def test_alignment_on_cropped_levels(self, image):
         """Cropped levels (template and reference alike) still give the input-image warp."""

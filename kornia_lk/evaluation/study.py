@@ -17,17 +17,21 @@ from torch import Tensor
 
 from kornia_lk.evaluation.basin import ConvergenceBasin, convergence_basin
 from kornia_lk.lk import LucasKanade
-from kornia_lk.pyramids import make_pyramid
+from kornia_lk.pyramids import CroppedPyramid, make_pyramid
 from kornia_lk.warps import Warp
 
 
-def study_pyramids(names: Sequence[str], weights: str | None = "hed") -> dict[str, Callable]:
+def study_pyramids(names: Sequence[str], weights: str | None = "hed", crop: int = 0) -> dict[str, Callable]:
     """The pyramids of a basin study by name: ``rgb`` / ``gray`` / ``sift`` with five levels down to 8 pixels (at
-    224x224: 224 ... 14, every resolution of VGG-16's levels) and ``vgg16`` with all 13 levels."""
-    return {
+    224x224: 224 ... 14, every resolution of VGG-16's levels) and ``vgg16`` with all 13 levels, whose levels of
+    at least 16 pixels lose ``crop`` pixels of border (:class:`~kornia_lk.pyramids.CroppedPyramid`) if given."""
+    pyramids = {
         name: make_pyramid(name, **({"weights": weights} if name == "vgg16" else {"num_levels": 5, "min_size": 8}))
         for name in names
     }
+    if crop and "vgg16" in pyramids:
+        pyramids["vgg16"] = CroppedPyramid(pyramids["vgg16"], crop)
+    return pyramids
 
 
 def blurred_pairs(frames: dict[str, Tensor], sigma: float) -> list[tuple[str, str]]:

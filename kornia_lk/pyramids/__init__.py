@@ -6,6 +6,7 @@ from collections.abc import Callable
 
 from kornia_lk.pyramids.backbone import TorchvisionPyramid, imagenet_normalize
 from kornia_lk.pyramids.base import PyramidLevel, as_levels, compose_geometry
+from kornia_lk.pyramids.crop import CroppedPyramid
 from kornia_lk.pyramids.image import ImagePyramid
 from kornia_lk.pyramids.sift import DenseSIFTPyramid, dense_sift_geometry
 from kornia_lk.pyramids.vgg import VGG16_CHANNELS, VGG16_LEVEL_NAMES, VGG16Pyramid
@@ -14,6 +15,7 @@ __all__ = [
     "PYRAMID_NAMES",
     "VGG16_CHANNELS",
     "VGG16_LEVEL_NAMES",
+    "CroppedPyramid",
     "DenseSIFTPyramid",
     "ImagePyramid",
     "PyramidLevel",
