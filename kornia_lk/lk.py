@@ -12,7 +12,7 @@ from kornia_lk.geometry import normalization_frame
 from kornia_lk.pyramids import PyramidLevel, as_levels, make_pyramid
 from kornia_lk.result import AlignmentResult
 from kornia_lk.robust import RobustLoss, make_robust
-from kornia_lk.solver import LevelSolver, SolverOptions, Status
+from kornia_lk.solver import LevelSolver, SolverOptions, Status, TemplateState
 from kornia_lk.warps import Warp, make_warp
 
 __all__ = ["LucasKanade"]
@@ -161,6 +161,7 @@ class LucasKanade(nn.Module):
         template_levels: Sequence[PyramidLevel],
         reference_levels: Sequence[PyramidLevel],
         init: Tensor | None = None,
+        template_states: Sequence[TemplateState] | None = None,
     ) -> AlignmentResult:
         """Align precomputed pyramids (e.g. a keyframe's, computed once).
 
@@ -170,6 +171,8 @@ class LucasKanade(nn.Module):
                 ``init`` of batch ``B > 1`` aligns ``B`` starting warps against the one reference (it is never
                 copied per start).
             init: as in :meth:`forward`.
+            template_states: :meth:`template_states` of ``template_levels``, computed once for a template aligned
+                to many references; ``None`` computes them.
         """
         if len(template_levels) != len(reference_levels) or not template_levels:
             raise ValueError(
@@ -179,6 +182,8 @@ class LucasKanade(nn.Module):
         schedule = self._schedule(len(template_levels))
         if self.channels is not None and len(self.channels) != len(template_levels):
             raise ValueError(f"channels has {len(self.channels)} entries, the pyramid {len(template_levels)} levels")
+        if template_states is not None and len(template_states) != len(template_levels):
+            raise ValueError(f"template_states has {len(template_states)} entries, the pyramid {len(template_levels)}")
         first = reference_levels[0].features
         batch = first.shape[0]
         if batch == 1 and isinstance(init, Tensor) and init.ndim in (2, 3):
@@ -199,7 +204,8 @@ class LucasKanade(nn.Module):
                 tpl, ref = self._level_features(template_levels[level], reference_levels[level], level, batch)
                 frame = template_levels[level].frame() @ normalization_frame(tpl.shape[-2], tpl.shape[-1], tpl)
                 level_warp = warp.in_frame(frame)
-                solver = LevelSolver(level_warp, tpl, ref, self.options)
+                state = template_states[level] if template_states is not None else None
+                solver = LevelSolver(level_warp, tpl, ref, self.options, state)
                 outcome = solver.run(warp.params_to_frame(params, frame), schedule[level])
                 # A sample whose warp left the image (or became non-finite) on this level keeps the warp it
                 # entered the level with, so a failed coarse level does not hand a runaway warp to the finer ones.
@@ -230,14 +236,30 @@ class LucasKanade(nn.Module):
             raise ValueError(f"level {level + 1}: template batch {tpl.shape[0]} must be 1 or {batch}")
         if ref.shape[0] not in (1, batch):
             raise ValueError(f"level {level + 1}: reference batch {ref.shape[0]} must be 1 or {batch}")
+        return self._used(tpl, level), self._used(ref, level)
+
+    def _used(self, features: Tensor, level: int) -> Tensor:
+        """The channels of ``level`` that are aligned (``channels``), detached with ``detach``."""
         if self.channels is not None and self.channels[level] is not None:
-            subset = torch.as_tensor(self.channels[level], device=tpl.device, dtype=torch.long)
-            if subset.ndim != 1 or subset.numel() == 0 or subset.min() < 0 or subset.max() >= tpl.shape[1]:
-                raise ValueError(f"channels[{level}] must be a non-empty 1-D index tensor into {tpl.shape[1]} channels")
-            tpl, ref = tpl.index_select(1, subset), ref.index_select(1, subset)
-        if self.detach:
-            tpl, ref = tpl.detach(), ref.detach()
-        return tpl, ref
+            subset = torch.as_tensor(self.channels[level], device=features.device, dtype=torch.long)
+            if subset.ndim != 1 or subset.numel() == 0 or subset.min() < 0 or subset.max() >= features.shape[1]:
+                raise ValueError(
+                    f"channels[{level}] must be a non-empty 1-D index tensor into {features.shape[1]} channels"
+                )
+            features = features.index_select(1, subset)
+        return features.detach() if self.detach else features
+
+    def template_states(self, template_levels: Sequence[PyramidLevel]) -> list[TemplateState]:
+        """The template side of every level's solver (:class:`~kornia_lk.solver.TemplateState`: gradients and
+        their products), for :meth:`align_levels` to reuse when one template is aligned to many references."""
+        if self.channels is not None and len(self.channels) != len(template_levels):
+            raise ValueError(f"channels has {len(self.channels)} entries, the pyramid {len(template_levels)} levels")
+        context = torch.no_grad() if self.detach else contextlib.nullcontext()
+        with context:
+            return [
+                TemplateState.of(self._used(level.features, index), self.options)
+                for index, level in enumerate(template_levels)
+            ]
 
     def extra_repr(self) -> str:
         return f"warp={self.warp!r}, iterations={self.iterations}, options={self.options}"

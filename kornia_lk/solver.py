@@ -27,7 +27,7 @@ from kornia_lk.normal_equations import select_samples as _select
 from kornia_lk.robust import L2, RobustLoss
 from kornia_lk.warps.base import Warp
 
-__all__ = ["CPU_BLOCK_ELEMENTS", "LevelOutcome", "LevelSolver", "SolverOptions", "Status"]
+__all__ = ["CPU_BLOCK_ELEMENTS", "LevelOutcome", "LevelSolver", "SolverOptions", "Status", "TemplateState"]
 
 #: Values per channel block in the CPU residual pass (see ``LevelSolver._residual_reductions``).
 CPU_BLOCK_ELEMENTS = 1 << 19
@@ -127,6 +127,64 @@ class LevelOutcome:
     overlap: Tensor
 
 
+@dataclass
+class TemplateState:
+    """What a level's solver derives from the template alone, reusable for every reference aligned to it (a
+    keyframe's levels, say): computing it is about a third of a short alignment.
+
+    Attributes:
+        template: ``(B, C, H, W)`` features, non-finite values replaced by 0.
+        valid: ``(B, H * W)`` 1 where every channel was finite, or ``None`` when all were.
+        gradient: ``(B, 2, C, H, W)`` derivatives in normalised units (:func:`~kornia_lk.gradients.image_gradient`).
+        structure: ``(B, 3, H * W)`` channel sums ``g_x^2``, ``g_x g_y``, ``g_y^2``.
+    """
+
+    template: Tensor
+    valid: Tensor | None
+    gradient: Tensor
+    structure: Tensor
+
+    @classmethod
+    def of(cls, template: Tensor, options: SolverOptions) -> TemplateState:
+        """The state of ``(B, C, H, W)`` template features under ``options`` (its ``gradient`` mode)."""
+        height, width = template.shape[-2:]
+        half = (max(width - 1, 1) / 2.0, max(height - 1, 1) / 2.0)
+        # A pixel is invalid where any channel is non-finite; the channel sum is non-finite exactly there.
+        finite = torch.isfinite(template.sum(dim=1)).flatten(1)  # (B, N)
+        valid = None
+        if not bool(finite.all()):
+            valid = finite.to(template.dtype)
+            template = torch.nan_to_num(template, nan=0.0, posinf=0.0, neginf=0.0)
+        gradient = image_gradient(template, options.gradient, half)  # (B, 2, C, H, W), normalised units
+        g = gradient.flatten(3)  # (B, 2, C, N)
+        structure = torch.stack(
+            [(g[:, 0] * g[:, 0]).sum(1), (g[:, 0] * g[:, 1]).sum(1), (g[:, 1] * g[:, 1]).sum(1)], dim=1
+        )
+        return cls(template, valid, gradient, structure)
+
+    @classmethod
+    def cat(cls, states: list[TemplateState]) -> TemplateState:
+        """States of templates of one geometry as one state whose batch is theirs in order."""
+        if len(states) == 1:
+            return states[0]
+        valid = None
+        if any(state.valid is not None for state in states):
+            valid = torch.cat(
+                [
+                    state.valid
+                    if state.valid is not None
+                    else state.structure.new_ones(state.structure.shape[0], state.structure.shape[-1])
+                    for state in states
+                ]
+            )
+        return cls(
+            torch.cat([state.template for state in states]),
+            valid,
+            torch.cat([state.gradient for state in states]),
+            torch.cat([state.structure for state in states]),
+        )
+
+
 class LevelSolver:
     """Precomputes the template side of one level and runs the batched inverse-compositional iterations.
 
@@ -136,9 +194,18 @@ class LevelSolver:
         reference: ``(B, C, H, W)`` reference features (same ``C, H, W``), or ``(1, C, H, W)``: one reference for
             every sample (many starting warps on one image pair), never copied per sample.
         options: :class:`SolverOptions`.
+        state: the template's :class:`TemplateState` (``TemplateState.of(template, options)``), to reuse one
+            computed before; ``None`` computes it.
     """
 
-    def __init__(self, warp: Warp, template: Tensor, reference: Tensor, options: SolverOptions) -> None:
+    def __init__(
+        self,
+        warp: Warp,
+        template: Tensor,
+        reference: Tensor,
+        options: SolverOptions,
+        state: TemplateState | None = None,
+    ) -> None:
         self.warp = warp
         self.active_warp = warp  # the model for the samples being iterated (a subset after compaction)
         self.options = options
@@ -147,14 +214,15 @@ class LevelSolver:
         self.height, self.width = height, width
         self.half = (max(width - 1, 1) / 2.0, max(height - 1, 1) / 2.0)
 
-        # A pixel is invalid where any channel is non-finite; the channel sum is non-finite exactly there.
-        finite = torch.isfinite(template.sum(dim=1)).flatten(1)  # (Bt, N)
-        self.template_valid = None
-        if not bool(finite.all()):
-            self.template_valid = finite.to(template.dtype)
-            template = torch.nan_to_num(template, nan=0.0, posinf=0.0, neginf=0.0)
+        if state is None:
+            state = TemplateState.of(template, options)
+        elif state.template.shape != template.shape:
+            raise ValueError(f"state holds a template of {tuple(state.template.shape)}, not {tuple(template.shape)}")
+        template = state.template
+        self.template_valid = state.valid
         self.template = template
-        self.gradient = image_gradient(template, options.gradient, self.half)  # (Bt, 2, C, H, W), normalised units
+        self.gradient = state.gradient
+        self.structure = state.structure  # (Bt, 3, N): txx, txy, tyy
 
         like = dict(device=template.device, dtype=template.dtype)
         ys = torch.linspace(-1.0, 1.0, height, **like) if height > 1 else torch.zeros(1, **like)
@@ -167,10 +235,6 @@ class LevelSolver:
         self.eye = torch.eye(warp.num_params, **like)
 
         self.assembler = make_assembler(warp, self.points, xs, ys)
-        g = self.gradient.flatten(3)  # (Bt, 2, C, N)
-        self.structure = torch.stack(
-            [(g[:, 0] * g[:, 0]).sum(1), (g[:, 0] * g[:, 1]).sum(1), (g[:, 1] * g[:, 1]).sum(1)], dim=1
-        )  # (Bt, 3, N): txx, txy, tyy
 
     # -- one evaluation -------------------------------------------------------------------------------------------
     def _sample(self, reference: Tensor, grid: Tensor) -> Tensor:

@@ -129,6 +129,29 @@ class TestCroppedLevels:
         assert corner_error(result.matrix, truth, height, width).max() < 0.05
 
 
+class TestTemplateStates:
+    def test_reused_states_give_the_same_alignment(self, image):
+        """Template states computed once and passed in give the alignment computed from scratch, for a batch of
+        starts against one template, with a channel subset and with NaN template pixels."""
+        height, width = image.shape[-2:]
+        truth = perturbed_corners(torch.eye(3)[None].expand(2, 3, 3), height, width, pixels=5.0, seed=4)
+        template = image.clone()
+        template[..., 10:14, 20:30] = float("nan")
+        lk = kl.LucasKanade("homography", pyramid=ImagePyramid(3, mode="rgb"), channels=[[0, 2], None, [1]])
+        template_levels, reference_levels = lk.levels(template), lk.levels(render(image, truth))
+        states = lk.template_states(template_levels)
+        assert states[0].gradient.shape == (1, 2, 2, height, width) and states[0].valid is not None
+        fresh = lk.align_levels(template_levels, reference_levels)
+        reused = lk.align_levels(template_levels, reference_levels, template_states=states)
+        torch.testing.assert_close(reused.params, fresh.params, rtol=0, atol=0)
+        assert torch.equal(reused.iterations, fresh.iterations)
+        with pytest.raises(ValueError, match="template_states"):
+            lk.align_levels(template_levels, reference_levels, template_states=states[:1])
+        other = kl.LucasKanade("homography", pyramid=ImagePyramid(3, mode="rgb"))
+        with pytest.raises(ValueError, match="state"):
+            other.align_levels(template_levels, reference_levels, template_states=states)
+
+
 class TestBatching:
     def test_batch_equals_single(self, image):
         height, width = image.shape[-2:]

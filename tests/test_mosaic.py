@@ -461,6 +461,13 @@ class TestRotationTracker:
         strict = RotationTracker(K=camera["K"], iterations=2, require_convergence=True)
         assert [r.tracked for r in strict.track_sequence(frames, progress=False)] == [True, False, False]
 
+    def test_cached_templates_track_identically(self, camera, sweep):
+        frames, _ = sweep
+        cached = RotationTracker(K=camera["K"]).track_sequence(frames[:6], progress=False)
+        plain = RotationTracker(K=camera["K"], cache_templates=False).track_sequence(frames[:6], progress=False)
+        for a, b in zip(cached, plain, strict=True):
+            assert torch.equal(a.rotation, b.rotation) and a.keyframe == b.keyframe
+
     def test_border_crop(self, camera, sweep):
         frames, _ = sweep
         vgg = RotationTracker(pyramid=VGG16Pyramid(levels=["relu1_2", "relu2_2"], weights=None), K=camera["K"])

@@ -10,6 +10,7 @@ from torch import Tensor
 
 from kornia_lk.mosaic.projection import view_overlap
 from kornia_lk.pyramids import PyramidLevel
+from kornia_lk.solver import TemplateState
 
 __all__ = ["Keyframe", "KeyframeMap"]
 
@@ -25,6 +26,9 @@ class Keyframe:
         frame_index: index of the frame in the tracked sequence.
         score_level: the level on which alignments to this keyframe are scored (``None`` if none is kept).
         best_quality: highest quality of a frame tracked against this keyframe so far (0 before the first).
+        states: the template side of the LK solver for each level (gradients and their products,
+            :meth:`~kornia_lk.lk.LucasKanade.template_states`), kept so that alignments to this keyframe do not
+            recompute them; ``None`` if not kept.
     """
 
     image: Tensor
@@ -33,6 +37,7 @@ class Keyframe:
     frame_index: int
     score_level: PyramidLevel | None = None
     best_quality: float = 0.0
+    states: list[TemplateState] | None = None
 
 
 class KeyframeMap(Sequence[Keyframe]):
@@ -89,6 +94,13 @@ class KeyframeMap(Sequence[Keyframe]):
     def template_levels(self, indices: Sequence[int]) -> list[PyramidLevel]:
         """The pyramids of keyframes ``indices`` batched level by level (batch ``len(indices)``)."""
         return [_batched([self._keyframes[i].levels[depth] for i in indices]) for depth in range(self._depth(indices))]
+
+    def template_states(self, indices: Sequence[int]) -> list[TemplateState] | None:
+        """The kept solver states of keyframes ``indices`` batched level by level, or ``None`` if one has none."""
+        keyframes = [self._keyframes[i] for i in indices]
+        if any(keyframe.states is None for keyframe in keyframes):
+            return None
+        return [TemplateState.cat([k.states[depth] for k in keyframes]) for depth in range(self._depth(indices))]
 
     def score_levels(self, indices: Sequence[int]) -> PyramidLevel:
         """The score levels of keyframes ``indices`` as one batched level."""

@@ -251,6 +251,9 @@ class RotationTracker:
             (see :meth:`~kornia_lk.pyramids.PyramidLevel.cropped`); ``None``: ``CNN_BORDER_CROP`` for the convolutional
             backbones (:class:`~kornia_lk.pyramids.VGG16Pyramid`, :class:`~kornia_lk.pyramids.TorchvisionPyramid`),
             whose features near the edge depend on zero padding, else 0.
+        cache_templates: keep each keyframe's solver state (:class:`~kornia_lk.solver.TemplateState`: gradients
+            and their products, about twice the memory of its levels) so alignments to it skip computing them (a
+            third of the alignment time with VGG-16 levels).
         device: device of the map; ``None`` for the first frame's.
         dtype: floating dtype of the computations; ``None`` for the first frame's.
         pyramid_options: constructor arguments of a named pyramid (e.g. ``{"levels": [...]}`` for VGG-16).
@@ -289,6 +292,7 @@ class RotationTracker:
         tol: float = 1e-3,
         require_convergence: bool = False,
         border_crop: int | None = None,
+        cache_templates: bool = True,
         device: torch.device | str | None = None,
         dtype: torch.dtype | None = None,
         pyramid_options: dict | None = None,
@@ -351,6 +355,7 @@ class RotationTracker:
         self._score_pyramid = ImagePyramid(quality_level + 1, mode="rgb", min_size=8)
         self.motion_model = motion_model
         self.coast_frames = coast_frames
+        self.cache_templates = cache_templates
         self.max_candidates = max_candidates
         self.min_texture = min_texture
         self.overlap_grid = overlap_grid
@@ -486,7 +491,7 @@ class RotationTracker:
         score_level = self._score_level(frame, levels)
         if not len(self.map):
             rotation = torch.eye(3, device=self.device, dtype=self.dtype) if guess is None else guess
-            self.map.add(Keyframe(frame, levels, rotation, index, score_level))
+            self.map.add(self._keyframe(frame, levels, rotation, index, score_level))
             result = TrackedFrame(
                 index,
                 rotation.clone(),
@@ -533,7 +538,7 @@ class RotationTracker:
         faded = self.refresh_ratio is not None and quality < self.refresh_ratio * aligned_to.best_quality
         is_keyframe = map_overlap < self.keyframe_overlap or (faded and bool(attempt["strong"][k]))
         if is_keyframe:
-            self.map.add(Keyframe(frame, levels, rotation, index, score_level))
+            self.map.add(self._keyframe(frame, levels, rotation, index, score_level))
         self._accept(rotation, bool(attempt["strong"][k]))
         result = TrackedFrame(
             index,
@@ -550,6 +555,13 @@ class RotationTracker:
         )
         self.history.append(result)
         return result
+
+    def _keyframe(
+        self, frame: Tensor, levels: list[PyramidLevel], rotation: Tensor, index: int, score_level: PyramidLevel
+    ) -> Keyframe:
+        assert self.lk is not None
+        states = self.lk.template_states(levels) if self.cache_templates else None
+        return Keyframe(frame, levels, rotation, index, score_level, states=states)
 
     def _keyframe_order(self, overlaps: Tensor) -> list[int]:
         """Keyframe indices by decreasing overlap, the newest of those within ``OVERLAP_TIE`` of the best first."""
@@ -602,8 +614,9 @@ class RotationTracker:
         predicted = torch.stack(inits)  # (B, 3, 3) R_wf
         init = Rotation(self.K).from_rotation_matrix(predicted.transpose(-1, -2) @ keyframe_rotations)
         templates = self.map.template_levels(indices)
+        states = self.map.template_states(indices)
         references = [level.with_features(level.features.expand(batch, -1, -1, -1)) for level in levels]
-        result = self.lk.align_levels(templates, references, init)
+        result = self.lk.align_levels(templates, references, init, template_states=states)
         relative = So3.exp(result.params).matrix()  # R = R_wf^T R_wk
         rotations = keyframe_rotations @ relative.transpose(-1, -2)  # R_wf = R_wk R^T
         quality, _ = warped_gradient_ncc(self.map.score_levels(indices), score_level, result.matrix)
