@@ -379,6 +379,7 @@ class TestRotationTracker:
         assert float(errors.max()) < 0.1, errors.tolist()
         assert [r.index for r in results] == list(range(13))
         assert all(r.quality > 0.9 for r in results)
+        assert all(r.strong for r in results)
 
     def test_sign_convention(self, camera):
         """Pan to the right by 2 degrees: the tracker reports R_wf = R_y(+2 degrees), optical axis at lon > 0."""
@@ -491,7 +492,7 @@ class TestRotationTracker:
         tracker = RotationTracker(K=camera["K"])
         results = tracker.track_sequence(sequence, progress=False)
         lost = results[4]
-        assert not lost.tracked and not lost.keyframe
+        assert not lost.tracked and not lost.keyframe and not lost.strong
         assert lost.quality < tracker.min_quality and lost.attempts > 1  # recovery was tried
         assert torch.equal(lost.rotation, results[3].rotation)  # keeps the last good pose
         assert all(k.frame_index != 4 for k in tracker.keyframes)

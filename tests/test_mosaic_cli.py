@@ -22,7 +22,18 @@ from kornia_lk.warps import intrinsics_from_fov
 #: The sequence: frames of this size and field of view, panning and tilting in front of graf1.jpg.
 SIZE, FOV, FRAMES = (96, 96), 40.0, 12
 PAN, TILT = math.radians(24.0), math.radians(2.0)
-FRAME_KEYS = {"file", "index", "rotation", "keyframe", "tracked", "cost", "keyframe_index", "overlap", "quality"}
+FRAME_KEYS = {
+    "file",
+    "index",
+    "rotation",
+    "keyframe",
+    "tracked",
+    "cost",
+    "keyframe_index",
+    "overlap",
+    "quality",
+    "strong",
+}
 
 
 def _subcommands(parser: argparse.ArgumentParser) -> set[str]:

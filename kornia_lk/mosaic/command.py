@@ -300,6 +300,7 @@ def _record(path: str, tracked: Any) -> dict[str, Any]:
         "quality": _finite_or_none(float(tracked.quality)),
         "status": Status(int(tracked.status)).name if int(tracked.status) >= 0 else None,
         "attempts": int(tracked.attempts),
+        "strong": bool(tracked.strong),
     }
 
 

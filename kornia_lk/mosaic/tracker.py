@@ -72,6 +72,9 @@ class TrackedFrame:
         map_overlap: largest overlap of the final pose with any keyframe before this frame was added.
         status: the LK :class:`~kornia_lk.solver.Status` on the finest level of that alignment (-1 without one).
         attempts: alignments run for this frame (1 unless recovery ran).
+        strong: the alignment converged and scored at least ``keyframe_quality`` (a tracked frame that is not
+            strong was accepted on ``min_quality`` alone and may be off by a degree or more); the first keyframe
+            counts as strong.
     """
 
     index: int
@@ -85,6 +88,7 @@ class TrackedFrame:
     map_overlap: float = 0.0
     status: int = -1
     attempts: int = 0
+    strong: bool = False
 
 
 def warped_gradient_ncc(
@@ -501,6 +505,7 @@ class RotationTracker:
                 cost=0.0,
                 overlap=1.0,
                 quality=1.0,
+                strong=True,
             )
             self._accept(rotation)
             self.history.append(result)
@@ -539,7 +544,8 @@ class RotationTracker:
         is_keyframe = map_overlap < self.keyframe_overlap or (faded and bool(attempt["strong"][k]))
         if is_keyframe:
             self.map.add(self._keyframe(frame, levels, rotation, index, score_level))
-        self._accept(rotation, bool(attempt["strong"][k]))
+        strong = bool(attempt["strong"][k])
+        self._accept(rotation, strong)
         result = TrackedFrame(
             index,
             rotation.clone(),
@@ -552,6 +558,7 @@ class RotationTracker:
             map_overlap=map_overlap,
             status=status,
             attempts=attempts,
+            strong=strong,
         )
         self.history.append(result)
         return result
