@@ -180,8 +180,7 @@ class LucasKanade(nn.Module):
                 f"{len(template_levels)} and {len(reference_levels)}"
             )
         schedule = self._schedule(len(template_levels))
-        if self.channels is not None and len(self.channels) != len(template_levels):
-            raise ValueError(f"channels has {len(self.channels)} entries, the pyramid {len(template_levels)} levels")
+        self._check_channels(len(template_levels))
         if template_states is not None and len(template_states) != len(template_levels):
             raise ValueError(f"template_states has {len(template_states)} entries, the pyramid {len(template_levels)}")
         first = reference_levels[0].features
@@ -238,6 +237,10 @@ class LucasKanade(nn.Module):
             raise ValueError(f"level {level + 1}: reference batch {ref.shape[0]} must be 1 or {batch}")
         return self._used(tpl, level), self._used(ref, level)
 
+    def _check_channels(self, num_levels: int) -> None:
+        if self.channels is not None and len(self.channels) != num_levels:
+            raise ValueError(f"channels has {len(self.channels)} entries, the pyramid {num_levels} levels")
+
     def _used(self, features: Tensor, level: int) -> Tensor:
         """The channels of ``level`` that are aligned (``channels``), detached with ``detach``."""
         if self.channels is not None and self.channels[level] is not None:
@@ -252,8 +255,7 @@ class LucasKanade(nn.Module):
     def template_states(self, template_levels: Sequence[PyramidLevel]) -> list[TemplateState]:
         """The template side of every level's solver (:class:`~kornia_lk.solver.TemplateState`: gradients and
         their products), for :meth:`align_levels` to reuse when one template is aligned to many references."""
-        if self.channels is not None and len(self.channels) != len(template_levels):
-            raise ValueError(f"channels has {len(self.channels)} entries, the pyramid {len(template_levels)} levels")
+        self._check_channels(len(template_levels))
         context = torch.no_grad() if self.detach else contextlib.nullcontext()
         with context:
             return [

@@ -16,11 +16,11 @@ from kornia_lk.lk import LucasKanade
 from kornia_lk.mosaic.keyframes import Keyframe, KeyframeMap
 from kornia_lk.mosaic.projection import check_intrinsics, check_rotations
 from kornia_lk.pyramids import (
+    CroppedPyramid,
     ImagePyramid,
     PyramidLevel,
     TorchvisionPyramid,
     VGG16Pyramid,
-    as_levels,
     make_pyramid,
 )
 from kornia_lk.solver import Status
@@ -352,6 +352,7 @@ class RotationTracker:
         if border_crop is None:
             border_crop = CNN_BORDER_CROP if isinstance(self.pyramid, (VGG16Pyramid, TorchvisionPyramid)) else 0
         self.border_crop = border_crop
+        self._cropped = CroppedPyramid(self.pyramid, border_crop)
         self.min_quality = min_quality
         self.min_overlap = min_overlap
         self.quality_level = quality_level
@@ -452,8 +453,7 @@ class RotationTracker:
 
     # -- tracking -----------------------------------------------------------------------------------------------
     def _levels(self, frame: Tensor) -> list[PyramidLevel]:
-        levels = as_levels(self.pyramid(frame), frame.shape[-2], frame.shape[-1])
-        return [level.cropped(self.border_crop) for level in levels]
+        return self._cropped(frame)
 
     def _textured(self, frame: Tensor) -> bool:
         if not bool(torch.isfinite(frame).all()):
