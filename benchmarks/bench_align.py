@@ -47,7 +47,7 @@ from kornia.geometry.transform.image_registrator import Homography as Registrato
 from torch import Tensor
 
 import kornia_lk
-from kornia_lk.geometry import apply_matrix, corner_error, normalization_frame
+from kornia_lk.geometry import apply_matrix, corner_error, pixel_from_normalized
 from kornia_lk.io import load_image, load_matrix
 from kornia_lk.pyramids import ImagePyramid
 from kornia_lk.solver import LevelSolver, SolverOptions
@@ -613,7 +613,7 @@ def make_level(channels: int, height: int, width: int, device: torch.device) -> 
     grid = apply_matrix(torch.from_numpy(np.linalg.inv(truth)), points).float().view(1, height, width, 2)
     reference = F.grid_sample(template, grid.to(device), mode="bilinear", padding_mode="border", align_corners=True)
     warp = make_warp("homography", None).to(device=device, dtype=template.dtype)
-    level_warp = warp.in_frame(normalization_frame(height, width, template))
+    level_warp = warp.in_frame(pixel_from_normalized(height, width, template))
 
     def build() -> LevelSolver:
         return LevelSolver(level_warp, template, reference, SolverOptions())

@@ -5,8 +5,10 @@ Conventions used throughout kornia-lk:
 - Pixel coordinates: ``x`` is the column, ``y`` the row, and the *centre* of pixel ``(row i, column j)`` is at
   ``(x, y) = (j, i)``. This is OpenCV's convention and the one of the Oxford/HPatches ground-truth homographies.
 - A 3x3 "pixel matrix" ``M`` maps homogeneous template pixels to reference pixels: ``x_r ~ M x_t``.
-- A "frame" matrix ``F`` (3x3) maps the coordinates of some working frame (a pyramid level, or the solver's
-  normalised coordinates) to input-image pixels: ``x_input = F u``.
+- Coordinate maps are named ``a_from_b``, after the frames they connect (as kornia's ``dst_from_src``): a 3x3
+  ``input_from_level`` maps the pixels ``u`` of a pyramid level to input-image pixels, ``x_input = F u``;
+  ``pixel_from_normalized`` maps the solver's normalised coordinates to pixels. "Frame" alone means a frame of
+  a sequence.
 """
 
 from __future__ import annotations
@@ -18,9 +20,8 @@ __all__ = [
     "apply_matrix",
     "corner_error",
     "image_corners",
-    "normalization_frame",
-    "pixel_grid",
-    "scale_frame",
+    "input_from_level",
+    "pixel_from_normalized",
 ]
 
 
@@ -46,18 +47,6 @@ def apply_matrix(matrix: Tensor, points: Tensor, eps: float = 1e-12) -> Tensor:
     w = mapped[..., 2:]
     w = torch.where(w.abs() < eps, torch.full_like(w, eps) * torch.where(w < 0, -1.0, 1.0), w)
     return mapped[..., :2] / w
-
-
-def pixel_grid(height: int, width: int, device: torch.device | None = None, dtype: torch.dtype | None = None) -> Tensor:
-    """Pixel-centre coordinates of an image, row-major.
-
-    Returns:
-        ``(height * width, 2)`` points ``(x, y)`` with ``x`` in ``[0, width - 1]``.
-    """
-    ys, xs = torch.meshgrid(
-        torch.arange(height, device=device, dtype=dtype), torch.arange(width, device=device, dtype=dtype), indexing="ij"
-    )
-    return torch.stack([xs.reshape(-1), ys.reshape(-1)], dim=-1)
 
 
 def image_corners(
@@ -89,8 +78,8 @@ def corner_error(estimate: Tensor, target: Tensor, height: int, width: int) -> T
     return (a - b).norm(dim=-1).mean(dim=-1)
 
 
-def scale_frame(stride: tuple[float, float], offset: tuple[float, float], like: Tensor) -> Tensor:
-    """Frame matrix of a pyramid level: ``x_input = stride * u + offset`` per axis.
+def input_from_level(stride: tuple[float, float], offset: tuple[float, float], like: Tensor) -> Tensor:
+    """The map from a pyramid level's pixels to input pixels: ``x_input = stride * u + offset`` per axis.
 
     Returns:
         ``(3, 3)`` matrix with the dtype/device of ``like``.
@@ -99,8 +88,8 @@ def scale_frame(stride: tuple[float, float], offset: tuple[float, float], like: 
     return torch.tensor([[sx, 0.0, ox], [0.0, sy, oy], [0.0, 0.0, 1.0]], device=like.device, dtype=like.dtype)
 
 
-def normalization_frame(height: int, width: int, like: Tensor) -> Tensor:
-    """Frame matrix from the solver's normalised coordinates to pixel coordinates of an image.
+def pixel_from_normalized(height: int, width: int, like: Tensor) -> Tensor:
+    """The map from the solver's normalised coordinates to the pixel coordinates of an image.
 
     The normalised coordinates are those of :func:`torch.nn.functional.grid_sample` with ``align_corners=True``:
     pixel centre ``x = 0`` is ``-1`` and ``x = width - 1`` is ``+1``. Working in them keeps the Gauss-Newton system

@@ -8,7 +8,7 @@ from collections.abc import Callable, Sequence
 import torch
 from torch import Tensor, nn
 
-from kornia_lk.geometry import normalization_frame
+from kornia_lk.geometry import pixel_from_normalized
 from kornia_lk.pyramids import PyramidLevel, as_levels, make_pyramid
 from kornia_lk.result import AlignmentResult
 from kornia_lk.robust import RobustLoss, make_robust
@@ -201,7 +201,7 @@ class LucasKanade(nn.Module):
                 if schedule[level] == 0:
                     continue
                 tpl, ref = self._level_features(template_levels[level], reference_levels[level], level, batch)
-                frame = template_levels[level].frame() @ normalization_frame(tpl.shape[-2], tpl.shape[-1], tpl)
+                frame = template_levels[level].input_from_level() @ pixel_from_normalized(tpl.shape[-2], tpl.shape[-1], tpl)
                 level_warp = warp.in_frame(frame)
                 state = template_states[level] if template_states is not None else None
                 solver = LevelSolver(level_warp, tpl, ref, self.options, state)

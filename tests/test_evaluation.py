@@ -18,7 +18,7 @@ from kornia_lk.evaluation import (
     plot_landscape,
 )
 from kornia_lk.evaluation.study_report import mean_areas, plot_basin_study, study_markdown
-from kornia_lk.geometry import normalization_frame
+from kornia_lk.geometry import pixel_from_normalized
 from kornia_lk.io import load_image
 from kornia_lk.pyramids import ImagePyramid
 from kornia_lk.solver import LevelSolver, SolverOptions
@@ -104,7 +104,7 @@ class TestCostLandscape:
         land = cost_landscape(template_levels, reference_levels, warp, values=values, center=center, chunk_size=4)
         for level in (0, 2):
             tpl, ref = template_levels[level].features, reference_levels[level].features
-            frame = template_levels[level].frame() @ normalization_frame(tpl.shape[-2], tpl.shape[-1], tpl)
+            frame = template_levels[level].input_from_level() @ pixel_from_normalized(tpl.shape[-2], tpl.shape[-1], tpl)
             solver = LevelSolver(warp.in_frame(frame), tpl, ref, SolverOptions())
             for i, j in ((0, 1), (2, 0)):
                 params = center.clone()

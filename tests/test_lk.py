@@ -97,7 +97,7 @@ class TestCroppedLevels:
             torch.testing.assert_close(cropped.features, level.features[..., 3:-3, 3:-3])
             # Level pixel (u, v) of the crop is pixel (u + 3, v + 3) of the level: the same input-image point.
             point = torch.tensor([5.0, 7.0, 1.0])
-            torch.testing.assert_close(cropped.frame() @ point, level.frame() @ (point + torch.tensor([3.0, 3.0, 0.0])))
+            torch.testing.assert_close(cropped.input_from_level() @ point, level.input_from_level() @ (point + torch.tensor([3.0, 3.0, 0.0])))
         assert levels[0].cropped(0) is levels[0]
         small = PyramidLevel(torch.zeros(1, 1, 15, 40))
         assert small.cropped(2) is small  # smaller side below min_size

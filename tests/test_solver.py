@@ -7,7 +7,7 @@ import pytest
 import torch
 
 import kornia_lk.solver as solver_module
-from kornia_lk.geometry import normalization_frame
+from kornia_lk.geometry import pixel_from_normalized
 from kornia_lk.gradients import image_gradient
 from kornia_lk.normal_equations import DenseAssembler, MomentAssembler, make_assembler
 from kornia_lk.solver import LevelSolver, SolverOptions
@@ -30,7 +30,7 @@ def _grid(height: int, width: int):
 
 
 def _frame_warps():
-    frame = normalization_frame(11, 13, torch.zeros(1, dtype=torch.float64))
+    frame = pixel_from_normalized(11, 13, torch.zeros(1, dtype=torch.float64))
     K = intrinsics_from_fov(60.0, 11, 13, dtype=torch.float64)
     batched = torch.stack([K, K * torch.tensor([1.2, 1.2, 1.0], dtype=torch.float64)[:, None]])
     return {

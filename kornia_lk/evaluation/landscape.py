@@ -8,7 +8,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from kornia_lk.geometry import normalization_frame
+from kornia_lk.geometry import pixel_from_normalized
 from kornia_lk.pyramids import PyramidLevel
 from kornia_lk.solver import LevelSolver, SolverOptions
 from kornia_lk.warps import Warp
@@ -225,7 +225,7 @@ def cost_landscape(
     overlap = torch.empty_like(costs)
     for level, (tpl_level, ref_level) in enumerate(zip(template_levels, reference_levels, strict=True)):
         tpl, ref = tpl_level.features.detach(), ref_level.features.detach()
-        frame = tpl_level.frame() @ normalization_frame(tpl.shape[-2], tpl.shape[-1], tpl)
+        frame = tpl_level.input_from_level() @ pixel_from_normalized(tpl.shape[-2], tpl.shape[-1], tpl)
         level_warp = warp.in_frame(frame)
         framed = warp.params_to_frame(params, frame)
         level_costs, level_overlap = [], []

@@ -128,7 +128,7 @@ def warped_gradient_ncc(
     batch = matrix.shape[0]
     h, w = tpl.shape[-2:]
     like = dict(device=tpl.device, dtype=matrix.dtype)
-    level_matrix = torch.linalg.inv(reference.frame().to(matrix)) @ matrix @ template.frame().to(matrix)
+    level_matrix = torch.linalg.inv(reference.input_from_level().to(matrix)) @ matrix @ template.input_from_level().to(matrix)
     ys, xs = torch.meshgrid(torch.arange(h, **like), torch.arange(w, **like), indexing="ij")
     points = torch.stack([xs.reshape(-1), ys.reshape(-1), torch.ones(h * w, **like)])
     mapped = level_matrix @ points  # (B, 3, N): template level pixels -> reference level pixels

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 
 from torch import Tensor
 
-from kornia_lk.geometry import scale_frame
+from kornia_lk.geometry import input_from_level
 
 __all__ = ["PyramidLevel", "as_levels", "compose_geometry"]
 
@@ -40,9 +40,9 @@ class PyramidLevel:
         self.stride = (float(self.stride[0]), float(self.stride[1]))
         self.offset = (float(self.offset[0]), float(self.offset[1]))
 
-    def frame(self) -> Tensor:
+    def input_from_level(self) -> Tensor:
         """``(3, 3)`` matrix mapping level pixels to input pixels, dtype/device of the features."""
-        return scale_frame(self.stride, self.offset, self.features)
+        return input_from_level(self.stride, self.offset, self.features)
 
     def with_features(self, features: Tensor) -> PyramidLevel:
         """The same geometry with other features (e.g. a channel subset)."""
