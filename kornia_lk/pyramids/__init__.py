@@ -8,6 +8,7 @@ from kornia_lk.pyramids.backbone import TorchvisionPyramid, imagenet_normalize
 from kornia_lk.pyramids.base import PyramidLevel, as_levels, compose_geometry
 from kornia_lk.pyramids.crop import CroppedPyramid
 from kornia_lk.pyramids.image import ImagePyramid
+from kornia_lk.pyramids.resize import ResizedPyramid, fit_size, resize_geometry, resize_images
 from kornia_lk.pyramids.sift import DenseSIFTPyramid, dense_sift_geometry
 from kornia_lk.pyramids.vgg import VGG16_CHANNELS, VGG16_LEVEL_NAMES, VGG16Pyramid
 
@@ -19,13 +20,17 @@ __all__ = [
     "DenseSIFTPyramid",
     "ImagePyramid",
     "PyramidLevel",
+    "ResizedPyramid",
     "TorchvisionPyramid",
     "VGG16Pyramid",
     "as_levels",
     "compose_geometry",
     "dense_sift_geometry",
+    "fit_size",
     "imagenet_normalize",
     "make_pyramid",
+    "resize_geometry",
+    "resize_images",
 ]
 
 #: Names accepted by :func:`make_pyramid`, the functional API and the command line.
