@@ -7,8 +7,17 @@ import math
 import pytest
 import torch
 
+import kornia_lk.warps.rotation as rotation_module
 from kornia_lk.geometry import apply_matrix, corner_error
-from kornia_lk.warps import Affine, Homography, Rotation, Translation, intrinsics_from_fov, make_warp
+from kornia_lk.warps import (
+    Affine,
+    Homography,
+    Rotation,
+    Translation,
+    intrinsics_from_fov,
+    make_warp,
+    scale_intrinsics,
+)
 
 
 def rotation_warp(batch: int | None = None, dtype=torch.float64) -> Rotation:
@@ -176,6 +185,70 @@ class TestBadInput:
         with pytest.raises(ValueError, match="fov_degrees"):
             intrinsics_from_fov(180.0, 10, 10)
 
-    def test_check_params(self):
-        with pytest.raises(ValueError, match=r"\(B, 8\)"):
-            Homography().check_params(torch.zeros(2, 6))
+    @pytest.mark.parametrize(
+        ("K", "size_from", "size_to"),
+        [(torch.eye(4), (10, 10), (5, 5)), ("K", (10, 10), (5, 5)), (torch.eye(3), (0, 10), (5, 5))],
+    )
+    def test_scale_intrinsics_rejects_bad_input(self, K, size_from, size_to):
+        with pytest.raises(ValueError, match=r"K must|size_from"):
+            scale_intrinsics(K, size_from, size_to)
+
+
+class TestScaleIntrinsics:
+    def test_maps_pixels_as_the_resize(self):
+        K = intrinsics_from_fov(70.0, 100, 200, dtype=torch.float64)
+        scaled = scale_intrinsics(K, (100, 200), (30, 45))
+        sx, sy = 45 / 200, 30 / 100
+        # A ray through original pixel x lands at resized pixel s x + (s - 1) / 2.
+        rays = torch.tensor([[0.1, -0.2, 1.0], [0.0, 0.0, 1.0], [-0.3, 0.25, 1.0]], dtype=torch.float64)
+        original = rays @ K.T
+        resized = rays @ scaled.T
+        torch.testing.assert_close(resized[:, 0], sx * original[:, 0] + (sx - 1) / 2)
+        torch.testing.assert_close(resized[:, 1], sy * original[:, 1] + (sy - 1) / 2)
+
+    def test_identity_size_and_batch(self):
+        K = intrinsics_from_fov(60.0, 30, 40, dtype=torch.float64)
+        torch.testing.assert_close(scale_intrinsics(K, (30, 40), (30, 40)), K, rtol=0, atol=0)
+        batched = torch.stack([K, 2 * K])
+        scaled = scale_intrinsics(batched, (30, 40), (15, 20))
+        assert scaled.shape == (2, 3, 3) and scaled.dtype == torch.float64
+        torch.testing.assert_close(scaled[1], scale_intrinsics(2 * K, (30, 40), (15, 20)))
+
+    def test_the_fov_intrinsics_of_the_resized_image(self):
+        # Square pixels and the centre principal point stay so: the intrinsics of the same fov at the new size.
+        K = intrinsics_from_fov(60.0, 120, 160, dtype=torch.float64)
+        torch.testing.assert_close(
+            scale_intrinsics(K, (120, 160), (60, 80)), intrinsics_from_fov(60.0, 60, 80, dtype=torch.float64)
+        )
+
+
+class TestCheckedOnce:
+    """``Rotation(K)`` checks ``K``; the models the solver derives from it (``to``, ``select``, ``in_frame``) do not
+    check again (each check is a GPU sync)."""
+
+    def test_derived_models_skip_the_checks(self, monkeypatch):
+        warp = rotation_warp(batch=3)
+        calls = []
+        real_isfinite = torch.isfinite
+
+        def counting_isfinite(x):
+            calls.append(1)
+            return real_isfinite(x)
+
+        monkeypatch.setattr(rotation_module.torch, "isfinite", counting_isfinite)
+        frame = torch.tensor([[2.0, 0.0, 0.5], [0.0, 2.0, 0.5], [0.0, 0.0, 1.0]], dtype=torch.float64)
+        derived = [warp.to(dtype=torch.float32), warp.select(torch.tensor([0, 2])), warp.in_frame(frame)]
+        assert calls == []
+        assert all(type(model) is Rotation for model in derived)
+        Rotation(warp.K)
+        assert calls == [1]
+
+    def test_derived_models_are_the_same_as_checked_ones(self):
+        warp = rotation_warp(batch=3)
+        frame = torch.tensor([[2.0, 0.0, 0.5], [0.0, 2.0, 0.5], [0.0, 0.0, 1.0]], dtype=torch.float64)
+        torch.testing.assert_close(warp.in_frame(frame).K, Rotation(torch.linalg.inv(frame) @ warp.K).K)
+        torch.testing.assert_close(warp.select(torch.tensor([2, 0])).K, warp.K[[2, 0]])
+        assert warp.to(dtype=torch.float32).K.dtype == torch.float32
+
+    def test_no_check_params(self):
+        assert not hasattr(Homography(), "check_params")

@@ -7,10 +7,20 @@ from torch import Tensor
 from kornia_lk.warps.affine import Affine
 from kornia_lk.warps.base import Warp
 from kornia_lk.warps.homography import Homography
-from kornia_lk.warps.rotation import Rotation, intrinsics_from_fov
+from kornia_lk.warps.rotation import Rotation, intrinsics_from_fov, scale_intrinsics
 from kornia_lk.warps.translation import Translation
 
-__all__ = ["WARP_NAMES", "Affine", "Homography", "Rotation", "Translation", "Warp", "intrinsics_from_fov", "make_warp"]
+__all__ = [
+    "WARP_NAMES",
+    "Affine",
+    "Homography",
+    "Rotation",
+    "Translation",
+    "Warp",
+    "intrinsics_from_fov",
+    "make_warp",
+    "scale_intrinsics",
+]
 
 #: Names accepted by :func:`make_warp`, the functional API and the command line.
 WARP_NAMES = ("translation", "affine", "homography", "rotation")

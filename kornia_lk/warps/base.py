@@ -69,30 +69,34 @@ class Warp(ABC):
         """
         return self.from_matrix(self.matrix(params) @ torch.linalg.inv(self.matrix(delta)))
 
-    def in_frame(self, frame: Tensor) -> Warp:
-        """The same model expressed in another frame (``x_input = F u``); matrix models are frame independent.
+    def in_frame(self, input_from_frame: Tensor) -> Warp:
+        """The same model expressed in other coordinates ``u`` (``x_input = F u``); matrix models are independent
+        of the coordinates.
+
+        Internal (the solver calls it on a model already checked): it checks nothing.
 
         Args:
-            frame: ``(3, 3)`` frame matrix ``F``.
+            input_from_frame: ``(3, 3)`` matrix ``F`` from the new coordinates to this model's.
         """
         return self
 
-    def params_to_frame(self, params: Tensor, frame: Tensor) -> Tensor:
-        """Re-express parameters of this model in the frame ``F``: the matrix becomes ``F^-1 M F``.
+    def params_to_frame(self, params: Tensor, input_from_frame: Tensor) -> Tensor:
+        """Re-express parameters of this model in the coordinates ``u`` of ``F``: the matrix becomes ``F^-1 M F``.
 
         Args:
-            params: ``(B, P)`` parameters in this model's frame.
-            frame: ``(3, 3)`` frame matrix.
+            params: ``(B, P)`` parameters in this model's coordinates.
+            input_from_frame: ``(3, 3)`` matrix ``F`` (``x_input = F u``).
 
         Returns:
-            ``(B, P)`` parameters of ``self.in_frame(frame)``.
+            ``(B, P)`` parameters of ``self.in_frame(input_from_frame)``.
         """
-        return self.in_frame(frame).from_matrix(torch.linalg.inv(frame) @ self.matrix(params) @ frame)
+        framed = self.in_frame(input_from_frame)
+        return framed.from_matrix(torch.linalg.inv(input_from_frame) @ self.matrix(params) @ input_from_frame)
 
-    def params_from_frame(self, params: Tensor, frame: Tensor) -> Tensor:
-        """Inverse of :meth:`params_to_frame`: ``F M_frame F^-1`` back in this model's frame."""
-        framed = self.in_frame(frame)
-        return self.from_matrix(frame @ framed.matrix(params) @ torch.linalg.inv(frame))
+    def params_from_frame(self, params: Tensor, input_from_frame: Tensor) -> Tensor:
+        """Inverse of :meth:`params_to_frame`: ``F M_u F^-1`` back in this model's coordinates."""
+        framed = self.in_frame(input_from_frame)
+        return self.from_matrix(input_from_frame @ framed.matrix(params) @ torch.linalg.inv(input_from_frame))
 
     def apply(self, params: Tensor, points: Tensor) -> Tensor:
         """Warp points: ``(B, P)`` parameters and ``(N, 2)`` or ``(B, N, 2)`` points -> ``(B, N, 2)``."""
@@ -114,14 +118,6 @@ class Warp(ABC):
         is_matrix = target.ndim == 3 or (target.shape == (3, 3) and self.num_params != 3)
         target_matrix = target if is_matrix else self.matrix(target)
         return corner_error(self.matrix(params), target_matrix, height, width)
-
-    def check_params(self, params: Tensor, name: str = "params") -> None:
-        """Raise a ``ValueError`` naming ``name`` unless ``params`` is a floating ``(B, P)`` tensor."""
-        if not isinstance(params, Tensor) or params.ndim != 2 or params.shape[-1] != self.num_params:
-            shape = tuple(params.shape) if isinstance(params, Tensor) else type(params).__name__
-            raise ValueError(f"{name} must be a (B, {self.num_params}) tensor for the {self.name} warp, got {shape}")
-        if not params.is_floating_point():
-            raise ValueError(f"{name} must be a floating-point tensor, got {params.dtype}")
 
     def select(self, index: Tensor) -> Warp:
         """The model for a subset ``index`` of the batch; models that hold no per-sample tensors return ``self``."""

@@ -10,7 +10,7 @@ from torch import Tensor
 
 from kornia_lk.warps.base import Warp
 
-__all__ = ["Rotation", "intrinsics_from_fov"]
+__all__ = ["Rotation", "intrinsics_from_fov", "scale_intrinsics"]
 
 
 def intrinsics_from_fov(
@@ -35,6 +35,35 @@ def intrinsics_from_fov(
     return torch.tensor(
         [[focal, 0.0, (width - 1) / 2.0], [0.0, focal, (height - 1) / 2.0], [0.0, 0.0, 1.0]], device=device, dtype=dtype
     )
+
+
+def scale_intrinsics(K: Tensor, size_from: tuple[int, int], size_to: tuple[int, int]) -> Tensor:
+    """Intrinsics of images resized from ``size_from`` to ``size_to`` (``(height, width)``, pixel centres at integers).
+
+    A pixel ``x`` of the original lands at ``x' = s x + (s - 1) / 2`` with ``s = width_to / width_from`` (and the same
+    with the heights for ``y``; ``align_corners=False`` resizing, as :func:`~kornia_lk.pyramids.resize_images`), so
+    ``K' = A K`` with ``A`` that affine map.
+
+    Shape:
+        - K: ``(3, 3)`` or ``(B, 3, 3)``.
+        - Output: the shape of ``K``, same dtype and device.
+
+    Example:
+        >>> K = torch.tensor([[100.0, 0.0, 99.5], [0.0, 100.0, 49.5], [0.0, 0.0, 1.0]])
+        >>> scale_intrinsics(K, (100, 200), (50, 100))
+        tensor([[50.0000,  0.0000, 49.5000],
+                [ 0.0000, 50.0000, 24.5000],
+                [ 0.0000,  0.0000,  1.0000]])
+    """
+    if not isinstance(K, Tensor) or K.ndim not in (2, 3) or K.shape[-2:] != (3, 3):
+        shape = tuple(K.shape) if isinstance(K, Tensor) else type(K).__name__
+        raise ValueError(f"K must be a (3, 3) or (B, 3, 3) intrinsics tensor, got {shape}")
+    for name, size in (("size_from", size_from), ("size_to", size_to)):
+        if len(size) != 2 or not all(side > 0 for side in size):
+            raise ValueError(f"{name} must be a (height, width) pair of positive sizes, got {size!r}")
+    sy, sx = size_to[0] / size_from[0], size_to[1] / size_from[1]
+    affine = K.new_tensor([[sx, 0.0, (sx - 1.0) / 2.0], [0.0, sy, (sy - 1.0) / 2.0], [0.0, 0.0, 1.0]])
+    return affine @ K
 
 
 def _project_to_rotation(matrix: Tensor) -> Tensor:
@@ -71,6 +100,14 @@ class Rotation(Warp):
         if not torch.isfinite(K).all() or (torch.det(K.reshape(-1, 3, 3)).abs() < 1e-12).any():
             raise ValueError("K must be finite and invertible")
         self.K = K
+
+    @classmethod
+    def _unchecked(cls, K: Tensor) -> Rotation:
+        """A rotation on intrinsics derived from checked ones (moved, a batch subset, another frame): the public
+        constructor's checks (a GPU sync for ``isfinite`` and ``det``) run once, at the boundary, not per call."""
+        warp = cls.__new__(cls)
+        warp.K = K
+        return warp
 
     @classmethod
     def from_fov(cls, fov_degrees: float, height: int, width: int, **kwargs) -> Rotation:
@@ -131,13 +168,13 @@ class Rotation(Warp):
     def compose_inverse(self, params: Tensor, delta: Tensor) -> Tensor:
         return (So3.exp(params) * So3.exp(delta).inverse()).log()
 
-    def in_frame(self, frame: Tensor) -> Rotation:
-        return Rotation(torch.linalg.inv(frame).to(self.K) @ self.K)
+    def in_frame(self, input_from_frame: Tensor) -> Rotation:
+        return Rotation._unchecked(torch.linalg.inv(input_from_frame).to(self.K) @ self.K)
 
-    def params_to_frame(self, params: Tensor, frame: Tensor) -> Tensor:
+    def params_to_frame(self, params: Tensor, input_from_frame: Tensor) -> Tensor:
         return params
 
-    def params_from_frame(self, params: Tensor, frame: Tensor) -> Tensor:
+    def params_from_frame(self, params: Tensor, input_from_frame: Tensor) -> Tensor:
         return params
 
     def error(self, params: Tensor, target: Tensor, height: int = 0, width: int = 0) -> Tensor:
@@ -154,10 +191,10 @@ class Rotation(Warp):
     def select(self, index: Tensor) -> Rotation:
         if self.K.ndim == 2 or self.K.shape[0] == 1:
             return self
-        return Rotation(self.K.index_select(0, index.to(self.K.device)))
+        return Rotation._unchecked(self.K.index_select(0, index.to(self.K.device)))
 
     def to(self, device: torch.device | str | None = None, dtype: torch.dtype | None = None) -> Rotation:
-        return Rotation(self.K.to(device=device, dtype=dtype))
+        return Rotation._unchecked(self.K.to(device=device, dtype=dtype))
 
     def __repr__(self) -> str:
         return f"Rotation(K={self.K.tolist()})"
