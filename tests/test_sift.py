@@ -46,7 +46,7 @@ class TestShapes:
                 expected_side(height, d.num_spatial_bins, d.spatial_bin_size, d.stride, d.pad),
                 expected_side(width, d.num_spatial_bins, d.spatial_bin_size, d.stride, d.pad),
             )
-            assert level.name == f"dsift{index + 1}"
+            assert level.name == f"dsift{index}"
             height, width = height // 2, width // 2
             assert torch.isfinite(level.features).all()
 

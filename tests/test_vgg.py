@@ -65,7 +65,7 @@ def test_shapes_channels_geometry(random_pyramid: VGG16Pyramid, size: tuple[int,
 
 
 def test_level_selection_and_early_stop() -> None:
-    pyramid = VGG16Pyramid(normalize=None, levels=[8, "relu2_2", "relu1_1", 4], weights=None)
+    pyramid = VGG16Pyramid(normalize=None, levels=[7, "relu2_2", "relu1_1", 3], weights=None)
     assert list(pyramid.convs) == list(kw.VGG16_LAYER_NAMES[:8])
     calls = []
     for name, conv in pyramid.convs.items():
@@ -128,10 +128,21 @@ def test_shift_by_stride_shifts_level_by_one_pixel() -> None:
 
 
 # ------------------------------------------------------------------------------------------------------ exceptions
-@pytest.mark.parametrize("levels", [["relu6_1"], [0], [14], ["conv1_1"], [True], []])
+def test_levels_are_0_based() -> None:
+    assert VGG16Pyramid(levels=[9], weights=None).levels == [VGG16_LEVEL_NAMES.index("relu4_3")] == [9]
+    assert VGG16Pyramid(levels=[0, 12], weights=None).levels == [0, 12]
+    assert VGG16Pyramid(levels=9, weights=None).levels == VGG16Pyramid(levels="relu4_3", weights=None).levels
+
+
+@pytest.mark.parametrize("levels", [["relu6_1"], [-1], [13], ["conv1_1"], [True], [9.0], []])
 def test_bad_levels(levels: list) -> None:
     with pytest.raises(ValueError, match="levels"):
         VGG16Pyramid(normalize=None, levels=levels, weights=None)
+
+
+def test_bad_levels_message_lists_the_names() -> None:
+    with pytest.raises(ValueError, match=r"relu1_1, relu1_2, .*relu5_3\) or 0-based indices 0\.\.12"):
+        VGG16Pyramid(levels=[13], weights=None)
 
 
 @pytest.mark.parametrize("weights", ["vgg", "missing_file.pt", 3])

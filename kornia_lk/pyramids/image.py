@@ -14,17 +14,18 @@ __all__ = ["ImagePyramid"]
 class ImagePyramid(nn.Module):
     """Classic coarse-to-fine pyramid: the image, then repeated 5x5 Gaussian blur and 2x downsampling.
 
-    Level 1 (index 0) is the input image itself (stride 1); each next level halves the size (odd sides round
-    down, and the stride is then ``in / out`` exactly). Levels stop early when a side would drop below
-    ``min_size``.
+    Level 0 (named ``level0``) is the input image itself (stride 1); each next level ``i`` (``level{i}``) halves
+    the size (odd sides round down, and the stride is then ``in / out`` exactly). Levels stop early when a side
+    would drop below ``min_size``.
 
     Args:
         num_levels: number of levels, at least 1 (the paper's baseline uses 5).
         mode: ``"rgb"`` keeps the channels, ``"gray"`` converts 3-channel images to one luminance channel.
         min_size: smallest side a level may have.
-        normalize: standardise every level of every image per channel (zero mean, unit standard deviation over
-            the image), which makes the alignment invariant to a global gain and bias of each channel, e.g. an
-            exposure change (on the bundled leuven 1->4 pair: 0.13 px instead of diverging).
+        normalize: ``"std"`` standardises every level of every image per channel (zero mean, unit standard
+            deviation over the image), which makes the alignment invariant to a global gain and bias of each
+            channel, e.g. an exposure change (measurements in ``docs/lighting.md``); ``None`` (default) keeps the
+            intensities.
 
     Shape:
         - Input: ``(B, C, H, W)``, ``C = 3`` for ``"gray"`` conversion (1-channel input is used as is).
@@ -34,14 +35,21 @@ class ImagePyramid(nn.Module):
         >>> levels = ImagePyramid(3, min_size=8)(torch.rand(1, 3, 32, 48))
         >>> [tuple(level.features.shape[-2:]) for level in levels], levels[2].stride, levels[2].offset
         ([(32, 48), (16, 24), (8, 12)], (4.0, 4.0), (1.5, 1.5))
+        >>> [level.name for level in levels]
+        ['level0', 'level1', 'level2']
     """
 
-    def __init__(self, num_levels: int = 5, mode: str = "rgb", min_size: int = 20, normalize: bool = False) -> None:
+    def __init__(
+        self, num_levels: int = 5, mode: str = "rgb", min_size: int = 20, normalize: str | None = None
+    ) -> None:
         super().__init__()
         if num_levels < 1:
             raise ValueError(f"num_levels must be >= 1, got {num_levels}")
         if mode not in ("rgb", "gray"):
             raise ValueError(f"mode must be 'rgb' or 'gray', got {mode!r}")
+        if normalize not in ("std", None):
+            hint = " (normalize=True is now normalize='std')" if isinstance(normalize, bool) else ""
+            raise ValueError(f"normalize must be 'std' or None, got {normalize!r}{hint}")
         self.num_levels = num_levels
         self.mode = mode
         self.min_size = min_size
@@ -54,7 +62,7 @@ class ImagePyramid(nn.Module):
         if self.mode == "gray" and x.shape[1] == 3:
             x = rgb_to_grayscale(x)
         geometry = ((1.0, 1.0), (0.0, 0.0))
-        levels = [PyramidLevel(x, *geometry, name="level1")]
+        levels = [PyramidLevel(x, *geometry, name="level0")]
         for index in range(1, self.num_levels):
             height, width = x.shape[-2:]
             if min(height // 2, width // 2) < self.min_size:
@@ -62,13 +70,15 @@ class ImagePyramid(nn.Module):
             x = pyrdown(x)
             sx, sy = width / x.shape[-1], height / x.shape[-2]
             geometry = compose_geometry(geometry, ((sx, sy), ((sx - 1) / 2, (sy - 1) / 2)))
-            levels.append(PyramidLevel(x, *geometry, name=f"level{index + 1}"))
-        if self.normalize:
+            levels.append(PyramidLevel(x, *geometry, name=f"level{index}"))
+        if self.normalize == "std":
             levels = [level.with_features(_standardise(level.features)) for level in levels]
         return levels
 
     def extra_repr(self) -> str:
-        return f"num_levels={self.num_levels}, mode={self.mode!r}, min_size={self.min_size}, normalize={self.normalize}"
+        return (
+            f"num_levels={self.num_levels}, mode={self.mode!r}, min_size={self.min_size}, normalize={self.normalize!r}"
+        )
 
 
 def _standardise(features: Tensor) -> Tensor:

@@ -53,7 +53,8 @@ class DenseSIFTPyramid(nn.Module):
     pixel given by :func:`dense_sift_geometry`. Each returned level's ``stride`` and ``offset`` compose that map
     with the image level's own geometry, so a descriptor pixel ``u`` is centred on input pixel
     ``x = stride_l * u + offset_l``. With the defaults (4x4 cells of 2 pixels, descriptor stride 1) level ``l``
-    (1-based) of a ``2^k``-sided input has ``stride_l = 2^(l-1)`` and ``offset_l = 2.5 * 2^(l-1) + (2^(l-1) - 1) / 2``.
+    (0-based, named ``dsift{l}``) of a ``2^k``-sided input has ``stride_l = 2^l`` and
+    ``offset_l = 2.5 * 2^l + (2^l - 1) / 2``.
 
     Args:
         num_levels: number of pyramid levels, at least 1 (the paper's baseline uses 5).
@@ -80,6 +81,8 @@ class DenseSIFTPyramid(nn.Module):
         [(128, 27, 43), (128, 11, 19)]
         >>> levels[0].stride, levels[0].offset, levels[1].stride, levels[1].offset
         ((1.0, 1.0), (2.5, 2.5), (2.0, 2.0), (5.5, 5.5))
+        >>> [level.name for level in levels]
+        ['dsift0', 'dsift1']
     """
 
     def __init__(
@@ -136,10 +139,10 @@ class DenseSIFTPyramid(nn.Module):
                 f"{tuple(images.shape[-2:])}"
             )
         levels = []
-        for level in self.images(images):
+        for index, level in enumerate(self.images(images)):
             features = self.descriptor(level.features)
             stride, offset = compose_geometry((level.stride, level.offset), self.geometry)
-            levels.append(PyramidLevel(features, stride, offset, name=f"dsift{level.name.removeprefix('level')}"))
+            levels.append(PyramidLevel(features, stride, offset, name=f"dsift{index}"))
         return levels
 
     def extra_repr(self) -> str:
