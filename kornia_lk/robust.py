@@ -15,10 +15,10 @@ from abc import ABC, abstractmethod
 import torch
 from torch import Tensor
 
+__all__ = ["L2", "MEDIAN_SAMPLES", "ROBUST_NAMES", "Cauchy", "Huber", "RobustLoss", "Tukey", "make_robust"]
+
 #: Pixels used (evenly strided) by the automatic scale estimate.
 MEDIAN_SAMPLES = 16384
-
-__all__ = ["L2", "ROBUST_NAMES", "Cauchy", "Huber", "RobustLoss", "Tukey", "make_robust"]
 
 
 class RobustLoss(ABC):

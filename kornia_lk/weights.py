@@ -7,13 +7,15 @@ Every loader returns a state dict in the torchvision ``vgg16().features`` layout
 from __future__ import annotations
 
 import importlib.util
+import io
 import os
 import re
-import tempfile
 from pathlib import Path
 
 import torch
 from torch import Tensor
+
+from kornia_lk.io import write_atomic
 
 __all__ = [
     "HED_INSTALL_HINT",
@@ -126,14 +128,9 @@ def load_hed_state_dict(path: str | Path | None = None) -> dict[str, Tensor]:
     state = read_hed_h5(source)
     try:
         cached.parent.mkdir(parents=True, exist_ok=True)
-        handle, temporary = tempfile.mkstemp(dir=cached.parent, prefix=cached.name, suffix=".tmp")
-        os.close(handle)
-        try:
-            torch.save(state, temporary)
-            os.replace(temporary, cached)
-        finally:
-            if os.path.exists(temporary):
-                os.remove(temporary)
+        buffer = io.BytesIO()
+        torch.save(state, buffer)
+        write_atomic(cached, buffer.getvalue())
     except OSError:  # a read-only cache only costs a conversion next time
         pass
     return state
