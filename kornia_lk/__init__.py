@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-from kornia_lk.align import align
-from kornia_lk.lk import LucasKanade
+from kornia_lk.lk import LucasKanade, align
+from kornia_lk.prepared import LevelCosts, PreparedTemplate
 from kornia_lk.pyramids import DenseSIFTPyramid, ImagePyramid, PyramidLevel, TorchvisionPyramid, VGG16Pyramid
 from kornia_lk.result import AlignmentResult
 from kornia_lk.solver import SolverOptions, Status
@@ -15,7 +15,9 @@ __all__ = [
     "DenseSIFTPyramid",
     "Homography",
     "ImagePyramid",
+    "LevelCosts",
     "LucasKanade",
+    "PreparedTemplate",
     "PyramidLevel",
     "Rotation",
     "SolverOptions",

@@ -1,4 +1,7 @@
-"""The inverse-compositional Lucas-Kanade layer over any feature pyramid."""
+"""The inverse-compositional Lucas-Kanade layer over any feature pyramid, and the one-call :func:`align`.
+
+Inputs are checked once, at this public boundary (:mod:`kornia_lk.checks`); the solver below trusts them.
+"""
 
 from __future__ import annotations
 
@@ -8,25 +11,30 @@ from collections.abc import Callable, Sequence
 import torch
 from torch import Tensor, nn
 
+from kornia_lk.checks import channel_subsets, check_level_pair, check_pair, check_unit_range
 from kornia_lk.geometry import pixel_from_normalized
-from kornia_lk.pyramids import PyramidLevel, as_levels, make_pyramid
+from kornia_lk.prepared import LevelCosts, PreparedTemplate
+from kornia_lk.pyramids import PyramidLevel, ResizedPyramid, as_levels, make_pyramid
 from kornia_lk.result import AlignmentResult
 from kornia_lk.robust import RobustLoss, make_robust
-from kornia_lk.solver import LevelSolver, SolverOptions, Status, TemplateState
-from kornia_lk.warps import Warp, make_warp
+from kornia_lk.solver.cost import TemplateState
+from kornia_lk.solver.loop import LevelSolver
+from kornia_lk.solver.options import SolverOptions, Status
+from kornia_lk.warps import Rotation, Warp, intrinsics_from_fov, make_warp
 
-__all__ = ["LucasKanade"]
+__all__ = ["LucasKanade", "align", "resolve_warp"]
 
 Pyramid = nn.Module | Callable[[Tensor], Sequence[Tensor | PyramidLevel]]
+Template = Sequence[PyramidLevel] | PreparedTemplate
 
 
 class LucasKanade(nn.Module):
     """Coarse-to-fine inverse-compositional Gauss-Newton alignment over a multi-channel feature pyramid.
 
-    The pyramid turns each image into levels, finest first; alignment runs from the last (coarsest) level to the
-    first, carrying the warp across levels through each level's stride and offset. Each level's Hessian is built
-    from the template alone (plus per-iteration validity and IRLS weights). Gradients flow through every
-    iteration into the features (and so into a trainable pyramid) unless ``detach=True``.
+    The pyramid turns each image into levels, finest first (level 0); alignment runs from the last (coarsest)
+    level to the first, carrying the warp across levels through each level's stride and offset. Each level's
+    Hessian is built from the template alone (plus per-iteration validity and IRLS weights). Gradients flow through
+    every iteration into the features (and so into a trainable pyramid) unless ``detach=True``.
 
     Args:
         warp: a :class:`~kornia_lk.warps.Warp` or one of ``"translation"``, ``"affine"``, ``"homography"``,
@@ -42,7 +50,7 @@ class LucasKanade(nn.Module):
         border: soft border ramp width in level pixels.
         min_overlap: smallest weighted overlap before a sample is stopped as having left the image.
         channels: optional per-level channel subsets (finest first): a sequence of ``None`` or ``(C'_l,)`` index
-            tensors, so that a chosen subset of each level's channels is aligned.
+            tensors or lists, so that a chosen subset of each level's channels is aligned.
         detach: run without building an autograd graph (pure inference).
         K: intrinsics for ``warp="rotation"``.
         **options: further :class:`~kornia_lk.solver.SolverOptions` fields (``gradient``, ``min_eigenvalue``,
@@ -72,15 +80,14 @@ class LucasKanade(nn.Module):
         robust_scale: float | None = None,
         border: float = 1.0,
         min_overlap: float = 0.1,
-        channels: Sequence[Tensor | None] | None = None,
+        channels: Sequence[Tensor | Sequence[int] | None] | None = None,
         detach: bool = False,
         K: Tensor | None = None,
         **options,
     ) -> None:
         super().__init__()
         self.warp = make_warp(warp, K)
-        built = make_pyramid(pyramid) if pyramid is not None else None
-        self.pyramid = built
+        self.pyramid = make_pyramid(pyramid) if pyramid is not None else None
         if isinstance(iterations, int):
             if iterations < 0:
                 raise ValueError(f"iterations must be >= 0, got {iterations}")
@@ -95,7 +102,13 @@ class LucasKanade(nn.Module):
             min_overlap=min_overlap,
             **options,
         )
-        self.channels = channels
+        self.channels = channel_subsets(channels)
+        self._channel_max = (
+            None if self.channels is None else [None if c is None else int(c.max()) for c in self.channels]
+        )
+        self._channel_key = (
+            None if self.channels is None else tuple(None if c is None else tuple(c.tolist()) for c in self.channels)
+        )
         self.detach = detach
 
     # -- inputs ---------------------------------------------------------------------------------------------------
@@ -139,141 +152,234 @@ class LucasKanade(nn.Module):
             raise ValueError("this LucasKanade has no pyramid: pass one, or call align_levels with feature levels")
         return as_levels(self.pyramid(images), images.shape[-2], images.shape[-1])
 
+    def _graph(self) -> contextlib.AbstractContextManager:
+        return torch.no_grad() if self.detach else contextlib.nullcontext()
+
+    # -- the template side ----------------------------------------------------------------------------------------
+    def prepare(self, template_levels: Sequence[PyramidLevel]) -> PreparedTemplate:
+        """The template side of every level's solver, computed once for a template aligned to many references
+        (a keyframe): pass the result to :meth:`align_levels` or :meth:`cost_at` instead of the levels."""
+        schedule = self._schedule(len(template_levels))
+        self._check_channel_count(len(template_levels))
+        with self._graph():
+            levels = [self._used_level(level, index) for index, level in enumerate(template_levels)]
+            states = [
+                TemplateState.of(level.features, self.options) if schedule[index] > 0 else None
+                for index, level in enumerate(levels)
+            ]
+        return PreparedTemplate(levels, states, self._signature())
+
+    def _prepared(self, template: Template, num_levels: int) -> PreparedTemplate:
+        """``template`` as a :class:`PreparedTemplate` of this layer; plain levels get no precomputed states (each
+        level's is computed when the level runs and dropped after it)."""
+        if isinstance(template, PreparedTemplate):
+            if template.signature != self._signature():
+                raise ValueError(
+                    "template was prepared by a LucasKanade with other channels or gradient settings: prepare it "
+                    "with this one"
+                )
+            prepared = template
+        else:
+            self._check_channel_count(len(template))
+            levels = [self._used_level(level, index) for index, level in enumerate(template)]
+            prepared = PreparedTemplate(levels, [None] * len(levels), self._signature())
+        if len(prepared) != num_levels or num_levels == 0:
+            raise ValueError(
+                f"template and reference pyramids must have the same, non-zero number of levels, got "
+                f"{len(prepared)} and {num_levels}"
+            )
+        return prepared
+
     # -- alignment ------------------------------------------------------------------------------------------------
     def forward(self, template: Tensor, reference: Tensor, init: Tensor | None = None) -> AlignmentResult:
         """Align ``reference`` to ``template``: the result maps template pixels to reference pixels."""
-        check_images(template, "template")
-        check_images(reference, "reference")
-        if template.shape[1:] != reference.shape[1:]:
-            raise ValueError(
-                f"template and reference must have the same (C, H, W), got {tuple(template.shape[1:])} and "
-                f"{tuple(reference.shape[1:])}"
-            )
-        if template.shape[0] not in (1, reference.shape[0]):
-            raise ValueError(
-                f"template batch size must be 1 or that of reference ({reference.shape[0]}), got {template.shape[0]}"
-            )
-        with torch.no_grad() if self.detach else contextlib.nullcontext():
+        check_pair(template, reference)
+        with self._graph():
             return self.align_levels(self.levels(template), self.levels(reference), init)
 
     def align_levels(
-        self,
-        template_levels: Sequence[PyramidLevel],
-        reference_levels: Sequence[PyramidLevel],
-        init: Tensor | None = None,
-        template_states: Sequence[TemplateState] | None = None,
+        self, template: Template, reference_levels: Sequence[PyramidLevel], init: Tensor | None = None
     ) -> AlignmentResult:
-        """Align precomputed pyramids (e.g. a keyframe's, computed once).
+        """Align precomputed pyramids.
 
         Args:
-            template_levels: levels of the template, finest first; a batch of 1 broadcasts over the references.
+            template: levels of the template, finest first, or a :meth:`prepare`\\ d template; a batch of 1
+                broadcasts over the references.
             reference_levels: levels of the reference, same geometry and channels per level; a batch of 1 with an
                 ``init`` of batch ``B > 1`` aligns ``B`` starting warps against the one reference (it is never
                 copied per start).
             init: as in :meth:`forward`.
-            template_states: :meth:`template_states` of ``template_levels``, computed once for a template aligned
-                to many references; ``None`` computes them.
         """
-        if len(template_levels) != len(reference_levels) or not template_levels:
-            raise ValueError(
-                f"template and reference pyramids must have the same, non-zero number of levels, got "
-                f"{len(template_levels)} and {len(reference_levels)}"
-            )
-        schedule = self._schedule(len(template_levels))
-        self._check_channels(len(template_levels))
-        if template_states is not None and len(template_states) != len(template_levels):
-            raise ValueError(f"template_states has {len(template_states)} entries, the pyramid {len(template_levels)}")
+        prepared = self._prepared(template, len(reference_levels))
+        schedule = self._schedule(len(prepared))
         first = reference_levels[0].features
         batch = first.shape[0]
         if batch == 1 and isinstance(init, Tensor) and init.ndim in (2, 3):
             batch = init.shape[0]  # many starts against one reference
-        warp = self.warp.to(device=first.device, dtype=first.dtype)
+        warp = self._warp_for(first, batch)
         params = self.initial_params(init, batch, first, warp)
-        num_levels = len(template_levels)
+        num_levels = len(prepared)
         status = torch.zeros(batch, num_levels, dtype=torch.long, device=first.device)
         iterations = torch.zeros_like(status)
         cost = torch.full((batch,), float("nan"), device=first.device, dtype=first.dtype)
         overlap = torch.zeros(batch, device=first.device, dtype=first.dtype)
-        finest = None
-        context = torch.no_grad() if self.detach else contextlib.nullcontext()
-        with context:
+        final_status = torch.full((batch,), int(Status.MAX_ITERATIONS), dtype=torch.long, device=first.device)
+        with self._graph():
             for level in reversed(range(num_levels)):
                 if schedule[level] == 0:
                     continue
-                tpl, ref = self._level_features(template_levels[level], reference_levels[level], level, batch)
-                frame = template_levels[level].input_from_level() @ pixel_from_normalized(tpl.shape[-2], tpl.shape[-1], tpl)
-                level_warp = warp.in_frame(frame)
-                state = template_states[level] if template_states is not None else None
-                solver = LevelSolver(level_warp, tpl, ref, self.options, state)
-                outcome = solver.run(warp.params_to_frame(params, frame), schedule[level])
+                solver, input_from_normalized = self._level_solver(prepared, reference_levels, level, warp, batch)
+                with torch.profiler.record_function("kornia_lk.iterate"):
+                    outcome = solver.run(warp.params_to_frame(params, input_from_normalized), schedule[level])
                 # A sample whose warp left the image (or became non-finite) on this level keeps the warp it
                 # entered the level with, so a failed coarse level does not hand a runaway warp to the finer ones.
                 failed = (outcome.status == Status.LEFT_IMAGE) | (outcome.status == Status.NON_FINITE)
-                params = torch.where(failed[:, None], params, warp.params_from_frame(outcome.params, frame))
+                params = torch.where(
+                    failed[:, None], params, warp.params_from_frame(outcome.params, input_from_normalized)
+                )
                 status[:, level] = outcome.status
                 iterations[:, level] = outcome.iterations
-                cost, overlap = outcome.cost, outcome.overlap
-                finest = level
-        if finest is None:
-            converged = torch.zeros(batch, dtype=torch.bool, device=first.device)
-        else:
-            converged = status[:, finest] == Status.CONVERGED
-        return AlignmentResult(warp.matrix(params), params, converged, cost, iterations, status, overlap, warp)
+                cost, overlap, final_status = outcome.cost, outcome.overlap, outcome.status
+        return AlignmentResult(warp.matrix(params), params, cost, iterations, status, overlap, final_status, warp)
 
-    def _level_features(
-        self, template: PyramidLevel, reference: PyramidLevel, level: int, batch: int
-    ) -> tuple[Tensor, Tensor]:
-        tpl, ref = template.features, reference.features
-        if tpl.shape[1:] != ref.shape[1:]:
-            raise ValueError(
-                f"level {level + 1}: template features {tuple(tpl.shape)} and reference features {tuple(ref.shape)} "
-                "differ in (C, H, W)"
-            )
-        if (template.stride, template.offset) != (reference.stride, reference.offset):
-            raise ValueError(f"level {level + 1}: template and reference levels have different geometry")
-        if tpl.shape[0] not in (1, batch):
-            raise ValueError(f"level {level + 1}: template batch {tpl.shape[0]} must be 1 or {batch}")
-        if ref.shape[0] not in (1, batch):
-            raise ValueError(f"level {level + 1}: reference batch {ref.shape[0]} must be 1 or {batch}")
-        return self._used(tpl, level), self._used(ref, level)
+    def cost_at(self, template: Template, reference_levels: Sequence[PyramidLevel], params: Tensor) -> LevelCosts:
+        """The solver's cost of given warps on every level, without iterating (a cost landscape's values).
 
-    def _check_channels(self, num_levels: int) -> None:
+        Args:
+            template: levels of the template or a :meth:`prepare`\\ d template (batch 1 or ``B``).
+            reference_levels: levels of the reference (batch 1 or ``B``).
+            params: ``(B, P)`` parameters or ``(B, 3, 3)`` pixel matrices, in the input images' pixels
+                (template -> reference), as ``init`` of :meth:`align_levels`.
+
+        Returns:
+            :class:`~kornia_lk.prepared.LevelCosts` with ``(L, B)`` costs and overlaps, levels finest first.
+        """
+        prepared = self._prepared(template, len(reference_levels))
+        first = reference_levels[0].features
+        if not isinstance(params, Tensor) or params.ndim not in (2, 3):
+            raise ValueError(f"params must be (B, P) parameters or (B, 3, 3) matrices, got {params!r}")
+        batch = params.shape[0]
+        warp = self._warp_for(first, batch)
+        params = self.initial_params(params, batch, first, warp)
+        costs, overlaps = [], []
+        with self._graph():
+            for level in range(len(prepared)):
+                solver, input_from_normalized = self._level_solver(prepared, reference_levels, level, warp, batch)
+                evaluation = solver.evaluate(warp.params_to_frame(params, input_from_normalized))
+                costs.append(evaluation.cost)
+                overlaps.append(evaluation.overlap)
+        return LevelCosts(torch.stack(costs), torch.stack(overlaps))
+
+    def _warp_for(self, like: Tensor, batch: int) -> Warp:
+        """The warp model on ``like``'s device and dtype, its per-sample intrinsics checked against ``batch``."""
+        warp = self.warp.to(device=like.device, dtype=like.dtype)
+        if isinstance(warp, Rotation) and warp.K.ndim == 3 and warp.K.shape[0] not in (1, batch):
+            raise ValueError(f"K has batch size {warp.K.shape[0]}, expected 1 or {batch}")
+        return warp
+
+    def _level_solver(
+        self,
+        prepared: PreparedTemplate,
+        reference_levels: Sequence[PyramidLevel],
+        level: int,
+        warp: Warp,
+        batch: int,
+    ) -> tuple[LevelSolver, Tensor]:
+        """The solver of one level and the map from its normalised coordinates to input pixels."""
+        template_level = prepared.levels[level]
+        tpl = template_level.features
+        ref = self._used_level(reference_levels[level], level).features
+        check_level_pair(template_level, reference_levels[level], tpl, ref, level, batch)
+        input_from_normalized = template_level.input_from_level() @ pixel_from_normalized(*tpl.shape[-2:], tpl)
+        with torch.profiler.record_function("kornia_lk.prepare"):
+            solver = LevelSolver(warp.in_frame(input_from_normalized), tpl, ref, self.options, prepared.states[level])
+        return solver, input_from_normalized
+
+    # -- channels -------------------------------------------------------------------------------------------------
+    def _signature(self) -> tuple:
+        return self._channel_key, self.options.gradient
+
+    def _check_channel_count(self, num_levels: int) -> None:
         if self.channels is not None and len(self.channels) != num_levels:
             raise ValueError(f"channels has {len(self.channels)} entries, the pyramid {num_levels} levels")
 
-    def _used(self, features: Tensor, level: int) -> Tensor:
-        """The channels of ``level`` that are aligned (``channels``), detached with ``detach``."""
-        if self.channels is not None and self.channels[level] is not None:
-            subset = torch.as_tensor(self.channels[level], device=features.device, dtype=torch.long)
-            if subset.ndim != 1 or subset.numel() == 0 or subset.min() < 0 or subset.max() >= features.shape[1]:
+    def _used_level(self, level: PyramidLevel, index: int) -> PyramidLevel:
+        """``level`` with only the aligned channels (``channels``), detached with ``detach``."""
+        features = level.features
+        subset = None if self.channels is None else self.channels[index]
+        if subset is not None:
+            largest = self._channel_max[index]  # known since construction: no device sync
+            if largest >= features.shape[1]:
                 raise ValueError(
-                    f"channels[{level}] must be a non-empty 1-D index tensor into {features.shape[1]} channels"
+                    f"channels[{index}] indexes channel {largest}, but level {index} has {features.shape[1]} channels"
                 )
-            features = features.index_select(1, subset)
-        return features.detach() if self.detach else features
-
-    def template_states(self, template_levels: Sequence[PyramidLevel]) -> list[TemplateState]:
-        """The template side of every level's solver (:class:`~kornia_lk.solver.TemplateState`: gradients and
-        their products), for :meth:`align_levels` to reuse when one template is aligned to many references."""
-        self._check_channels(len(template_levels))
-        context = torch.no_grad() if self.detach else contextlib.nullcontext()
-        with context:
-            return [
-                TemplateState.of(self._used(level.features, index), self.options)
-                for index, level in enumerate(template_levels)
-            ]
+            features = features.index_select(1, subset.to(features.device))
+        features = features.detach() if self.detach else features
+        return level if features is level.features else level.with_features(features)
 
     def extra_repr(self) -> str:
         return f"warp={self.warp!r}, iterations={self.iterations}, options={self.options}"
 
 
-def check_images(images: Tensor, name: str) -> None:
-    """Boundary check: a floating ``(B, C, H, W)`` tensor of at least 2x2 pixels; errors name ``name``."""
-    if not isinstance(images, Tensor):
-        raise ValueError(f"{name} must be a (B, C, H, W) tensor, got {type(images).__name__}")
-    if images.ndim != 4:
-        raise ValueError(f"{name} must be a (B, C, H, W) tensor, got shape {tuple(images.shape)}")
-    if not images.is_floating_point():
-        raise ValueError(f"{name} must be a floating-point tensor with values in [0, 1], got {images.dtype}")
-    if min(images.shape[-2:]) < 2:
-        raise ValueError(f"{name} must be at least 2x2 pixels, got {tuple(images.shape[-2:])}")
+def resolve_warp(warp: str | Warp, height: int, width: int, K: Tensor | None = None, fov: float | None = None) -> Warp:
+    """A warp model from a name or instance; ``"rotation"`` takes ``K`` (pixels of the input images) or a
+    horizontal field of view ``fov`` in degrees (principal point at the image centre)."""
+    if isinstance(warp, str) and warp == "rotation" and K is None:
+        if fov is None:
+            raise ValueError("warp='rotation' needs intrinsics: pass K=(3, 3) or (B, 3, 3) tensor, or fov=degrees")
+        K = intrinsics_from_fov(fov, height, width)
+    return make_warp(warp, K)
+
+
+def align(
+    template: Tensor,
+    reference: Tensor,
+    warp: str | Warp = "homography",
+    pyramid: str | Pyramid = "rgb",
+    init: Tensor | None = None,
+    *,
+    K: Tensor | None = None,
+    fov: float | None = None,
+    max_size: int | tuple[int, int] | None = None,
+    **options,
+) -> AlignmentResult:
+    """Align ``reference`` to ``template`` with coarse-to-fine inverse-compositional Lucas-Kanade.
+
+    Args:
+        template: ``(B, C, H, W)`` float images in ``[0, 1]`` (``B = 1`` broadcasts over the references).
+        reference: ``(B, C, H, W)`` float images in ``[0, 1]``, same size as the template.
+        warp: ``"translation"``, ``"affine"``, ``"homography"``, ``"rotation"`` or a
+            :class:`~kornia_lk.warps.Warp` (e.g. ``Rotation(K)``, ``K`` ``(3, 3)`` or ``(B, 3, 3)``).
+        pyramid: ``"rgb"``, ``"gray"``, ``"vgg16"`` (13 conv layers, ``hed`` weights), ``"sift"`` (dense SIFT on a
+            Gaussian pyramid) or any module mapping images to pyramid levels.
+        init: ``None`` (identity), ``(B, P)`` warp parameters (axis-angle ``(B, 3)`` for rotations) or
+            ``(B, 3, 3)`` pixel matrices in the convention of the result's ``matrix``.
+        K: intrinsics ``(3, 3)`` or ``(B, 3, 3)`` in input pixels, for ``warp="rotation"``.
+        fov: horizontal field of view in degrees, for ``warp="rotation"`` without ``K``.
+        max_size: if given, both images are resized (antialiased) for the alignment — an int: the longer side at
+            most this (at least 8; aspect kept, never up); an ``(h, w)`` pair: exactly that size — and the result
+            expressed back in the input images' pixels (:func:`~kornia_lk.pyramids.fit_size`).
+        **options: :class:`~kornia_lk.LucasKanade` options (``iterations``, ``tol``, ``damping``, ``robust``,
+            ``robust_scale``, ``border``, ``channels``, ``detach``, ...).
+
+    Returns:
+        :class:`~kornia_lk.AlignmentResult` whose ``matrix`` ``(B, 3, 3)`` maps template pixels to reference
+        pixels (``x_r ~ M x_t``) in the input images' own pixel coordinates.
+
+    Example:
+        >>> image = torch.rand(1, 3, 64, 80)
+        >>> result = align(image, image, warp="affine", pyramid="gray")
+        >>> result.matrix.shape, bool(result.converged[0])
+        (torch.Size([1, 3, 3]), True)
+    """
+    check_pair(template, reference)
+    check_unit_range(template, "template")
+    check_unit_range(reference, "reference")
+    if isinstance(max_size, int) and max_size < 8:
+        raise ValueError(f"max_size must be >= 8 pixels, got {max_size}")
+    height, width = template.shape[-2:]
+    lk = LucasKanade(resolve_warp(warp, height, width, K=K, fov=fov), pyramid=pyramid, **options)
+    if max_size is not None:
+        lk.pyramid = ResizedPyramid(lk.pyramid, max_size)
+    with lk._graph():  # the pyramids too, not only the iterations
+        return lk.align_levels(lk.levels(template), lk.levels(reference), init)

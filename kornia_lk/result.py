@@ -6,6 +6,7 @@ from dataclasses import dataclass
 
 from torch import Tensor
 
+from kornia_lk.solver.options import Status
 from kornia_lk.warps.base import Warp
 
 __all__ = ["AlignmentResult"]
@@ -19,27 +20,28 @@ class AlignmentResult:
         matrix: ``(B, 3, 3)`` pixel homography mapping **template** pixels to **reference** pixels,
             ``x_r ~ M x_t``, in the input images' own pixel coordinates (pixel centres at integers).
         params: ``(B, P)`` warp parameters of ``warp`` (axis-angle radians for :class:`~kornia_lk.warps.Rotation`).
-        converged: ``(B,)`` bool: the step fell below the tolerance on the finest level that ran.
         cost: ``(B,)`` mean robust cost per valid template pixel on the finest level that ran.
-        iterations: ``(B, L)`` iterations run on each pyramid level (finest first).
-        status: ``(B, L)`` per-level :class:`~kornia_lk.solver.Status` codes (0 iteration cap, 1 converged,
-            2 degenerate Hessian, 3 warp left the image, 4 non-finite values).
+        iterations: ``(B, L)`` iterations run on each pyramid level (0-based levels, finest first).
+        status: ``(B, L)`` per-level :class:`~kornia_lk.solver.Status` codes (int64).
         overlap: ``(B,)`` weighted fraction of template pixels inside the reference on the finest level that ran.
+        final_status: ``(B,)`` the :class:`~kornia_lk.solver.Status` of the finest level that ran
+            (``Status.MAX_ITERATIONS`` where no level ran): the one code that says how the alignment ended.
         warp: the warp model the parameters belong to.
     """
 
     matrix: Tensor
     params: Tensor
-    converged: Tensor
     cost: Tensor
     iterations: Tensor
     status: Tensor
     overlap: Tensor
+    final_status: Tensor
     warp: Warp
 
     @property
-    def batch_size(self) -> int:
-        return self.matrix.shape[0]
+    def converged(self) -> Tensor:
+        """``(B,)`` bool: the step fell below the tolerance on the finest level that ran."""
+        return self.final_status == Status.CONVERGED
 
     def error(self, target: Tensor, height: int, width: int) -> Tensor:
         """``warp.error`` against a ground truth: ``(B,)`` corner error in pixels (radians for rotations)."""

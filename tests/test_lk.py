@@ -97,7 +97,9 @@ class TestCroppedLevels:
             torch.testing.assert_close(cropped.features, level.features[..., 3:-3, 3:-3])
             # Level pixel (u, v) of the crop is pixel (u + 3, v + 3) of the level: the same input-image point.
             point = torch.tensor([5.0, 7.0, 1.0])
-            torch.testing.assert_close(cropped.input_from_level() @ point, level.input_from_level() @ (point + torch.tensor([3.0, 3.0, 0.0])))
+            torch.testing.assert_close(
+                cropped.input_from_level() @ point, level.input_from_level() @ (point + torch.tensor([3.0, 3.0, 0.0]))
+            )
         assert levels[0].cropped(0) is levels[0]
         small = PyramidLevel(torch.zeros(1, 1, 15, 40))
         assert small.cropped(2) is small  # smaller side below min_size
@@ -129,9 +131,9 @@ class TestCroppedLevels:
         assert corner_error(result.matrix, truth, height, width).max() < 0.05
 
 
-class TestTemplateStates:
-    def test_reused_states_give_the_same_alignment(self, image):
-        """Template states computed once and passed in give the alignment computed from scratch, for a batch of
+class TestPreparedTemplate:
+    def test_prepared_template_gives_the_same_alignment(self, image):
+        """A template prepared once and passed in gives the alignment computed from scratch, for a batch of
         starts against one template, with a channel subset and with NaN template pixels."""
         height, width = image.shape[-2:]
         truth = perturbed_corners(torch.eye(3)[None].expand(2, 3, 3), height, width, pixels=5.0, seed=4)
@@ -139,17 +141,49 @@ class TestTemplateStates:
         template[..., 10:14, 20:30] = float("nan")
         lk = kl.LucasKanade("homography", pyramid=ImagePyramid(3, mode="rgb"), channels=[[0, 2], None, [1]])
         template_levels, reference_levels = lk.levels(template), lk.levels(render(image, truth))
-        states = lk.template_states(template_levels)
-        assert states[0].gradient.shape == (1, 2, 2, height, width) and states[0].valid is not None
+        prepared = lk.prepare(template_levels)
+        assert prepared.levels[0].features.shape == (1, 2, height, width) and prepared.batch_size == 1
+        assert prepared.states[0].gradient.shape == (1, 2, 2, height, width) and prepared.states[0].valid is not None
         fresh = lk.align_levels(template_levels, reference_levels)
-        reused = lk.align_levels(template_levels, reference_levels, template_states=states)
+        reused = lk.align_levels(prepared, reference_levels)
         torch.testing.assert_close(reused.params, fresh.params, rtol=0, atol=0)
         assert torch.equal(reused.iterations, fresh.iterations)
-        with pytest.raises(ValueError, match="template_states"):
-            lk.align_levels(template_levels, reference_levels, template_states=states[:1])
+        with pytest.raises(ValueError, match="number of levels"):
+            lk.align_levels(prepared, reference_levels[:2])
         other = kl.LucasKanade("homography", pyramid=ImagePyramid(3, mode="rgb"))
-        with pytest.raises(ValueError, match="state"):
-            other.align_levels(template_levels, reference_levels, template_states=states)
+        with pytest.raises(ValueError, match="prepared by a LucasKanade with other channels"):
+            other.align_levels(prepared, reference_levels)
+
+    def test_stacked_prepared_templates_equal_a_batch(self, image):
+        """Prepared templates stacked with ``PreparedTemplate.cat`` align like the batch of their templates."""
+        height, width = image.shape[-2:]
+        truth = perturbed_corners(torch.eye(3)[None].expand(2, 3, 3), height, width, pixels=4.0, seed=5)
+        lk = kl.LucasKanade("homography", pyramid=ImagePyramid(3, mode="gray"))
+        templates = torch.cat([image, image.flip(-1)])
+        stacked = kl.PreparedTemplate.cat([lk.prepare(lk.levels(t[None])) for t in templates])
+        assert stacked.batch_size == 2
+        references = lk.levels(render(templates, truth))
+        expected = lk.align_levels(lk.levels(templates), references)
+        result = lk.align_levels(stacked, references)
+        torch.testing.assert_close(result.params, expected.params, rtol=0, atol=0)
+
+    def test_cost_at_is_the_solver_cost_of_each_level(self, image):
+        """``cost_at`` returns per level the cost the iterations start from: zero at the truth of an identical
+        pair, larger away from it, and the ``cost`` of a zero-iteration finest level."""
+        lk = kl.LucasKanade("translation", pyramid=ImagePyramid(3, mode="gray"), border=0.0)
+        levels = lk.levels(image)
+        params = torch.tensor([[0.0, 0.0], [3.0, -2.0]])
+        costs = lk.cost_at(levels, levels, params)
+        assert costs.cost.shape == (3, 2) and costs.overlap.shape == (3, 2)
+        assert torch.all(costs.cost[:, 0] < 1e-12) and torch.all(costs.cost[:, 1] > 1e-4)
+        assert torch.all(costs.overlap[:, 0] > 0.999)
+        shifted = lk.cost_at(
+            lk.prepare(levels), levels, torch.eye(3)[None] + torch.tensor([[0, 0, 3.0], [0, 0, -2.0], [0, 0, 0]])
+        )
+        torch.testing.assert_close(shifted.cost[:, 0], costs.cost[:, 1])
+        single = kl.LucasKanade("translation", pyramid=ImagePyramid(1, mode="gray"), border=0.0, iterations=1)
+        result = single.align_levels(levels[:1], levels[:1], params[1:])
+        torch.testing.assert_close(result.cost, costs.cost[0, 1:])
 
 
 class TestBatching:

@@ -2,15 +2,19 @@
 
 from __future__ import annotations
 
+from dataclasses import astuple
+
 import kornia
 import pytest
 import torch
 
-import kornia_lk.solver as solver_module
+import kornia_lk.solver.sampling as sampling_module
 from kornia_lk.geometry import pixel_from_normalized
-from kornia_lk.gradients import image_gradient
-from kornia_lk.normal_equations import DenseAssembler, MomentAssembler, make_assembler
-from kornia_lk.solver import LevelSolver, SolverOptions
+from kornia_lk.solver import SolverOptions, Status
+from kornia_lk.solver.gradients import image_gradient
+from kornia_lk.solver.loop import LevelSolver
+from kornia_lk.solver.normal_equations import DenseAssembler, MomentAssembler, make_assembler
+from kornia_lk.solver.sampling import residual_reductions
 from kornia_lk.warps import Affine, Homography, Rotation, Translation, intrinsics_from_fov
 
 
@@ -80,10 +84,10 @@ def test_blocked_residual_pass_equals_single_pass(monkeypatch):
     template = torch.rand(1, 10, 16, 18, generator=generator)
     reference = template.roll(1, dims=-1)
     params = torch.full((1, 8), 1e-3)
-    whole = LevelSolver(Homography(), template, reference, SolverOptions()).evaluate(params, None)
-    monkeypatch.setattr(solver_module, "CPU_BLOCK_ELEMENTS", 16 * 18 * 3)  # blocks of 3 channels
-    blocked = LevelSolver(Homography(), template, reference, SolverOptions()).evaluate(params, None)
-    for a, b in zip(whole, blocked, strict=True):
+    whole = LevelSolver(Homography(), template, reference, SolverOptions()).evaluate(params)
+    monkeypatch.setattr(sampling_module, "CPU_BLOCK_ELEMENTS", 16 * 18 * 3)  # blocks of 3 channels
+    blocked = LevelSolver(Homography(), template, reference, SolverOptions()).evaluate(params)
+    for a, b in zip(astuple(whole), astuple(blocked), strict=True):
         torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
 
 
@@ -92,9 +96,9 @@ def test_evaluate_cost_is_mean_squared_residual_inside():
     template = torch.rand(1, 2, 12, 12, generator=generator, dtype=torch.float64)
     reference = template + 0.1
     solver = LevelSolver(Translation(), template, reference, SolverOptions(border=0.0))
-    cost, _, _, overlap = solver.evaluate(torch.zeros(1, 2, dtype=torch.float64), None)
-    assert overlap.item() == pytest.approx(1.0)
-    assert cost.item() == pytest.approx(2 * 0.1**2)
+    evaluation = solver.evaluate(torch.zeros(1, 2, dtype=torch.float64))
+    assert evaluation.overlap.item() == pytest.approx(1.0)
+    assert evaluation.cost.item() == pytest.approx(2 * 0.1**2)
 
 
 @pytest.mark.parametrize("channels", [1, 5])
@@ -107,14 +111,16 @@ def test_one_reference_for_many_starts_equals_expanded_batch(channels, monkeypat
     options = SolverOptions()
     copied = LevelSolver(Homography(), template, reference.expand(4, -1, -1, -1).contiguous(), options)
     shared = LevelSolver(Homography(), template, reference, options)
-    for a, b in zip(copied.evaluate(params, None), shared.evaluate(params, None), strict=True):
+    for a, b in zip(astuple(copied.evaluate(params)), astuple(shared.evaluate(params)), strict=True):
         torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
-    monkeypatch.setattr(solver_module, "CPU_BLOCK_ELEMENTS", 16 * 18 * 2)  # chunks of samples, channel blocks
+    monkeypatch.setattr(sampling_module, "CPU_BLOCK_ELEMENTS", 16 * 18 * 2)  # chunks of samples, channel blocks
     tiled = LevelSolver(Homography(), template, reference, options)
-    for a, b in zip(copied.evaluate(params, None), tiled.evaluate(params, None), strict=True):
+    for a, b in zip(astuple(copied.evaluate(params)), astuple(tiled.evaluate(params)), strict=True):
         torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
     index = torch.tensor([3, 1])
-    for a, b in zip(copied.evaluate(params[index], index), shared.evaluate(params[index], index), strict=True):
+    for a, b in zip(
+        astuple(copied.evaluate(params[index], index)), astuple(shared.evaluate(params[index], index)), strict=True
+    ):
         torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
 
 
@@ -128,13 +134,37 @@ def test_stall_rule_stops_samples_that_no_longer_move():
     reference = template.roll(1, dims=-1)  # one pixel to the right
     start = torch.tensor([[0.1, -0.1]], dtype=torch.float64)
     plain = LevelSolver(Translation(), template, reference, SolverOptions(tol=0.0)).run(start, 60)
-    assert plain.status.tolist() == [int(solver_module.Status.CONVERGED)] and plain.iterations.item() > 6
+    assert plain.status.tolist() == [int(Status.CONVERGED)] and plain.iterations.item() > 6
     options = SolverOptions(tol=0.0, stall_window=3, stall_tol=0.2)
     outcome = LevelSolver(Translation(), template, reference, options).run(start, 60)
-    assert outcome.status.tolist() == [int(solver_module.Status.STALLED)]
+    assert outcome.status.tolist() == [int(Status.STALLED)]
     assert outcome.iterations.item() % 3 == 0 and outcome.iterations.item() < plain.iterations.item()
     torch.testing.assert_close(outcome.params, plain.params, atol=1e-4, rtol=0)
     with pytest.raises(ValueError, match="stall_window"):
         SolverOptions(stall_window=0)
     with pytest.raises(ValueError, match="stall_tol"):
         SolverOptions(stall_tol=-1.0)
+
+
+@pytest.mark.parametrize("samples,reference_batch", [(1, 1), (3, 1), (3, 3)])
+def test_generic_and_cpu_tiled_residual_passes_agree(samples, reference_batch, monkeypatch):
+    """The generic (accelerator) residual pass and the CPU-tiled one give the same reductions on the same inputs,
+    so code run on a GPU is code the CPU tests ran."""
+    generator = torch.Generator().manual_seed(5)
+    reference = torch.rand(reference_batch, 7, 15, 17, generator=generator, dtype=torch.float64)
+    template = torch.rand(1, 7, 12, 14, generator=generator, dtype=torch.float64)
+    gradient = torch.randn(1, 2, 7, 12, 14, generator=generator, dtype=torch.float64)
+    grid = torch.rand(samples, 12, 14, 2, generator=generator, dtype=torch.float64) * 2.2 - 1.1
+    generic = residual_reductions(reference, template, gradient, grid, cpu_tiling=False)
+    monkeypatch.setattr(sampling_module, "CPU_BLOCK_ELEMENTS", 12 * 14 * 2)  # chunks of samples, channel blocks
+    tiled = residual_reductions(reference, template, gradient, grid, cpu_tiling=True)
+    for a, b in zip(generic, tiled, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
+    residual = (
+        torch.nn.functional.grid_sample(
+            reference.expand(samples, -1, -1, -1), grid, align_corners=True, padding_mode="zeros"
+        )
+        - template
+    )
+    torch.testing.assert_close(generic[0], (residual**2).sum(1).flatten(1))
+    torch.testing.assert_close(generic[1], (gradient * residual[:, None]).sum(2).flatten(2))

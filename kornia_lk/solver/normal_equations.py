@@ -100,7 +100,7 @@ def _fit_polynomial(jacobian_fn, like: Tensor) -> Tensor | None:
     points = torch.stack([xs.reshape(-1), ys.reshape(-1)], dim=-1)  # (25, 2)
     jacobian = jacobian_fn(points)  # (Bk, 25, 2, P), float64
     design = torch.stack([points[:, 0] ** a * points[:, 1] ** b for a, b in _EXPONENTS], dim=-1)  # (25, 6)
-    flat = jacobian.permute(0, 1, 2, 3).reshape(jacobian.shape[0], 25, -1)  # (Bk, 25, 2P)
+    flat = jacobian.reshape(jacobian.shape[0], 25, -1)  # (Bk, 25, 2P)
     solution = torch.linalg.lstsq(design.expand(flat.shape[0], -1, -1), flat).solution  # (Bk, 6, 2P)
     residual = (design @ solution - flat).abs().amax()
     if not torch.isfinite(residual) or residual > 1e-9 * (1.0 + flat.abs().amax()):
@@ -119,11 +119,7 @@ def make_assembler(warp, points: Tensor, xs: Tensor, ys: Tensor) -> DenseAssembl
         xs: ``(W,)`` normalised column coordinates.
         ys: ``(H,)`` normalised row coordinates.
     """
-    try:
-        double = warp.to(dtype=torch.float64)
-        coefficients = _fit_polynomial(double.jacobian, points)
-    except (RuntimeError, TypeError):
-        coefficients = None
+    coefficients = _fit_polynomial(warp.to(dtype=torch.float64).jacobian, points)
     if coefficients is None:
         return DenseAssembler(warp.jacobian(points))
     return MomentAssembler(coefficients, xs, ys)

@@ -1,0 +1,195 @@
+"""The cost of one pyramid level: the template side computed once, and the residual pass per evaluation.
+
+The solver works in the level's *normalised* coordinates (those of ``grid_sample`` with ``align_corners=True``),
+so the Gauss-Newton system is well conditioned whatever the level size. One evaluation of warps ``W(p)`` is one
+pass over the feature volumes (:mod:`~kornia_lk.solver.sampling`) and gives, per sample,
+
+- the mean robust cost per valid template pixel and the weighted overlap,
+- ``H = sum_x w_x D_x^T T_x D_x`` and ``b = sum_x w_x D_x^T q_x`` (:mod:`~kornia_lk.solver.normal_equations`),
+
+with ``T_x = sum_c g g^T`` the template's structure tensor, ``q_x = sum_c g e``, ``D_x = dW/dp`` at the identity
+and ``w_x`` the border ramp times template validity times the IRLS weight.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from kornia_lk.solver.gradients import image_gradient
+from kornia_lk.solver.normal_equations import make_assembler, select_samples
+from kornia_lk.solver.options import SolverOptions
+from kornia_lk.solver.sampling import residual_reductions
+from kornia_lk.warps.base import Warp
+
+__all__ = ["Evaluation", "LevelCost", "TemplateState", "normalized_grid"]
+
+
+@dataclass
+class TemplateState:
+    """What a level's solver derives from the template alone, reusable for every reference aligned to it.
+
+    Attributes:
+        template: ``(B, C, H, W)`` features, non-finite values replaced by 0.
+        valid: ``(B, H * W)`` 1 where every channel was finite, or ``None`` when all were.
+        gradient: ``(B, 2, C, H, W)`` derivatives in normalised units (``image_gradient``).
+        structure: ``(B, 3, H * W)`` channel sums ``g_x^2``, ``g_x g_y``, ``g_y^2``.
+        gradient_mode: the :attr:`SolverOptions.gradient` it was computed with.
+    """
+
+    template: Tensor
+    valid: Tensor | None
+    gradient: Tensor
+    structure: Tensor
+    gradient_mode: str = "sobel"
+
+    @classmethod
+    def of(cls, template: Tensor, options: SolverOptions) -> TemplateState:
+        """The state of ``(B, C, H, W)`` template features under ``options`` (its ``gradient`` mode)."""
+        height, width = template.shape[-2:]
+        half = (max(width - 1, 1) / 2.0, max(height - 1, 1) / 2.0)
+        # A pixel is invalid where any channel is non-finite; the channel sum is non-finite exactly there.
+        finite = torch.isfinite(template.sum(dim=1)).flatten(1)  # (B, N)
+        valid = None
+        if not bool(finite.all()):
+            valid = finite.to(template.dtype)
+            template = torch.nan_to_num(template, nan=0.0, posinf=0.0, neginf=0.0)
+        gradient = image_gradient(template, options.gradient, half)  # (B, 2, C, H, W), normalised units
+        g = gradient.flatten(3)  # (B, 2, C, N)
+        structure = torch.stack(
+            [(g[:, 0] * g[:, 0]).sum(1), (g[:, 0] * g[:, 1]).sum(1), (g[:, 1] * g[:, 1]).sum(1)], dim=1
+        )
+        return cls(template, valid, gradient, structure, options.gradient)
+
+    @classmethod
+    def cat(cls, states: list[TemplateState]) -> TemplateState:
+        """States of templates of one geometry as one state whose batch is theirs in order."""
+        if len(states) == 1:
+            return states[0]
+        valid = None
+        if any(state.valid is not None for state in states):
+            valid = torch.cat(
+                [
+                    state.valid
+                    if state.valid is not None
+                    else state.structure.new_ones(state.structure.shape[0], state.structure.shape[-1])
+                    for state in states
+                ]
+            )
+        return cls(
+            torch.cat([state.template for state in states]),
+            valid,
+            torch.cat([state.gradient for state in states]),
+            torch.cat([state.structure for state in states]),
+            states[0].gradient_mode,
+        )
+
+
+@dataclass
+class Evaluation:
+    """One evaluation of a batch of warps on a level.
+
+    Attributes:
+        cost: ``(b,)`` mean robust cost per valid template pixel.
+        hessian: ``(b, P, P)`` Gauss-Newton matrix.
+        vector: ``(b, P)`` right-hand side.
+        overlap: ``(b,)`` weighted fraction of template pixels inside the reference.
+    """
+
+    cost: Tensor
+    hessian: Tensor
+    vector: Tensor
+    overlap: Tensor
+
+
+def normalized_grid(height: int, width: int, like: Tensor) -> tuple[Tensor, Tensor]:
+    """The normalised column and row coordinates ``(W,)``, ``(H,)`` of a level's pixel centres (``[-1, 1]``)."""
+    options = dict(device=like.device, dtype=like.dtype)
+    ys = torch.linspace(-1.0, 1.0, height, **options) if height > 1 else torch.zeros(1, **options)
+    xs = torch.linspace(-1.0, 1.0, width, **options) if width > 1 else torch.zeros(1, **options)
+    return xs, ys
+
+
+class LevelCost:
+    """The cost of warps of one level's template against a reference, with its Gauss-Newton system.
+
+    Args:
+        warp: the warp model in this level's normalised frame, for the whole batch (its Jacobian is fixed here).
+        state: the template's :class:`TemplateState`.
+        reference: ``(B, C, H', W')`` reference features (same ``C``), or ``(1, C, H', W')``: one reference for
+            every sample, never copied per sample.
+        options: :class:`~kornia_lk.solver.options.SolverOptions`.
+    """
+
+    def __init__(self, warp: Warp, state: TemplateState, reference: Tensor, options: SolverOptions) -> None:
+        self.state = state
+        self.reference = reference
+        self.options = options
+        self.cpu_tiling = reference.device.type == "cpu"
+        height, width = state.template.shape[-2:]
+        self.height, self.width = height, width
+        xs, ys = normalized_grid(height, width, state.template)
+        grid_y, grid_x = torch.meshgrid(ys, xs, indexing="ij")
+        points = torch.stack([grid_x.reshape(-1), grid_y.reshape(-1)], dim=-1)  # (N, 2)
+        self.homogeneous = torch.cat([points.T, torch.ones_like(points[:, :1]).T])  # (3, N)
+        self.assembler = make_assembler(warp, points, xs, ys)
+        ref_height, ref_width = reference.shape[-2:]
+        self.reference_half = (max(ref_width - 1, 1) / 2.0, max(ref_height - 1, 1) / 2.0)
+
+    def evaluate(self, warp: Warp, params: Tensor, index: Tensor | None = None) -> Evaluation:
+        """Cost and normal equations of the warps ``params`` ``(b, P)`` of the samples ``index``.
+
+        Args:
+            warp: the model for these samples (``warp.select(index)`` of the level's model).
+            params: ``(b, P)`` parameters in the level's normalised frame.
+            index: ``(b,)`` rows of the batch these samples are, or ``None`` for all of them in order.
+        """
+        b = params.shape[0]
+        mapped = warp.matrix(params) @ self.homogeneous  # (b, 3, N)
+        w = mapped[:, 2]
+        w = w.masked_fill(w.abs() < 1e-12, 1e-12)
+        x, y = mapped[:, 0] / w, mapped[:, 1] / w  # (b, N) normalised reference coordinates
+        finite_grid = torch.isfinite(x + y)
+        outside = ~finite_grid
+        x, y = x.masked_fill(outside, -4.0), y.masked_fill(outside, -4.0)
+        grid = torch.stack([x, y], dim=-1).view(b, self.height, self.width, 2)
+
+        state = self.state
+        squared, vector_px = residual_reductions(
+            select_samples(self.reference, index),
+            select_samples(state.template, index),
+            select_samples(state.gradient, index),
+            grid,
+            self.cpu_tiling,
+        )  # (b, N), (b, 2, N)
+
+        mask = self._border_weight(x, y)
+        if state.valid is not None:
+            mask = mask * select_samples(state.valid, index)
+        finite = torch.isfinite(squared + vector_px[:, 0] + vector_px[:, 1]) & finite_grid
+        invalid = ~finite
+        mask, squared = mask.masked_fill(invalid, 0.0), squared.masked_fill(invalid, 0.0)
+        vector_px = vector_px.masked_fill(invalid[:, None], 0.0)
+
+        rho, weight = self.options.robust(squared, mask)
+        total = mask.sum(1)
+        cost = (mask * rho).sum(1) / total.clamp_min(1e-12)
+        omega = mask * weight  # (b, N)
+
+        weights = omega.unsqueeze(1) * select_samples(state.structure, index)  # (b, 3, N)
+        hessian, vector = self.assembler(weights, omega.unsqueeze(1) * vector_px, index)
+        return Evaluation(cost, hessian, vector, total / (self.height * self.width))
+
+    def _border_weight(self, x: Tensor, y: Tensor) -> Tensor:
+        """Soft validity of reference samples at normalised ``(b, N)`` coordinates: 1 inside, a ramp of ``border``
+        pixels down to 0 at the outermost pixel centres."""
+        x = (x + 1.0) * self.reference_half[0]
+        y = (y + 1.0) * self.reference_half[1]
+        dist_x = torch.minimum(x, (self.reference.shape[-1] - 1) - x)
+        dist_y = torch.minimum(y, (self.reference.shape[-2] - 1) - y)
+        border = self.options.border
+        if border == 0:
+            return ((dist_x >= 0) & (dist_y >= 0)).to(x.dtype)
+        return (dist_x / border).clamp(0.0, 1.0) * (dist_y / border).clamp(0.0, 1.0)

@@ -1,0 +1,76 @@
+"""The Gauss-Newton / Levenberg-Marquardt step of a batch of small systems, and how far a step moves a level."""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from kornia_lk.geometry import apply_matrix
+from kornia_lk.warps.base import Warp
+
+__all__ = ["corner_displacement", "damped_step", "level_corners"]
+
+
+def damped_step(
+    hessian: Tensor, vector: Tensor, damping: Tensor | None, min_eigenvalue: float
+) -> tuple[Tensor, Tensor]:
+    """Solve ``(H~ + lambda I) dp~ = b~`` for the Jacobi-scaled system ``H~ = S^-1 H S^-1``, ``S = sqrt(diag H)``.
+
+    A system is *degenerate* (no texture, a singular Hessian) where it is not finite, where the smallest
+    eigenvalue of ``H~`` (unit diagonal) is below ``min_eigenvalue``, or where a diagonal entry is negligible
+    against the largest; its step is zero.
+
+    Args:
+        hessian: ``(b, P, P)`` symmetric Gauss-Newton matrices.
+        vector: ``(b, P)`` right-hand sides.
+        damping: ``(b,)`` Levenberg-Marquardt ``lambda`` (Marquardt's scaling: added to the unit diagonal), or
+            ``None`` for Gauss-Newton.
+        min_eigenvalue: the degeneracy threshold.
+
+    Returns:
+        ``dp (b, P)`` and ``degenerate (b,)`` bool.
+    """
+    eye = torch.eye(hessian.shape[-1], device=hessian.device, dtype=hessian.dtype)
+    finite = torch.isfinite(hessian.sum(dim=(1, 2)) + vector.sum(dim=1))
+    hessian = torch.where(finite[:, None, None], hessian, eye)
+    vector = vector.masked_fill(~finite[:, None], 0.0)
+    diagonal = hessian.diagonal(dim1=-2, dim2=-1)
+    scale = diagonal.clamp_min(torch.finfo(hessian.dtype).tiny).sqrt()
+    scaled = hessian / (scale[:, :, None] * scale[:, None, :])
+    with torch.no_grad():
+        smallest = torch.linalg.eigvalsh(scaled).amin(dim=-1)
+        tiny = diagonal.amax(-1).clamp_min(1e-30) * 1e-12
+        degenerate = (~finite) | (smallest < min_eigenvalue) | (diagonal.amin(-1) <= tiny)
+    scaled = torch.where(degenerate[:, None, None], eye, scaled)
+    if damping is not None:
+        scaled = scaled + damping[:, None, None] * eye
+    rhs = (vector / scale).masked_fill(degenerate[:, None], 0.0)
+    chol, _ = torch.linalg.cholesky_ex(scaled)
+    delta = torch.cholesky_solve(rhs.unsqueeze(-1), chol).squeeze(-1) / scale
+    return delta.masked_fill(degenerate[:, None], 0.0), degenerate
+
+
+def level_corners(like: Tensor) -> Tensor:
+    """``(4, 2)`` normalised corners of a level, dtype/device of ``like``."""
+    return torch.tensor([[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]], device=like.device, dtype=like.dtype)
+
+
+def corner_displacement(
+    warp: Warp, params: Tensor, half: Tensor, corners: Tensor, start: Tensor | None = None
+) -> Tensor:
+    """Largest displacement, in level pixels, of the level's corners under the warps ``params``, or between the
+    warps ``start`` and ``params`` when ``start`` is given.
+
+    Args:
+        warp: the model in the level's normalised frame.
+        params: ``(b, P)`` parameters.
+        half: ``(2,)`` level pixels per normalised unit, ``((W - 1) / 2, (H - 1) / 2)``.
+        corners: ``(4, 2)`` normalised corners (:func:`level_corners`).
+        start: ``(b, P)`` parameters the displacement is measured from; ``None`` measures from the identity.
+
+    Returns:
+        ``(b,)``.
+    """
+    origin = corners if start is None else apply_matrix(warp.matrix(start), corners)
+    moved = apply_matrix(warp.matrix(params), corners) - origin
+    return (moved * half).norm(dim=-1).amax(dim=-1)
