@@ -37,8 +37,9 @@ nav:
   - "Mosaicing: rotation tracking and panoramas": mosaic.md
   - API reference:
       - kornia_lk: api/index.md
-      - kornia_lk.align: api/align.md
       - kornia_lk.lk: api/lk.md
+      - kornia_lk.prepared: api/prepared.md
+      - kornia_lk.checks: api/checks.md
       - kornia_lk.result: api/result.md
       - kornia_lk.warps: api/warps.md
       - kornia_lk.pyramids: api/pyramids.md
@@ -47,8 +48,6 @@ nav:
       - kornia_lk.mosaic: api/mosaic.md
       - kornia_lk.robust: api/robust.md
       - kornia_lk.solver: api/solver.md
-      - kornia_lk.normal_equations: api/normal_equations.md
-      - kornia_lk.gradients: api/gradients.md
       - kornia_lk.geometry: api/geometry.md
       - kornia_lk.io: api/io.md
       - kornia_lk.cli: api/cli.md

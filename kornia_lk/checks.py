@@ -62,8 +62,8 @@ def check_images(images: Tensor, name: str) -> None:
 
 
 def check_pair(template: Tensor, reference: Tensor) -> None:
-    """Boundary check of an image pair: both pass :func:`check_images`, with the same ``(C, H, W)``, and a
-    template batch of 1 or that of the reference."""
+    """Boundary check of an image pair: both pass :func:`check_images` and :func:`check_unit_range`, with the same
+    ``(C, H, W)``, and a template batch of 1 or that of the reference."""
     check_images(template, "template")
     check_images(reference, "reference")
     if template.shape[-2:] != reference.shape[-2:]:
@@ -80,6 +80,8 @@ def check_pair(template: Tensor, reference: Tensor) -> None:
         raise ValueError(
             f"template batch size must be 1 or that of reference ({reference.shape[0]}), got {template.shape[0]}"
         )
+    check_unit_range(template, "template")
+    check_unit_range(reference, "reference")
 
 
 def check_unit_range(images: Tensor, name: str) -> None:

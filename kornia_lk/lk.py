@@ -11,7 +11,7 @@ from collections.abc import Callable, Sequence
 import torch
 from torch import Tensor, nn
 
-from kornia_lk.checks import channel_subsets, check_level_pair, check_pair, check_unit_range
+from kornia_lk.checks import channel_subsets, check_level_pair, check_pair
 from kornia_lk.geometry import pixel_from_normalized
 from kornia_lk.prepared import LevelCosts, PreparedTemplate
 from kornia_lk.pyramids import PyramidLevel, ResizedPyramid, as_levels, make_pyramid
@@ -192,7 +192,8 @@ class LucasKanade(nn.Module):
 
     # -- alignment ------------------------------------------------------------------------------------------------
     def forward(self, template: Tensor, reference: Tensor, init: Tensor | None = None) -> AlignmentResult:
-        """Align ``reference`` to ``template``: the result maps template pixels to reference pixels."""
+        """Align ``reference`` to ``template`` (float images in ``[0, 1]``, checked as :func:`align` checks them):
+        the result maps template pixels to reference pixels."""
         check_pair(template, reference)
         with self._graph():
             return self.align_levels(self.levels(template), self.levels(reference), init)
@@ -373,8 +374,6 @@ def align(
         (torch.Size([1, 3, 3]), True)
     """
     check_pair(template, reference)
-    check_unit_range(template, "template")
-    check_unit_range(reference, "reference")
     if isinstance(max_size, int) and max_size < 8:
         raise ValueError(f"max_size must be >= 8 pixels, got {max_size}")
     height, width = template.shape[-2:]

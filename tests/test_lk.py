@@ -425,13 +425,62 @@ class TestGradients:
         assert not result.matrix.requires_grad
 
 
+DEVICES = [
+    "cpu",
+    pytest.param("cuda", marks=pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")),
+]
+
+
 class TestDtypeDevice:
+    """Every warp model on every device and float dtype: results follow the inputs' device and dtype and recover
+    the warp; the generic (accelerator) code path gives the CPU path's alignment."""
+
+    @pytest.mark.parametrize("device", DEVICES)
+    @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+    @pytest.mark.parametrize("warp", ["translation", "affine", "homography", "rotation"])
+    def test_warps_on_devices_and_dtypes(self, image, warp, dtype, device):
+        small = image[..., :96, :128].to(device=device, dtype=dtype)
+        height, width = small.shape[-2:]
+        K = intrinsics_from_fov(60.0, height, width, dtype=dtype).to(device)
+        model = kl.LucasKanade(warp, pyramid=ImagePyramid(3, mode="gray"), K=K if warp == "rotation" else None).warp
+        truth_params = {
+            "translation": [1.5, -1.0],
+            "affine": [0.01, 0.0, 1.0, 0.0, -0.01, -0.5],
+            "homography": [0.01, 0.0, 1.0, 0.0, -0.01, -0.5, 1e-5, 0.0],
+            "rotation": [0.004, -0.006, 0.002],
+        }[warp]
+        truth = model.to(device=device, dtype=dtype).matrix(torch.tensor([truth_params], device=device, dtype=dtype))
+        result = kl.align(small, render(small, truth), warp=model, pyramid="gray")
+        assert result.matrix.dtype == dtype and result.matrix.device.type == device
+        assert result.params.dtype == dtype and result.final_status.device.type == device
+        error = corner_error(result.matrix, truth, height, width).item()
+        assert error < 0.05, f"{warp} {dtype} {device}: corner error {error:.4f} px"
+
     def test_float64(self, image):
         height, width = image.shape[-2:]
         truth = perturbed_corners(torch.eye(3)[None], height, width, pixels=5.0, seed=12).double()
         result = kl.align(image.double(), render(image.double(), truth), warp="homography")
         assert result.matrix.dtype == torch.float64
         assert corner_error(result.matrix, truth, height, width).item() < 0.05
+
+    def test_generic_path_equals_cpu_path(self, image, monkeypatch):
+        """With the CPU tiling switched off (the code an accelerator runs), alignments equal the CPU path's."""
+        import kornia_lk.solver.cost as cost_module
+
+        height, width = image.shape[-2:]
+        truth = perturbed_corners(torch.eye(3)[None].expand(3, 3, 3), height, width, pixels=6.0, seed=14).double()
+        template, references = image.double(), render(image.double(), truth)
+        cpu = kl.align(template, references, warp="homography", pyramid="rgb")
+        original = cost_module.LevelCost.__init__
+
+        def generic(self, *args, **kwargs):
+            original(self, *args, **kwargs)
+            self.cpu_tiling = False
+
+        monkeypatch.setattr(cost_module.LevelCost, "__init__", generic)
+        accelerator = kl.align(template, references, warp="homography", pyramid="rgb")
+        torch.testing.assert_close(accelerator.params, cpu.params, rtol=1e-9, atol=1e-9)
+        assert torch.equal(accelerator.iterations, cpu.iterations)
 
     @pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
     def test_cuda(self, image):
