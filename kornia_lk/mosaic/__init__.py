@@ -10,6 +10,7 @@ last two. :func:`render_rotation_sequence` renders test sequences of a camera ro
 from __future__ import annotations
 
 from kornia_lk.mosaic.compositing import Panorama, feather_composite, feather_weights, render_panorama
+from kornia_lk.mosaic.config import MOTION_MODELS, QUALITY_SOURCES, TrackerConfig
 from kornia_lk.mosaic.keyframes import Keyframe, KeyframeMap
 from kornia_lk.mosaic.projection import (
     camera_rays,
@@ -24,16 +25,25 @@ from kornia_lk.mosaic.projection import (
     view_overlap,
 )
 from kornia_lk.mosaic.synthetic import relight, render_rotation_sequence
-from kornia_lk.mosaic.tracker import MOTION_MODELS, QUALITY_SOURCES, RotationTracker, TrackedFrame, warped_gradient_ncc
+from kornia_lk.mosaic.tracker import (
+    CNN_BORDER_CROP,
+    TRACKER_VGG16_LEVELS,
+    RotationTracker,
+    TrackedFrame,
+    warped_gradient_ncc,
+)
 
 __all__ = [
+    "CNN_BORDER_CROP",
     "MOTION_MODELS",
     "QUALITY_SOURCES",
+    "TRACKER_VGG16_LEVELS",
     "Keyframe",
     "KeyframeMap",
     "Panorama",
     "RotationTracker",
     "TrackedFrame",
+    "TrackerConfig",
     "camera_rays",
     "equirectangular_rays",
     "feather_composite",

@@ -9,8 +9,8 @@ import torch
 from torch import Tensor
 
 from kornia_lk.mosaic.projection import view_overlap
+from kornia_lk.prepared import PreparedTemplate
 from kornia_lk.pyramids import PyramidLevel
-from kornia_lk.solver import TemplateState
 
 __all__ = ["Keyframe", "KeyframeMap"]
 
@@ -26,9 +26,9 @@ class Keyframe:
         frame_index: index of the frame in the tracked sequence.
         score_level: the level on which alignments to this keyframe are scored (``None`` if none is kept).
         best_quality: highest quality of a frame tracked against this keyframe so far (0 before the first).
-        states: the template side of the LK solver for each level (gradients and their products,
-            :meth:`~kornia_lk.lk.LucasKanade.template_states`), kept so that alignments to this keyframe do not
-            recompute them; ``None`` if not kept.
+        prepared: its levels prepared as an LK template (gradients and their products,
+            :meth:`~kornia_lk.lk.LucasKanade.prepare`), kept so that alignments to this keyframe do not recompute
+            them; ``None`` if not kept.
     """
 
     image: Tensor
@@ -37,7 +37,7 @@ class Keyframe:
     frame_index: int
     score_level: PyramidLevel | None = None
     best_quality: float = 0.0
-    states: list[TemplateState] | None = None
+    prepared: PreparedTemplate | None = None
 
 
 class KeyframeMap(Sequence[Keyframe]):
@@ -91,16 +91,16 @@ class KeyframeMap(Sequence[Keyframe]):
             return rotation.new_zeros(*rotation.shape[:-2], 0)
         return view_overlap(self.K, rotation, self.rotations, self.size, self.grid)
 
-    def template_levels(self, indices: Sequence[int]) -> list[PyramidLevel]:
-        """The pyramids of keyframes ``indices`` batched level by level (batch ``len(indices)``)."""
-        return [_batched([self._keyframes[i].levels[depth] for i in indices]) for depth in range(self._depth(indices))]
-
-    def template_states(self, indices: Sequence[int]) -> list[TemplateState] | None:
-        """The kept solver states of keyframes ``indices`` batched level by level, or ``None`` if one has none."""
+    def templates(self, indices: Sequence[int]) -> PreparedTemplate | list[PyramidLevel]:
+        """The templates of keyframes ``indices`` as one batch (batch ``len(indices)``, in order): their prepared
+        templates stacked (:meth:`~kornia_lk.prepared.PreparedTemplate.cat`) when every one keeps one, else their
+        pyramids batched level by level."""
         keyframes = [self._keyframes[i] for i in indices]
-        if any(keyframe.states is None for keyframe in keyframes):
-            return None
-        return [TemplateState.cat([k.states[depth] for k in keyframes]) for depth in range(self._depth(indices))]
+        prepared = [keyframe.prepared for keyframe in keyframes]
+        if all(p is not None for p in prepared):
+            return PreparedTemplate.cat(prepared)
+        depth = len(keyframes[0].levels)
+        return [_batched([keyframe.levels[index] for keyframe in keyframes]) for index in range(depth)]
 
     def score_levels(self, indices: Sequence[int]) -> PyramidLevel:
         """The score levels of keyframes ``indices`` as one batched level."""
@@ -108,9 +108,6 @@ class KeyframeMap(Sequence[Keyframe]):
         if any(level is None for level in levels):
             raise ValueError("these keyframes keep no score level")
         return _batched(levels)
-
-    def _depth(self, indices: Sequence[int]) -> int:
-        return len(self._keyframes[indices[0]].levels)
 
 
 def _batched(levels: list[PyramidLevel]) -> PyramidLevel:

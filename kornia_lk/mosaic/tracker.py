@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -13,6 +14,7 @@ from torch import Tensor, nn
 from tqdm.auto import tqdm
 
 from kornia_lk.lk import LucasKanade
+from kornia_lk.mosaic.config import MOTION_MODELS, QUALITY_SOURCES, TrackerConfig
 from kornia_lk.mosaic.keyframes import Keyframe, KeyframeMap
 from kornia_lk.mosaic.projection import check_intrinsics, check_rotations
 from kornia_lk.pyramids import (
@@ -36,12 +38,6 @@ __all__ = [
     "TrackedFrame",
     "warped_gradient_ncc",
 ]
-
-#: Pose predictions accepted by :class:`RotationTracker`.
-MOTION_MODELS = ("constant_velocity", "constant_pose")
-
-#: What :class:`RotationTracker` scores alignments on.
-QUALITY_SOURCES = ("image", "features")
 
 #: Keyframes whose predicted overlap is within this of the largest count as equally good; the newest is used.
 OVERLAP_TIE = 0.05
@@ -128,7 +124,9 @@ def warped_gradient_ncc(
     batch = matrix.shape[0]
     h, w = tpl.shape[-2:]
     like = dict(device=tpl.device, dtype=matrix.dtype)
-    level_matrix = torch.linalg.inv(reference.input_from_level().to(matrix)) @ matrix @ template.input_from_level().to(matrix)
+    level_matrix = (
+        torch.linalg.inv(reference.input_from_level().to(matrix)) @ matrix @ template.input_from_level().to(matrix)
+    )
     ys, xs = torch.meshgrid(torch.arange(h, **like), torch.arange(w, **like), indexing="ij")
     points = torch.stack([xs.reshape(-1), ys.reshape(-1), torch.ones(h * w, **like)])
     mapped = level_matrix @ points  # (B, 3, N): template level pixels -> reference level pixels
@@ -277,65 +275,28 @@ class RotationTracker:
 
     def __init__(
         self,
-        pyramid: str | nn.Module | Callable = "rgb",
         K: Tensor | None = None,
-        fov: float | None = None,
-        iterations: int | Sequence[int] = 30,
-        keyframe_overlap: float = 0.8,
-        refresh_ratio: float | None = 0.85,
-        keyframe_quality: float = 0.7,
-        min_quality: float = 0.5,
-        min_overlap: float = 0.3,
-        quality_level: int = 1,
-        quality_source: str = "image",
-        motion_model: str = "constant_velocity",
-        coast_frames: int = 5,
-        max_candidates: int = 8,
-        min_texture: float = 0.01,
-        overlap_grid: int = 16,
-        tol: float = 1e-3,
-        require_convergence: bool = False,
-        border_crop: int | None = None,
-        cache_templates: bool = True,
+        pyramid: str | nn.Module | Callable = "rgb",
+        config: TrackerConfig | None = None,
+        *,
         device: torch.device | str | None = None,
         dtype: torch.dtype | None = None,
         pyramid_options: dict | None = None,
-        **lk_options,
+        **overrides: Any,
     ) -> None:
-        if K is None and fov is None:
+        if config is None:
+            config = TrackerConfig()
+        elif not isinstance(config, TrackerConfig):
+            raise TypeError(f"config must be a TrackerConfig, got {type(config).__name__}")
+        if overrides:
+            config = config.with_overrides(**overrides)
+        self.config = config
+        if K is None and config.fov is None:
             raise ValueError("RotationTracker needs intrinsics: pass K=(3, 3) tensor or fov=degrees")
-        if K is not None and fov is not None:
+        if K is not None and config.fov is not None:
             raise ValueError("pass one of K and fov, not both")
         if K is not None:
             K = check_intrinsics(K, batch=1)[0]
-        elif not 0.0 < fov < 180.0:
-            raise ValueError(f"fov must be in (0, 180) degrees, got {fov}")
-        if not 0.0 < keyframe_overlap <= 1.0:
-            raise ValueError(f"keyframe_overlap must be in (0, 1], got {keyframe_overlap}")
-        if refresh_ratio is not None and not 0.0 < refresh_ratio <= 1.0:
-            raise ValueError(f"refresh_ratio must be in (0, 1] or None, got {refresh_ratio}")
-        if border_crop is not None and border_crop < 0:
-            raise ValueError(f"border_crop must be >= 0 or None, got {border_crop}")
-        if not -1.0 <= min_quality <= 1.0:
-            raise ValueError(f"min_quality must be in [-1, 1], got {min_quality}")
-        if not min_quality <= keyframe_quality <= 1.0:
-            raise ValueError(f"keyframe_quality must be in [min_quality={min_quality}, 1], got {keyframe_quality}")
-        if not 0.0 <= min_overlap < 1.0:
-            raise ValueError(f"min_overlap must be in [0, 1), got {min_overlap}")
-        if quality_level < 0:
-            raise ValueError(f"quality_level must be >= 0, got {quality_level}")
-        if quality_source not in QUALITY_SOURCES:
-            raise ValueError(f"quality_source must be one of {QUALITY_SOURCES}, got {quality_source!r}")
-        if motion_model not in MOTION_MODELS:
-            raise ValueError(f"motion_model must be one of {MOTION_MODELS}, got {motion_model!r}")
-        if coast_frames < 0:
-            raise ValueError(f"coast_frames must be >= 0, got {coast_frames}")
-        if max_candidates < 1:
-            raise ValueError(f"max_candidates must be >= 1, got {max_candidates}")
-        if overlap_grid < 1:
-            raise ValueError(f"overlap_grid must be >= 1, got {overlap_grid}")
-        if not min_texture >= 0.0:
-            raise ValueError(f"min_texture must be >= 0, got {min_texture}")
         if dtype is not None and not dtype.is_floating_point:
             raise ValueError(f"dtype must be a floating-point dtype, got {dtype}")
         pyramid_options = dict(pyramid_options or {})
@@ -344,33 +305,17 @@ class RotationTracker:
         self.pyramid = make_pyramid(pyramid, **pyramid_options)
         if isinstance(self.pyramid, nn.Module):
             self.pyramid.eval()
-        self.fov = fov
-        self.iterations = iterations
-        self.keyframe_overlap = keyframe_overlap
-        self.refresh_ratio = refresh_ratio
-        self.keyframe_quality = keyframe_quality
+        border_crop = config.border_crop
         if border_crop is None:
             border_crop = CNN_BORDER_CROP if isinstance(self.pyramid, (VGG16Pyramid, TorchvisionPyramid)) else 0
+        #: level pixels cropped from every side of every level (``config.border_crop`` resolved)
         self.border_crop = border_crop
         self._cropped = CroppedPyramid(self.pyramid, border_crop)
-        self.min_quality = min_quality
-        self.min_overlap = min_overlap
-        self.quality_level = quality_level
-        self.quality_source = quality_source
-        self._score_pyramid = ImagePyramid(quality_level + 1, mode="rgb", min_size=8)
-        self.motion_model = motion_model
-        self.coast_frames = coast_frames
-        self.cache_templates = cache_templates
-        self.max_candidates = max_candidates
-        self.min_texture = min_texture
-        self.overlap_grid = overlap_grid
-        self.tol = tol
-        self.require_convergence = require_convergence
-        self.lk_options = lk_options
+        self._score_pyramid = ImagePyramid(config.quality_level + 1, mode="rgb", min_size=8)
         self._device = torch.device(device) if device is not None else None
         self._dtype = dtype
         self._K_given = K
-        self._make_lk(torch.eye(3))  # checks iterations and the LK options now rather than at the first frame
+        self._make_lk(torch.eye(3))  # checks the LK options now rather than at the first frame
         self.reset()
 
     # -- state --------------------------------------------------------------------------------------------------
@@ -416,7 +361,12 @@ class RotationTracker:
 
     def _make_lk(self, K: Tensor) -> LucasKanade:
         return LucasKanade(
-            Rotation(K), pyramid=None, iterations=self.iterations, tol=self.tol, detach=True, **self.lk_options
+            Rotation(K),
+            pyramid=None,
+            iterations=self.config.iterations,
+            tol=self.config.tol,
+            detach=True,
+            **self.config.lk_options,
         )
 
     def _setup(self, frame: Tensor) -> None:
@@ -427,9 +377,9 @@ class RotationTracker:
         if self._K_given is not None:
             K = self._K_given
         else:
-            K = intrinsics_from_fov(self.fov, height, width)
+            K = intrinsics_from_fov(self.config.fov, height, width)
         self.K = K.to(self.device, self.dtype)
-        self.map = KeyframeMap(self.K, self.size, self.overlap_grid)
+        self.map = KeyframeMap(self.K, self.size, self.config.overlap_grid)
         self.lk = self._make_lk(self.K)
         if isinstance(self.pyramid, nn.Module):
             self.pyramid.to(self.device)
@@ -459,12 +409,12 @@ class RotationTracker:
         if not bool(torch.isfinite(frame).all()):
             return False
         gray = frame.mean(1)
-        return float(gray.std()) >= self.min_texture
+        return float(gray.std()) >= self.config.min_texture
 
     def _predict(self) -> Tensor:
         last = self._last_rotation
-        coasting = self._missed <= self.coast_frames
-        if self.motion_model == "constant_velocity" and coasting and self._velocity is not None:
+        coasting = self._missed <= self.config.coast_frames
+        if self.config.motion_model == "constant_velocity" and coasting and self._velocity is not None:
             return last @ So3.exp((self._missed + 1) * self._velocity[None]).matrix()[0]
         return last
 
@@ -540,8 +490,8 @@ class RotationTracker:
         map_overlap = float(all_overlaps.max())
         aligned_to = self.map[keyframe_index]
         aligned_to.best_quality = max(aligned_to.best_quality, quality)
-        faded = self.refresh_ratio is not None and quality < self.refresh_ratio * aligned_to.best_quality
-        is_keyframe = map_overlap < self.keyframe_overlap or (faded and bool(attempt["strong"][k]))
+        faded = self.config.refresh_ratio is not None and quality < self.config.refresh_ratio * aligned_to.best_quality
+        is_keyframe = map_overlap < self.config.keyframe_overlap or (faded and bool(attempt["strong"][k]))
         if is_keyframe:
             self.map.add(self._keyframe(frame, levels, rotation, index, score_level))
         strong = bool(attempt["strong"][k])
@@ -567,8 +517,8 @@ class RotationTracker:
         self, frame: Tensor, levels: list[PyramidLevel], rotation: Tensor, index: int, score_level: PyramidLevel
     ) -> Keyframe:
         assert self.lk is not None
-        states = self.lk.template_states(levels) if self.cache_templates else None
-        return Keyframe(frame, levels, rotation, index, score_level, states=states)
+        prepared = self.lk.prepare(levels) if self.config.cache_templates else None
+        return Keyframe(frame, levels, rotation, index, score_level, prepared=prepared)
 
     def _keyframe_order(self, overlaps: Tensor) -> list[int]:
         """Keyframe indices by decreasing overlap, the newest of those within ``OVERLAP_TIE`` of the best first."""
@@ -588,8 +538,8 @@ class RotationTracker:
         """
         assert self.map is not None
         best, others = order[0], order[1:]
-        near = [j for j in others if float(overlaps[j]) >= self.min_overlap]
-        far = sorted(j for j in others if float(overlaps[j]) < self.min_overlap)
+        near = [j for j in others if float(overlaps[j]) >= self.config.min_view_overlap]
+        far = sorted(j for j in others if float(overlaps[j]) < self.config.min_view_overlap)
         pairs = [(best, self.map[best].rotation)]  # the keyframe tried first, now from its own pose
         last = self._last_rotation
         if last is not None and not torch.equal(last, prediction):
@@ -597,8 +547,8 @@ class RotationTracker:
         for j in near:
             pairs += [(j, prediction), (j, self.map[j].rotation)]
         # At least one slot for the keyframes away from the prediction, taken in turn.
-        slots = min(len(far), max(1 if self.max_candidates > 1 else 0, self.max_candidates - len(pairs)))
-        pairs = pairs[: self.max_candidates - slots]
+        slots = min(len(far), max(1 if self.config.max_candidates > 1 else 0, self.config.max_candidates - len(pairs)))
+        pairs = pairs[: self.config.max_candidates - slots]
         if slots:
             shift = self._recovery_offset % len(far)
             far = far[shift:] + far[:shift]
@@ -607,8 +557,8 @@ class RotationTracker:
         return [j for j, _ in pairs], [init for _, init in pairs]
 
     def _score_level(self, frame: Tensor, levels: list[PyramidLevel]) -> PyramidLevel:
-        if self.quality_source == "features":
-            return levels[min(self.quality_level, len(levels) - 1)]
+        if self.config.quality_source == "features":
+            return levels[min(self.config.quality_level, len(levels) - 1)]
         return self._score_pyramid(frame)[-1]
 
     def _align(
@@ -620,21 +570,26 @@ class RotationTracker:
         keyframe_rotations = self.map.rotations[indices]  # (B, 3, 3)
         predicted = torch.stack(inits)  # (B, 3, 3) R_wf
         init = Rotation(self.K).from_rotation_matrix(predicted.transpose(-1, -2) @ keyframe_rotations)
-        templates = self.map.template_levels(indices)
-        states = self.map.template_states(indices)
+        templates = self.map.templates(indices)
         references = [level.with_features(level.features.expand(batch, -1, -1, -1)) for level in levels]
-        result = self.lk.align_levels(templates, references, init, template_states=states)
+        result = self.lk.align_levels(templates, references, init)
         relative = So3.exp(result.params).matrix()  # R = R_wf^T R_wk
         rotations = keyframe_rotations @ relative.transpose(-1, -2)  # R_wf = R_wk R^T
         quality, _ = warped_gradient_ncc(self.map.score_levels(indices), score_level, result.matrix)
         finest = result.status[:, 0]
         ran = result.iterations[:, 0] > 0
         status_ok = finest == Status.CONVERGED
-        if not self.require_convergence:
+        if not self.config.require_convergence:
             status_ok = status_ok | (finest == Status.MAX_ITERATIONS)
         finite = torch.isfinite(result.params).all(-1) & torch.isfinite(result.cost)
-        accepted = status_ok & ran & finite & (result.overlap >= self.min_overlap) & (quality >= self.min_quality)
-        strong = accepted & (finest == Status.CONVERGED) & (quality >= self.keyframe_quality)
+        accepted = (
+            status_ok
+            & ran
+            & finite
+            & (result.overlap >= self.config.min_view_overlap)
+            & (quality >= self.config.min_quality)
+        )
+        strong = accepted & (finest == Status.CONVERGED) & (quality >= self.config.keyframe_quality)
         return {
             "indices": indices,
             "rotations": rotations,
@@ -649,7 +604,7 @@ class RotationTracker:
         """Take ``rotation`` as the last tracked pose; a strong alignment also updates the rate of turn (averaged
         over the lost frames since the last tracked one, forgotten after more than ``coast_frames``)."""
         if strong:
-            if self._last_rotation is not None and self._missed <= self.coast_frames:
+            if self._last_rotation is not None and self._missed <= self.config.coast_frames:
                 step = So3.from_matrix(self._last_rotation.T @ rotation).log()
                 self._velocity = step / (self._missed + 1)
             else:

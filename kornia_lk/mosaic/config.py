@@ -1,0 +1,168 @@
+"""The settings of :class:`~kornia_lk.mosaic.RotationTracker`: one typed dataclass, the one place of their defaults."""
+
+from __future__ import annotations
+
+import numbers
+from collections.abc import Sequence
+from dataclasses import dataclass, field, fields
+from typing import Any
+
+__all__ = ["MOTION_MODELS", "QUALITY_SOURCES", "TrackerConfig"]
+
+#: Pose predictions accepted by :class:`~kornia_lk.mosaic.RotationTracker`.
+MOTION_MODELS = ("constant_velocity", "constant_pose")
+
+#: What :class:`~kornia_lk.mosaic.RotationTracker` scores alignments on.
+QUALITY_SOURCES = ("image", "features")
+
+
+@dataclass(frozen=True)
+class TrackerConfig:
+    """Settings of a :class:`~kornia_lk.mosaic.RotationTracker` (what it does with each is told there, by step).
+
+    The camera (``K``), the pyramid, the device and the dtype are the tracker's constructor arguments, not settings.
+    Every value is checked here, once; a bad one raises ``ValueError`` naming the field and its rule.
+
+    Attributes:
+        fov: horizontal field of view in degrees, in ``(0, 180)``, from which the tracker builds ``K`` once the
+            first frame's size is known (principal point at the centre, square pixels); ``None`` when ``K`` is
+            given.
+        iterations: LK iterations per level, one int or one per level (finest first), each ``>= 0``.
+        keyframe_overlap: a tracked frame overlapping every keyframe less than this becomes a keyframe, in
+            ``(0, 1]``.
+        refresh_ratio: a strong frame scoring below this fraction of its keyframe's best score becomes a keyframe,
+            in ``(0, 1]``; ``None`` adds keyframes on overlap alone.
+        keyframe_quality: smallest score of a *strong* alignment (one that may refresh the map and measure the rate
+            of turn), in ``[min_quality, 1]``.
+        min_quality: smallest :func:`~kornia_lk.mosaic.warped_gradient_ncc` score of an accepted alignment, in
+            ``[-1, 1]``.
+        min_view_overlap: smallest fraction of the keyframe's pixels inside the frame for an accepted alignment,
+            and smallest predicted overlap of a keyframe tried near the prediction in recovery, in ``[0, 1)``. (Not
+            the LK layer's ``min_overlap``, which stops a sample leaving the image; pass that in ``lk_options``.)
+        quality_level: 0-based level index (0 is the finest) on which alignments are scored: of the RGB Gaussian
+            pyramid with ``quality_source="image"``, of the alignment pyramid (clamped to its depth) with
+            ``"features"``; ``>= 0``.
+        quality_source: ``"image"`` or ``"features"`` (:data:`QUALITY_SOURCES`).
+        motion_model: ``"constant_velocity"`` or ``"constant_pose"`` (:data:`MOTION_MODELS`).
+        coast_frames: lost frames in a row over which ``"constant_velocity"`` keeps predicting motion, ``>= 0``.
+        max_candidates: alignments tried at most in one recovery batch, ``>= 1``.
+        min_texture: smallest standard deviation of a frame's gray image (values in [0, 1]) for it to be tracked,
+            ``>= 0``.
+        overlap_grid: grid points per side on which view overlaps are measured, ``>= 1``.
+        tol: LK step tolerance in level pixels, ``>= 0``.
+        require_convergence: accept only alignments whose finest level converged; with ``False`` one that ran out
+            of iterations is judged by its overlap and score alone.
+        border_crop: level pixels removed from every side of every level of at least 16 pixels before alignment,
+            ``>= 0``; ``None``: :data:`~kornia_lk.mosaic.CNN_BORDER_CROP` for the convolutional backbones, else 0.
+        cache_templates: keep each keyframe's prepared template
+            (:meth:`~kornia_lk.lk.LucasKanade.prepare`: gradients and their products, about twice the memory of its
+            levels) so that alignments to it do not recompute them.
+        lk_options: further :class:`~kornia_lk.LucasKanade` arguments (``robust``, ``damping``, ``border``,
+            ``min_overlap``, ...), checked when the tracker builds its layer.
+
+    Example:
+        >>> config = TrackerConfig(min_quality=0.4)
+        >>> config.min_quality, config.keyframe_overlap
+        (0.4, 0.8)
+        >>> TrackerConfig(keyframe_overlap=1.5)
+        Traceback (most recent call last):
+        ...
+        ValueError: keyframe_overlap must be in (0, 1], got 1.5
+    """
+
+    fov: float | None = None
+    iterations: int | Sequence[int] = 30
+    keyframe_overlap: float = 0.8
+    refresh_ratio: float | None = 0.85
+    keyframe_quality: float = 0.7
+    min_quality: float = 0.5
+    min_view_overlap: float = 0.3
+    quality_level: int = 1
+    quality_source: str = "image"
+    motion_model: str = "constant_velocity"
+    coast_frames: int = 5
+    max_candidates: int = 8
+    min_texture: float = 0.01
+    overlap_grid: int = 16
+    tol: float = 1e-3
+    require_convergence: bool = False
+    border_crop: int | None = None
+    cache_templates: bool = True
+    lk_options: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.fov is not None and not 0.0 < self.fov < 180.0:
+            raise ValueError(f"fov must be in (0, 180) degrees or None, got {self.fov}")
+        if isinstance(self.iterations, numbers.Integral):
+            if self.iterations < 0:
+                raise ValueError(f"iterations must be >= 0, got {self.iterations}")
+        elif isinstance(self.iterations, Sequence) and not isinstance(self.iterations, str):
+            if not self.iterations or any(not isinstance(n, numbers.Integral) or n < 0 for n in self.iterations):
+                raise ValueError(f"iterations must be a non-empty sequence of ints >= 0, got {self.iterations!r}")
+            object.__setattr__(self, "iterations", tuple(int(n) for n in self.iterations))
+        else:
+            raise ValueError(
+                f"iterations must be an int or a sequence of ints (one per level), got {self.iterations!r}"
+            )
+        if not 0.0 < self.keyframe_overlap <= 1.0:
+            raise ValueError(f"keyframe_overlap must be in (0, 1], got {self.keyframe_overlap}")
+        if self.refresh_ratio is not None and not 0.0 < self.refresh_ratio <= 1.0:
+            raise ValueError(f"refresh_ratio must be in (0, 1] or None, got {self.refresh_ratio}")
+        if not -1.0 <= self.min_quality <= 1.0:
+            raise ValueError(f"min_quality must be in [-1, 1], got {self.min_quality}")
+        if not self.min_quality <= self.keyframe_quality <= 1.0:
+            raise ValueError(
+                f"keyframe_quality must be in [min_quality={self.min_quality}, 1], got {self.keyframe_quality}"
+            )
+        if not 0.0 <= self.min_view_overlap < 1.0:
+            raise ValueError(f"min_view_overlap must be in [0, 1), got {self.min_view_overlap}")
+        if self.quality_level < 0:
+            raise ValueError(f"quality_level must be >= 0 (a 0-based level index), got {self.quality_level}")
+        if self.quality_source not in QUALITY_SOURCES:
+            raise ValueError(f"quality_source must be one of {QUALITY_SOURCES}, got {self.quality_source!r}")
+        if self.motion_model not in MOTION_MODELS:
+            raise ValueError(f"motion_model must be one of {MOTION_MODELS}, got {self.motion_model!r}")
+        if self.coast_frames < 0:
+            raise ValueError(f"coast_frames must be >= 0, got {self.coast_frames}")
+        if self.max_candidates < 1:
+            raise ValueError(f"max_candidates must be >= 1, got {self.max_candidates}")
+        if not self.min_texture >= 0.0:
+            raise ValueError(f"min_texture must be >= 0, got {self.min_texture}")
+        if self.overlap_grid < 1:
+            raise ValueError(f"overlap_grid must be >= 1, got {self.overlap_grid}")
+        if not self.tol >= 0.0:
+            raise ValueError(f"tol must be >= 0, got {self.tol}")
+        if self.border_crop is not None and self.border_crop < 0:
+            raise ValueError(f"border_crop must be >= 0 or None, got {self.border_crop}")
+        if not isinstance(self.lk_options, dict):
+            raise ValueError(
+                f"lk_options must be a dict of LucasKanade arguments, got {type(self.lk_options).__name__}"
+            )
+        object.__setattr__(self, "lk_options", dict(self.lk_options))
+
+    @classmethod
+    def field_names(cls) -> tuple[str, ...]:
+        """The names of the settings, in their order."""
+        return tuple(f.name for f in fields(cls))
+
+    def with_overrides(self, **overrides: Any) -> TrackerConfig:
+        """A copy with ``overrides`` (field names) replaced, checked again.
+
+        Raises:
+            TypeError: an override is not a field name.
+
+        Example:
+            >>> TrackerConfig().with_overrides(min_quality=0.4) == TrackerConfig(min_quality=0.4)
+            True
+        """
+        names = set(self.field_names())
+        unknown = [name for name in overrides if name not in names]
+        if unknown:
+            hints = {"min_overlap": " (the tracker's is min_view_overlap; the LK layer's goes in lk_options)"}
+            raise TypeError(
+                "unknown tracker setting "
+                + ", ".join(f"{name!r}{hints.get(name, '')}" for name in unknown)
+                + f": TrackerConfig fields are {', '.join(sorted(names))}"
+            )
+        values = {name: getattr(self, name) for name in names}
+        return TrackerConfig(**{**values, **overrides})
