@@ -10,10 +10,15 @@ import torch.nn.functional as F
 from helpers import bundled_image
 
 from kornia_lk.mosaic import (
+    CNN_BORDER_CROP,
+    MOTION_MODELS,
+    QUALITY_SOURCES,
+    TRACKER_VGG16_LEVELS,
     Keyframe,
     Panorama,
     RotationTracker,
     TrackedFrame,
+    TrackerConfig,
     equirectangular_rays,
     feather_composite,
     feather_weights,
@@ -28,7 +33,10 @@ from kornia_lk.mosaic import (
     view_overlap,
     warped_gradient_ncc,
 )
-from kornia_lk.mosaic.tracker import CNN_BORDER_CROP, TRACKER_VGG16_LEVELS
+from kornia_lk.mosaic.checks import check_image_batch
+from kornia_lk.mosaic.quality import QualityLevel
+from kornia_lk.mosaic.recovery import RecoveryPlanner, keyframe_order
+from kornia_lk.prepared import PreparedTemplate
 from kornia_lk.pyramids import VGG16_LEVEL_NAMES, PyramidLevel, VGG16Pyramid
 from kornia_lk.solver import Status
 from kornia_lk.warps import intrinsics_from_fov
@@ -409,8 +417,8 @@ class TestRotationTracker:
         # A frame becomes a keyframe exactly when it overlaps every earlier keyframe less than the threshold (the
         # lighting is constant: no keyframe is refreshed).
         for r in results[1:]:
-            assert r.keyframe == (r.map_overlap < tracker.keyframe_overlap)
-            assert r.overlap >= tracker.keyframe_overlap or r.keyframe
+            assert r.keyframe == (r.map_overlap < tracker.config.keyframe_overlap)
+            assert r.overlap >= tracker.config.keyframe_overlap or r.keyframe
         for r in results[1:]:  # the nearest keyframe (on this one-way pan the newest), not the first
             assert r.keyframe_index == sum(q.keyframe for q in results[: r.index]) - 1
         assert len(keyframes) >= 3
@@ -439,8 +447,8 @@ class TestRotationTracker:
         assert all(r.tracked for r in results)
         assert float(angle_degrees(tracker.rotations, torch.eye(3)).max()) < 0.05
         refreshed = [r for r in results[1:] if r.keyframe]
-        assert refreshed and all(r.map_overlap >= tracker.keyframe_overlap for r in refreshed)
-        assert all(r.quality >= tracker.keyframe_quality for r in refreshed)
+        assert refreshed and all(r.map_overlap >= tracker.config.keyframe_overlap for r in refreshed)
+        assert all(r.quality >= tracker.config.keyframe_quality for r in refreshed)
         assert results[refreshed[0].index + 1].keyframe_index == 1  # the newest of the keyframes at this pose
         plain = RotationTracker(**{**options, "refresh_ratio": None})
         plain_results = plain.track_sequence(frames, progress=False)
@@ -464,10 +472,28 @@ class TestRotationTracker:
 
     def test_cached_templates_track_identically(self, camera, sweep):
         frames, _ = sweep
-        cached = RotationTracker(K=camera["K"]).track_sequence(frames[:6], progress=False)
-        plain = RotationTracker(K=camera["K"], cache_templates=False).track_sequence(frames[:6], progress=False)
+        cached_tracker = RotationTracker(camera["K"])
+        plain_tracker = RotationTracker(camera["K"], cache_templates=False)
+        cached = cached_tracker.track_sequence(frames[:6], progress=False)
+        plain = plain_tracker.track_sequence(frames[:6], progress=False)
         for a, b in zip(cached, plain, strict=True):
             assert torch.equal(a.rotation, b.rotation) and a.keyframe == b.keyframe
+        # Keyframes keep their prepared template (one per keyframe, all levels) only with cache_templates.
+        for keyframe in cached_tracker.keyframes:
+            assert isinstance(keyframe.prepared, PreparedTemplate) and keyframe.prepared.batch_size == 1
+            assert len(keyframe.prepared) == len(keyframe.levels)
+        assert all(keyframe.prepared is None for keyframe in plain_tracker.keyframes)
+        stacked = cached_tracker.map.templates([1, 0])
+        assert isinstance(stacked, PreparedTemplate) and stacked.batch_size == 2
+        assert torch.equal(stacked.levels[0].features[0], cached_tracker.keyframes[1].prepared.levels[0].features[0])
+        batched = plain_tracker.map.templates([1, 0])
+        assert isinstance(batched, list) and batched[0].features.shape[0] == 2
+
+    def test_min_view_overlap_rejects_alignments(self, camera, sweep):
+        """Consecutive sweep frames overlap by about 93%: a threshold above that rejects every alignment."""
+        frames, _ = sweep
+        results = RotationTracker(camera["K"], min_view_overlap=0.99).track_sequence(frames[:2], progress=False)
+        assert results[0].tracked and not results[1].tracked
 
     def test_border_crop(self, camera, sweep):
         frames, _ = sweep
@@ -493,7 +519,7 @@ class TestRotationTracker:
         results = tracker.track_sequence(sequence, progress=False)
         lost = results[4]
         assert not lost.tracked and not lost.keyframe and not lost.strong
-        assert lost.quality < tracker.min_quality and lost.attempts > 1  # recovery was tried
+        assert lost.quality < tracker.config.min_quality and lost.attempts > 1  # recovery was tried
         assert torch.equal(lost.rotation, results[3].rotation)  # keeps the last good pose
         assert all(k.frame_index != 4 for k in tracker.keyframes)
         assert all(r.tracked for i, r in enumerate(results) if i != 4)
@@ -616,6 +642,137 @@ class TestRotationTracker:
         tracker.track(torch.rand(1, 3, *SIZE))
         with pytest.raises(ValueError, match="frame must be"):
             tracker.track(torch.rand(1, 3, 64, 64))
+
+
+class TestTrackerConfig:
+    def test_defaults(self):
+        config = TrackerConfig()
+        assert (config.iterations, config.keyframe_overlap, config.min_quality, config.min_view_overlap) == (
+            30,
+            0.8,
+            0.5,
+            0.3,
+        )
+        assert config.quality_level == 1 and config.quality_source in QUALITY_SOURCES
+        assert config.motion_model in MOTION_MODELS and config.lk_options == {}
+        assert len(TrackerConfig.field_names()) == 19
+
+    @pytest.mark.parametrize(
+        ("field", "value"),
+        [
+            ("fov", 180.0),
+            ("iterations", -1),
+            ("iterations", []),
+            ("iterations", "30"),
+            ("keyframe_overlap", 0.0),
+            ("refresh_ratio", 1.5),
+            ("keyframe_quality", 0.4),
+            ("min_quality", -2.0),
+            ("min_view_overlap", 1.0),
+            ("quality_level", -1),
+            ("quality_source", "depth"),
+            ("motion_model", "teleport"),
+            ("coast_frames", -1),
+            ("max_candidates", 0),
+            ("min_texture", -0.1),
+            ("overlap_grid", 0),
+            ("tol", -1e-3),
+            ("border_crop", -1),
+            ("lk_options", ["robust"]),
+        ],
+    )
+    def test_refuses_bad_values_naming_the_field(self, camera, field, value):
+        with pytest.raises(ValueError, match=rf"^{field} must"):
+            TrackerConfig(**{field: value})
+        with pytest.raises(ValueError, match=rf"^{field} must"):
+            RotationTracker(camera["K"], **{field: value})
+
+    def test_overrides_and_config_give_the_same_tracker(self, camera):
+        settings = {"min_quality": 0.4, "iterations": [20, 20, 20], "min_view_overlap": 0.2, "cache_templates": False}
+        config = TrackerConfig(**settings)
+        by_config = RotationTracker(camera["K"], config=config)
+        by_overrides = RotationTracker(camera["K"], **settings)
+        assert by_config.config == by_overrides.config == config
+        assert config.iterations == (20, 20, 20)  # a sequence is kept as a tuple
+        # Overrides replace fields of a given config; the config itself is not changed.
+        mixed = RotationTracker(camera["K"], "rgb", TrackerConfig(min_quality=0.4), min_view_overlap=0.2)
+        assert mixed.config == TrackerConfig(min_quality=0.4, min_view_overlap=0.2)
+        assert TrackerConfig(min_quality=0.4).min_view_overlap == 0.3
+        # Same settings, same poses.
+        frames = render_rotation_sequence(
+            torch.nn.functional.avg_pool2d(torch.rand(1, 3, 128, 128), 5, 1, 2),
+            camera["K"],
+            camera["K"],
+            pan_tilt_rotation(torch.tensor([0.0, 0.02, 0.04])),
+            SIZE,
+        )[0]
+        for a, b in zip(
+            by_config.track_sequence(frames, False), by_overrides.track_sequence(frames, False), strict=True
+        ):
+            assert torch.equal(a.rotation, b.rotation) and a.status == b.status
+
+    def test_unknown_override_is_a_type_error(self, camera):
+        with pytest.raises(TypeError, match="'min_qualty'"):
+            RotationTracker(camera["K"], min_qualty=0.4)
+        with pytest.raises(TypeError, match=r"'min_overlap'.*min_view_overlap"):
+            RotationTracker(camera["K"], min_overlap=0.3)
+        with pytest.raises(TypeError, match=r"'robust'.*LucasKanade.*lk_options"):
+            TrackerConfig().with_overrides(robust="huber")
+        with pytest.raises(TypeError, match="config"):
+            RotationTracker(camera["K"], config={"min_quality": 0.4})
+
+    def test_lk_options_reach_the_layer(self, camera, sweep):
+        tracker = RotationTracker(camera["K"], lk_options={"robust": "huber", "min_overlap": 0.2})
+        tracker.track(sweep[0][0])
+        assert tracker.lk.options.min_overlap == 0.2 and type(tracker.lk.options.robust).__name__ == "Huber"
+        with pytest.raises(ValueError, match="robust"):
+            RotationTracker(camera["K"], lk_options={"robust": "nope"})
+
+
+class TestTrackerParts:
+    def test_keyframe_order_prefers_the_newest_of_a_tie(self):
+        assert keyframe_order(torch.tensor([0.9, 0.2, 0.88])) == [2, 0, 1]
+        assert keyframe_order(torch.tensor([0.9, 0.2, 0.8])) == [0, 2, 1]
+
+    def test_recovery_batch(self, tracked_sweep):
+        tracker, _ = tracked_sweep
+        keyframes = tracker.map
+        count = len(keyframes)
+        prediction = keyframes[0].rotation
+        overlaps = keyframes.overlaps(prediction)
+        order = keyframe_order(overlaps)
+        planner = RecoveryPlanner(max_candidates=3, min_view_overlap=0.3)
+        indices, inits = planner.candidates(keyframes, order, overlaps, prediction, last=None)
+        assert len(indices) == len(inits) <= 3 and indices[0] == order[0]
+        assert torch.equal(inits[0], keyframes[order[0]].rotation)
+        far = [j for j in range(count) if float(overlaps[j]) < 0.3]
+        assert indices[-1] in far  # at least one slot for the keyframes away from the prediction
+        later, _ = planner.candidates(keyframes, order, overlaps, prediction, last=None)
+        assert later[-1] != indices[-1] or len(far) == 1  # the far keyframes are taken in turn
+        single, _ = RecoveryPlanner(max_candidates=1).candidates(keyframes, order, overlaps, prediction, None)
+        assert single == [order[0]]
+
+    def test_quality_level_is_zero_based(self):
+        frame = torch.rand(1, 3, 32, 32)
+        levels = [PyramidLevel(torch.rand(1, 2, 32, 32)), PyramidLevel(torch.rand(1, 2, 16, 16), stride=(2.0, 2.0))]
+        assert QualityLevel("image", 0)(frame, levels).features.shape[-2:] == (32, 32)
+        assert QualityLevel("image", 1)(frame, levels).features.shape[-2:] == (16, 16)
+        assert QualityLevel("features", 1)(frame, levels) is levels[1]
+        assert QualityLevel("features", 5)(frame, levels) is levels[1]  # clamped to the pyramid's depth
+        with pytest.raises(ValueError, match="quality_level"):
+            QualityLevel("image", -1)
+
+    def test_image_batch_check(self):
+        images = torch.rand(2, 3, 4, 4)
+        assert check_image_batch(images, "images", channels=3) is images
+        with pytest.raises(ValueError, match="images must have 3 channels"):
+            check_image_batch(images[:, :1], "images", channels=3)
+        with pytest.raises(ValueError, match="at least one image"):
+            check_image_batch(images[:0], "images")
+        with pytest.raises(ValueError, match="2x2"):  # the rule of every image input
+            check_image_batch(torch.rand(1, 3, 1, 4), "images")
+        with pytest.raises(ValueError, match="floating"):
+            check_image_batch(images.to(torch.uint8), "images")
 
 
 class TestGradientNCC:

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from kornia_lk.mosaic.compositing import Panorama, feather_composite, feather_weights, render_panorama
 from kornia_lk.mosaic.config import MOTION_MODELS, QUALITY_SOURCES, TrackerConfig
-from kornia_lk.mosaic.keyframes import Keyframe, KeyframeMap
+from kornia_lk.mosaic.keyframes import Keyframe, KeyframeMap, view_overlap
 from kornia_lk.mosaic.projection import (
     camera_rays,
     equirectangular_rays,
@@ -22,16 +22,11 @@ from kornia_lk.mosaic.projection import (
     project_to_panorama,
     rays_to_lonlat,
     sample_panorama,
-    view_overlap,
 )
+from kornia_lk.mosaic.quality import warped_gradient_ncc
 from kornia_lk.mosaic.synthetic import relight, render_rotation_sequence
-from kornia_lk.mosaic.tracker import (
-    CNN_BORDER_CROP,
-    TRACKER_VGG16_LEVELS,
-    RotationTracker,
-    TrackedFrame,
-    warped_gradient_ncc,
-)
+from kornia_lk.mosaic.tracked import TrackedFrame
+from kornia_lk.mosaic.tracker import CNN_BORDER_CROP, TRACKER_VGG16_LEVELS, RotationTracker
 
 __all__ = [
     "CNN_BORDER_CROP",

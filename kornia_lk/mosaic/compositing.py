@@ -11,7 +11,7 @@ from torch import Tensor
 from kornia_lk.mosaic.projection import (
     Extent,
     check_extent,
-    check_images,
+    check_image_batch,
     check_intrinsics,
     check_rotations,
     check_size,
@@ -58,8 +58,13 @@ def feather_weights(
 
 
 def _check_composite(values: Tensor, weights: Tensor) -> None:
-    check_images(values, "values")
-    check_images(weights, "weights")
+    """Panorama layers, not images: a canvas may be one pixel high, so only shape and dtype are checked."""
+    for name, layers in (("values", values), ("weights", weights)):
+        if not isinstance(layers, Tensor) or layers.ndim != 4 or min(layers.shape) < 1:
+            shape = tuple(layers.shape) if isinstance(layers, Tensor) else type(layers).__name__
+            raise ValueError(f"{name} must be a non-empty (N, C, Hp, Wp) tensor, got {shape}")
+        if not layers.is_floating_point():
+            raise ValueError(f"{name} must be a floating-point tensor, got {layers.dtype}")
     n, _, h, w = values.shape
     if weights.shape != (n, 1, h, w):
         raise ValueError(f"weights must be (N, 1, Hp, Wp) = {(n, 1, h, w)} for values {tuple(values.shape)}")
@@ -170,7 +175,7 @@ def render_panorama(
         >>> pano.image.shape, pano.weight.shape
         (torch.Size([3, 46, 62]), torch.Size([1, 46, 62]))
     """
-    images = check_images(images, "images")
+    images = check_image_batch(images, "images")
     count, channels, height, width = images.shape
     rotations = check_rotations(rotations, "rotations", batch=count)
     K = check_intrinsics(K, batch=count)

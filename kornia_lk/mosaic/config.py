@@ -158,11 +158,11 @@ class TrackerConfig:
         names = set(self.field_names())
         unknown = [name for name in overrides if name not in names]
         if unknown:
-            hints = {"min_overlap": " (the tracker's is min_view_overlap; the LK layer's goes in lk_options)"}
+            hints = {"min_overlap": " (the tracker's is min_view_overlap)"}
             raise TypeError(
                 "unknown tracker setting "
                 + ", ".join(f"{name!r}{hints.get(name, '')}" for name in unknown)
-                + f": TrackerConfig fields are {', '.join(sorted(names))}"
+                + f"; TrackerConfig fields are {', '.join(sorted(names))} (LucasKanade options go in lk_options)"
             )
         values = {name: getattr(self, name) for name in names}
         return TrackerConfig(**{**values, **overrides})

@@ -1,4 +1,5 @@
-"""The keyframe map of a rotation tracker: keyframe images, their pyramids (computed once) and rotations."""
+"""The keyframe map of a rotation tracker: keyframe images, their pyramids (computed once) and rotations, and the
+view overlaps by which keyframes are chosen."""
 
 from __future__ import annotations
 
@@ -8,11 +9,55 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from kornia_lk.mosaic.projection import view_overlap
+from kornia_lk.mosaic.checks import check_intrinsics, check_rotations, check_size
+from kornia_lk.mosaic.projection import camera_rays, pixel_coordinates, pixels_inside
 from kornia_lk.prepared import PreparedTemplate
 from kornia_lk.pyramids import PyramidLevel
 
-__all__ = ["Keyframe", "KeyframeMap"]
+__all__ = ["Keyframe", "KeyframeMap", "view_overlap"]
+
+
+def view_overlap(
+    K: Tensor, rotation: Tensor, rotations: Tensor, size: tuple[int, int], grid: int = 16, K_other: Tensor | None = None
+) -> Tensor:
+    """Fraction of a view that the other views see, for all pairs at once.
+
+    A ``grid x grid`` set of points tiling the view's image is cast to the sphere with ``rotation`` and projected
+    into every view of ``rotations``; a point counts where it lies in front of that camera and inside its image
+    (``[-0.5, W - 0.5] x [-0.5, H - 0.5]``). All views share the image size.
+
+    Args:
+        K: ``(3, 3)`` intrinsics of the view.
+        rotation: ``(3, 3)`` or ``(B, 3, 3)`` world-from-camera rotations of the views to measure.
+        rotations: ``(N, 3, 3)`` world-from-camera rotations of the other views.
+        size: ``(H, W)`` of the images.
+        grid: points per side.
+        K_other: intrinsics of the other views (default ``K``).
+
+    Returns:
+        ``(B, N)`` overlaps in ``[0, 1]`` (``(N,)`` for a single ``(3, 3)`` rotation).
+
+    Example:
+        >>> from kornia_lk.mosaic import pan_tilt_rotation
+        >>> K = torch.tensor([[50.0, 0.0, 31.5], [0.0, 50.0, 31.5], [0.0, 0.0, 1.0]])
+        >>> view_overlap(K, torch.eye(3), pan_tilt_rotation(torch.tensor([0.0, 0.32, 3.14])), (64, 64))
+        tensor([1.0000, 0.6641, 0.0000])
+    """
+    single = isinstance(rotation, Tensor) and rotation.ndim == 2
+    rotation = check_rotations(rotation, "rotation")
+    rotations = check_rotations(rotations, "rotations")
+    K = check_intrinsics(K)
+    K_other = K if K_other is None else check_intrinsics(K_other, "K_other")
+    height, width = check_size(size)
+    _, rays = camera_rays(K, (height, width), grid=(grid, grid))  # (1, P, 3)
+    dtype = rotations.dtype if rotations.dtype == torch.float64 else rays.dtype
+    world = rays.to(dtype) @ rotation.to(dtype).transpose(-1, -2)  # (B, P, 3): R_f r
+    # Rays in each other camera: R_k^T d, for every (view, other) pair: (B, N, P, 3).
+    local = torch.einsum("bpi,nij->bnpj", world, rotations.to(dtype))
+    pixels, in_front = pixel_coordinates(local.flatten(0, 1), K_other.to(dtype))
+    inside = in_front & pixels_inside(pixels, height, width, 0.5)
+    overlap = inside.to(dtype).mean(-1).view(rotation.shape[0], rotations.shape[0])
+    return overlap[0] if single else overlap
 
 
 @dataclass

@@ -1,4 +1,4 @@
-"""Spherical geometry of a camera rotating in place: rays, view overlaps, equirectangular projection.
+"""Spherical geometry of a camera rotating in place: rays, panorama extents, equirectangular projection.
 
 Conventions used by :mod:`kornia_lk.mosaic`:
 
@@ -25,6 +25,15 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from kornia_lk.mosaic.checks import (
+    Extent,
+    check_extent,
+    check_image_batch,
+    check_intrinsics,
+    check_rotations,
+    check_size,
+)
+
 __all__ = [
     "camera_rays",
     "equirectangular_rays",
@@ -33,78 +42,11 @@ __all__ = [
     "pan_tilt_rotation",
     "panorama_size",
     "pixel_coordinates",
+    "pixels_inside",
     "project_to_panorama",
     "rays_to_lonlat",
     "sample_panorama",
-    "view_overlap",
 ]
-
-Extent = tuple[float, float, float, float]
-
-
-# -- boundary checks -----------------------------------------------------------------------------------------------
-def check_rotations(rotations: Tensor, name: str, batch: int | None = None) -> Tensor:
-    """``(N, 3, 3)`` floating rotations (a single ``(3, 3)`` becomes ``(1, 3, 3)``); errors name ``name``."""
-    if not isinstance(rotations, Tensor):
-        raise ValueError(f"{name} must be a (N, 3, 3) tensor of rotation matrices, got {type(rotations).__name__}")
-    if rotations.ndim == 2 and rotations.shape == (3, 3):
-        rotations = rotations[None]
-    if rotations.ndim != 3 or rotations.shape[-2:] != (3, 3):
-        raise ValueError(f"{name} must be a (N, 3, 3) tensor of rotation matrices, got {tuple(rotations.shape)}")
-    if not rotations.is_floating_point():
-        raise ValueError(f"{name} must be a floating-point tensor, got {rotations.dtype}")
-    if batch is not None and rotations.shape[0] != batch:
-        raise ValueError(f"{name} must hold {batch} rotations, got {rotations.shape[0]}")
-    if not torch.isfinite(rotations).all():
-        raise ValueError(f"{name} must be finite")
-    return rotations
-
-
-def check_intrinsics(K: Tensor, name: str = "K", batch: int | None = None) -> Tensor:
-    """``(3, 3)`` or ``(N, 3, 3)`` floating, finite, invertible intrinsics, returned as ``(1|N, 3, 3)``."""
-    if not isinstance(K, Tensor) or K.shape[-2:] != (3, 3) or K.ndim not in (2, 3):
-        shape = tuple(K.shape) if isinstance(K, Tensor) else type(K).__name__
-        raise ValueError(f"{name} must be a (3, 3) or (N, 3, 3) intrinsics tensor, got {shape}")
-    if not K.is_floating_point():
-        raise ValueError(f"{name} must be a floating-point tensor, got {K.dtype}")
-    K = K.reshape(-1, 3, 3)
-    if batch is not None and K.shape[0] not in (1, batch):
-        raise ValueError(f"{name} must be (3, 3) or ({batch}, 3, 3), got {tuple(K.shape)}")
-    if not torch.isfinite(K).all() or (torch.det(K.double()).abs() < 1e-12).any():
-        raise ValueError(f"{name} must be finite and invertible")
-    return K
-
-
-def check_size(size: tuple[int, int], name: str = "size") -> tuple[int, int]:
-    """A ``(height, width)`` pair of positive ints."""
-    if not isinstance(size, (tuple, list)) or len(size) != 2 or any(int(s) != s or s < 1 for s in size):
-        raise ValueError(f"{name} must be a (height, width) pair of positive ints, got {size!r}")
-    return int(size[0]), int(size[1])
-
-
-def check_extent(extent: Extent, name: str = "extent") -> Extent:
-    """``(lon_min, lon_max, lat_min, lat_max)`` radians with ``0 < lon span <= 2 pi`` and ``-pi/2 <= lat <= pi/2``."""
-    if not isinstance(extent, (tuple, list)) or len(extent) != 4:
-        raise ValueError(f"{name} must be (lon_min, lon_max, lat_min, lat_max) in radians, got {extent!r}")
-    lon_min, lon_max, lat_min, lat_max = (float(v) for v in extent)
-    if not all(math.isfinite(v) for v in (lon_min, lon_max, lat_min, lat_max)):
-        raise ValueError(f"{name} must be finite, got {extent!r}")
-    if not 0.0 < lon_max - lon_min <= 2.0 * math.pi + 1e-9:
-        raise ValueError(f"{name} needs 0 < lon_max - lon_min <= 2 pi, got {extent!r}")
-    if not -math.pi / 2 - 1e-9 <= lat_min < lat_max <= math.pi / 2 + 1e-9:
-        raise ValueError(f"{name} needs -pi/2 <= lat_min < lat_max <= pi/2, got {extent!r}")
-    return lon_min, lon_max, lat_min, lat_max
-
-
-def check_images(images: Tensor, name: str) -> Tensor:
-    """A floating ``(N, C, H, W)`` tensor."""
-    if not isinstance(images, Tensor):
-        raise ValueError(f"{name} must be a (N, C, H, W) tensor, got {type(images).__name__}")
-    if images.ndim != 4 or min(images.shape) < 1:
-        raise ValueError(f"{name} must be a (N, C, H, W) tensor, got shape {tuple(images.shape)}")
-    if not images.is_floating_point():
-        raise ValueError(f"{name} must be a floating-point tensor, got {images.dtype}")
-    return images
 
 
 # -- rotations and rays --------------------------------------------------------------------------------------------
@@ -238,51 +180,11 @@ def pixel_coordinates(rays: Tensor, K: Tensor, eps: float = 1e-9) -> tuple[Tenso
     return pixels, in_front
 
 
-def _inside(pixels: Tensor, height: int, width: int, margin: float) -> Tensor:
+def pixels_inside(pixels: Tensor, height: int, width: int, margin: float) -> Tensor:
+    """Whether pixels ``(..., 2)`` lie in ``[-margin, W - 1 + margin] x [-margin, H - 1 + margin]`` (pixel centres
+    at integers): ``(...)`` bool."""
     x, y = pixels[..., 0], pixels[..., 1]
     return (x >= -margin) & (x <= width - 1 + margin) & (y >= -margin) & (y <= height - 1 + margin)
-
-
-def view_overlap(
-    K: Tensor, rotation: Tensor, rotations: Tensor, size: tuple[int, int], grid: int = 16, K_other: Tensor | None = None
-) -> Tensor:
-    """Fraction of a view that the other views see, for all pairs at once.
-
-    A ``grid x grid`` set of points tiling the view's image is cast to the sphere with ``rotation`` and projected
-    into every view of ``rotations``; a point counts where it lies in front of that camera and inside its image
-    (``[-0.5, W - 0.5] x [-0.5, H - 0.5]``). All views share the image size.
-
-    Args:
-        K: ``(3, 3)`` intrinsics of the view.
-        rotation: ``(3, 3)`` or ``(B, 3, 3)`` world-from-camera rotations of the views to measure.
-        rotations: ``(N, 3, 3)`` world-from-camera rotations of the other views.
-        size: ``(H, W)`` of the images.
-        grid: points per side.
-        K_other: intrinsics of the other views (default ``K``).
-
-    Returns:
-        ``(B, N)`` overlaps in ``[0, 1]`` (``(N,)`` for a single ``(3, 3)`` rotation).
-
-    Example:
-        >>> K = torch.tensor([[50.0, 0.0, 31.5], [0.0, 50.0, 31.5], [0.0, 0.0, 1.0]])
-        >>> view_overlap(K, torch.eye(3), pan_tilt_rotation(torch.tensor([0.0, 0.32, 3.14])), (64, 64))
-        tensor([1.0000, 0.6641, 0.0000])
-    """
-    single = isinstance(rotation, Tensor) and rotation.ndim == 2
-    rotation = check_rotations(rotation, "rotation")
-    rotations = check_rotations(rotations, "rotations")
-    K = check_intrinsics(K)
-    K_other = K if K_other is None else check_intrinsics(K_other, "K_other")
-    height, width = check_size(size)
-    _, rays = camera_rays(K, (height, width), grid=(grid, grid))  # (1, P, 3)
-    dtype = rotations.dtype if rotations.dtype == torch.float64 else rays.dtype
-    world = rays.to(dtype) @ rotation.to(dtype).transpose(-1, -2)  # (B, P, 3): R_f r
-    # Rays in each other camera: R_k^T d, for every (view, other) pair: (B, N, P, 3).
-    local = torch.einsum("bpi,nij->bnpj", world, rotations.to(dtype))
-    pixels, in_front = pixel_coordinates(local.flatten(0, 1), K_other.to(dtype))
-    inside = in_front & _inside(pixels, height, width, 0.5)
-    overlap = inside.to(dtype).mean(-1).view(rotation.shape[0], rotations.shape[0])
-    return overlap[0] if single else overlap
 
 
 # -- panorama extent and size --------------------------------------------------------------------------------------
@@ -328,7 +230,7 @@ def footprint_extent(
     poles = torch.tensor([[0.0, -1.0, 0.0], [0.0, 1.0, 0.0]], dtype=dtype)
     local = torch.einsum("pi,nij->npj", poles, rotations)  # (N, 2, 3): R^T pole
     pixels, in_front = pixel_coordinates(local, K)
-    pole_in = (in_front & _inside(pixels, height, width, 0.5)).any(0)
+    pole_in = (in_front & pixels_inside(pixels, height, width, 0.5)).any(0)
     if bool(pole_in[0]):
         lat_min = -math.pi / 2
     if bool(pole_in[1]):
@@ -403,7 +305,7 @@ def project_to_panorama(images: Tensor, rotations: Tensor, K: Tensor, rays: Tens
         >>> values.shape, bool(valid.all())
         (torch.Size([2, 3, 6, 6]), True)
     """
-    images = check_images(images, "images")
+    images = check_image_batch(images, "images")
     count, _, height, width = images.shape
     rotations = check_rotations(rotations, "rotations", batch=count)
     K = check_intrinsics(K, batch=count)
@@ -414,7 +316,7 @@ def project_to_panorama(images: Tensor, rotations: Tensor, K: Tensor, rays: Tens
     dtype = images.dtype
     local = rays.reshape(1, -1, 3).to(images.device, dtype) @ rotations.to(images.device, dtype)  # (N, P, 3): R^T d
     pixels, in_front = pixel_coordinates(local, K.to(images.device, dtype))
-    valid = in_front & _inside(pixels, height, width, 0.0)
+    valid = in_front & pixels_inside(pixels, height, width, 0.0)
     grid = _normalised_grid(pixels, height, width).masked_fill(~valid[..., None], -2.0)
     values = F.grid_sample(
         images, grid.view(count, pano_h, pano_w, 2), mode="bilinear", padding_mode="zeros", align_corners=True

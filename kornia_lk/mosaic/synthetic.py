@@ -9,7 +9,7 @@ from torch import Tensor
 from kornia_lk.mosaic.projection import (
     _normalised_grid,
     camera_rays,
-    check_images,
+    check_image_batch,
     check_intrinsics,
     check_rotations,
     check_size,
@@ -80,7 +80,7 @@ def render_rotation_sequence(
         >>> frames.shape, rotations.shape
         (torch.Size([5, 3, 48, 64]), torch.Size([5, 3, 3]))
     """
-    sources = check_images(sources, "sources")
+    sources = check_image_batch(sources, "sources")
     count, channels, src_h, src_w = sources.shape
     K_source = check_intrinsics(K_source, "K_source", batch=1)[0].to(sources)
     K = check_intrinsics(K, "K", batch=1)[0].to(sources)
@@ -157,10 +157,8 @@ def relight(frames: Tensor, amount: Tensor | float) -> Tensor:
         >>> torch.equal(relit[0], frames[0]), round(float(relit[1, 0, 0, 0]), 4)
         (True, 0.1768)
     """
-    frames = check_images(frames, "frames")
-    count, channels, height, width = frames.shape
-    if channels != 3:
-        raise ValueError(f"frames must be (T, 3, H, W) RGB images, got {channels} channels")
+    frames = check_image_batch(frames, "frames", channels=3)
+    count, _, height, width = frames.shape
     like = dict(device=frames.device, dtype=frames.dtype)
     amount = torch.as_tensor(amount, **like).reshape(-1)
     if amount.numel() == 1:
