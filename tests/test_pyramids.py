@@ -3,6 +3,7 @@ and every pyramid on float32 / float64, CPU / CUDA."""
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
@@ -55,6 +56,10 @@ class TestFitSize:
     )
     def test_sizes(self, size: tuple[int, int], max_size, expected: tuple[int, int]) -> None:
         assert fit_size(*size, max_size) == expected
+
+    def test_numpy_ints(self) -> None:
+        assert fit_size(np.int64(750), np.int32(1333), np.int64(480)) == (270, 480)
+        assert all(type(side) is int for side in fit_size(np.int64(750), np.int64(1333), (np.int64(20), 30)))
 
     def test_same_rule_as_before(self) -> None:
         """align(max_size=) and the mosaic's frame_size rounded ``side * max_size / longer``, sides >= 2."""

@@ -3,6 +3,7 @@ that works on resized images but reports its levels in the original pixels (:cla
 
 from __future__ import annotations
 
+import numbers
 from collections.abc import Callable, Sequence
 
 import torch.nn.functional as F
@@ -20,7 +21,8 @@ Geometry = tuple[tuple[float, float], tuple[float, float]]
 
 
 def _is_int(value: object) -> bool:
-    return isinstance(value, int) and not isinstance(value, bool)
+    """An integer (Python, NumPy), not a bool."""
+    return isinstance(value, numbers.Integral) and not isinstance(value, bool)
 
 
 def fit_size(height: int, width: int, max_size: MaxSize) -> tuple[int, int]:
@@ -51,9 +53,11 @@ def fit_size(height: int, width: int, max_size: MaxSize) -> tuple[int, int]:
     """
     if not (_is_int(height) and _is_int(width) and height >= 1 and width >= 1):
         raise ValueError(f"image size must be positive ints (height, width), got ({height!r}, {width!r})")
+    height, width = int(height), int(width)
     if max_size is None:
         return height, width
     if _is_int(max_size):
+        max_size = int(max_size)
         if max_size < 2:
             raise ValueError(f"max_size must be an int >= 2 pixels, got {max_size}")
         if max(height, width) <= max_size:
