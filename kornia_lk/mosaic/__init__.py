@@ -1,10 +1,13 @@
 """Spherical mosaicing: rotation tracking against a keyframe map, equirectangular projection, feather blending.
 
 The stages are separate, as in a stitching pipeline: :class:`RotationTracker` estimates world-from-camera rotations
-(:mod:`~kornia_lk.mosaic.tracker`, map in :mod:`~kornia_lk.mosaic.keyframes`), :func:`project_to_panorama` warps
-images onto the sphere (:mod:`~kornia_lk.mosaic.projection`, which also states the axes), and
+(:mod:`~kornia_lk.mosaic.tracker`; its settings :class:`TrackerConfig` in :mod:`~kornia_lk.mosaic.config`, its
+parts in :mod:`~kornia_lk.mosaic.quality`, :mod:`~kornia_lk.mosaic.prediction`, :mod:`~kornia_lk.mosaic.recovery`,
+:mod:`~kornia_lk.mosaic.tracked` and the map in :mod:`~kornia_lk.mosaic.keyframes`), :func:`project_to_panorama`
+warps images onto the sphere (:mod:`~kornia_lk.mosaic.projection`, which also states the axes), and
 :func:`feather_composite` blends them (:mod:`~kornia_lk.mosaic.compositing`); :func:`render_panorama` chains the
 last two. :func:`render_rotation_sequence` renders test sequences of a camera rotating in front of a real image.
+Inputs are checked at these boundaries (:mod:`~kornia_lk.mosaic.checks`).
 """
 
 from __future__ import annotations
