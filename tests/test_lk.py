@@ -282,12 +282,12 @@ class TestPhotometric:
         height, width = image.shape[-2:]
         truth = perturbed_corners(torch.eye(3)[None], height, width, pixels=5.0, seed=14)
         darker = render(image, truth) * 0.3 + 0.05  # a strong exposure change
-        result = kl.align(image, darker, warp="homography", pyramid=ImagePyramid(normalize=True))
+        result = kl.align(image, darker, warp="homography", pyramid=ImagePyramid(normalize="std"))
         assert result.converged.all()
         assert corner_error(result.matrix, truth, height, width).item() < 0.05
 
     def test_normalised_levels_are_standardised(self, image):
-        levels = ImagePyramid(3, normalize=True)(image * 0.5)
+        levels = ImagePyramid(3, normalize="std")(image * 0.5)
         for level in levels:
             torch.testing.assert_close(level.features.mean(dim=(-2, -1)), torch.zeros(1, 3), atol=1e-5, rtol=0)
             torch.testing.assert_close(level.features.std(dim=(-2, -1)), torch.ones(1, 3), atol=1e-4, rtol=0)

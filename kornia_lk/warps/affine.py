@@ -26,9 +26,6 @@ class Affine(Warp):
     def num_params(self) -> int:
         return 6
 
-    def identity(self, batch_size: int, device: torch.device | None = None, dtype: torch.dtype | None = None) -> Tensor:
-        return torch.zeros(batch_size, 6, device=device, dtype=dtype)
-
     def matrix(self, params: Tensor) -> Tensor:
         top = params.reshape(-1, 2, 3) + torch.eye(2, 3, device=params.device, dtype=params.dtype)
         bottom = torch.tensor([0.0, 0.0, 1.0], device=params.device, dtype=params.dtype).expand(params.shape[0], 1, 3)

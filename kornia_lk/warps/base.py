@@ -34,9 +34,10 @@ class Warp(ABC):
     def num_params(self) -> int:
         """Number of parameters ``P``."""
 
-    @abstractmethod
     def identity(self, batch_size: int, device: torch.device | None = None, dtype: torch.dtype | None = None) -> Tensor:
-        """Parameters of the identity warp, ``(B, P)``."""
+        """Parameters of the identity warp, ``(B, P)``: all zeros, the convention of every model (override where a
+        model's identity is not zero)."""
+        return torch.zeros(batch_size, self.num_params, device=device, dtype=dtype)
 
     @abstractmethod
     def matrix(self, params: Tensor) -> Tensor:

@@ -28,9 +28,6 @@ class Homography(Warp):
     def num_params(self) -> int:
         return 8
 
-    def identity(self, batch_size: int, device: torch.device | None = None, dtype: torch.dtype | None = None) -> Tensor:
-        return torch.zeros(batch_size, 8, device=device, dtype=dtype)
-
     def matrix(self, params: Tensor) -> Tensor:
         flat = torch.cat([params, torch.zeros_like(params[:, :1])], dim=-1)
         return flat.reshape(-1, 3, 3) + torch.eye(3, device=params.device, dtype=params.dtype)

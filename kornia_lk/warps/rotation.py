@@ -121,9 +121,6 @@ class Rotation(Warp):
     def _k(self, like: Tensor) -> Tensor:
         return self.K.to(device=like.device, dtype=like.dtype).reshape(-1, 3, 3)
 
-    def identity(self, batch_size: int, device: torch.device | None = None, dtype: torch.dtype | None = None) -> Tensor:
-        return torch.zeros(batch_size, 3, device=device, dtype=dtype)
-
     def rotation_matrix(self, params: Tensor) -> Tensor:
         """Rotation matrices ``R(w)`` ``(B, 3, 3)`` of axis-angle parameters ``(B, 3)``."""
         return So3.exp(params).matrix()

@@ -27,9 +27,6 @@ class Translation(Warp):
     def num_params(self) -> int:
         return 2
 
-    def identity(self, batch_size: int, device: torch.device | None = None, dtype: torch.dtype | None = None) -> Tensor:
-        return torch.zeros(batch_size, 2, device=device, dtype=dtype)
-
     def matrix(self, params: Tensor) -> Tensor:
         eye = torch.eye(3, device=params.device, dtype=params.dtype).expand(params.shape[0], 3, 3)
         offset = torch.zeros_like(eye)
