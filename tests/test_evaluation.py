@@ -1,27 +1,31 @@
-"""Tests of the evaluation tools: cost landscapes, convergence basins and their plots."""
+"""Tests of the evaluation tools: cost landscapes, convergence basins, basin studies, their tables and plots."""
 
 from __future__ import annotations
+
+import json
 
 import matplotlib
 import pytest
 import torch
+import torch.nn.functional as F
 from helpers import BUNDLED, render
 
 from kornia_lk.evaluation import (
     ConvergenceBasin,
     CostLandscape,
+    basin_study,
     convergence_basin,
     cost_landscape,
     grid_values,
+    mean_areas,
     parameter_grid,
     plot_basin,
+    plot_basin_study,
     plot_landscape,
+    study_markdown,
 )
-from kornia_lk.evaluation.study_report import mean_areas, plot_basin_study, study_markdown
-from kornia_lk.geometry import pixel_from_normalized
 from kornia_lk.io import load_image
-from kornia_lk.pyramids import ImagePyramid
-from kornia_lk.solver import LevelSolver, SolverOptions
+from kornia_lk.pyramids import ImagePyramid, PyramidLevel
 from kornia_lk.warps import Homography, Rotation
 
 matplotlib.use("Agg")
@@ -64,13 +68,38 @@ def rendered(crop, pyramid):
     return template_levels, reference_levels, Rotation(intrinsics(SIZE)), truth
 
 
+def l2_cost(template: PyramidLevel, reference: PyramidLevel, matrix: torch.Tensor, border: float = 1.0):
+    """The L2 cost of a warp written out, in float64: the reference features bilinearly sampled (``grid_sample``,
+    zeros outside) at ``H x`` for every template pixel ``x`` of the level, the squared residual summed over channels,
+    averaged with the weight of the reference's soft border (a ramp of ``border`` level pixels to 0 at the outermost
+    pixel centres). ``matrix`` maps input pixels of the template to input pixels of the reference. Returns the cost
+    and the overlap (the weights' sum over the number of template pixels)."""
+    tpl, ref = template.features.double(), reference.features.double()
+    level_to_input = template.input_from_level().double()
+    homography = torch.linalg.inv(level_to_input) @ matrix.double() @ level_to_input  # level pixels -> level pixels
+    height, width = tpl.shape[-2:]
+    ys, xs = torch.meshgrid(torch.arange(height), torch.arange(width), indexing="ij")
+    points = torch.stack([xs.flatten(), ys.flatten(), torch.ones(height * width, dtype=torch.long)]).double()
+    mapped = homography @ points
+    x, y = mapped[0] / mapped[2], mapped[1] / mapped[2]
+    grid = torch.stack([2 * x / (width - 1) - 1, 2 * y / (height - 1) - 1], dim=-1).view(1, height, width, 2)
+    sampled = F.grid_sample(ref, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
+    squared = ((sampled - tpl) ** 2).sum(dim=1).flatten()
+    ramp_x = (torch.minimum(x, (width - 1) - x) / border).clamp(0, 1)
+    ramp_y = (torch.minimum(y, (height - 1) - y) / border).clamp(0, 1)
+    weight = ramp_x * ramp_y
+    return float((weight * squared).sum() / weight.sum()), float(weight.sum() / (height * width))
+
+
 class TestGrid:
     def test_values_and_grid(self):
-        a, b = grid_values(range=(0.1, 0.2), n=(3, 5))
+        a, b = grid_values(extent=(0.1, 0.2), n=(3, 5))
         assert a.tolist() == pytest.approx([-0.1, 0.0, 0.1]) and b.shape == (5,)
         params = parameter_grid(torch.tensor([1.0, 2.0, 3.0]), (1, 0), (a, b))
         assert params.shape == (15, 3)
         assert params[1 * 5 + 4].tolist() == pytest.approx([1.2, 2.0, 3.0])
+        with pytest.raises(ValueError, match="extent"):
+            grid_values(extent=-1.0)
 
     def test_exceptions(self, identical):
         levels, warp = identical
@@ -89,36 +118,51 @@ class TestGrid:
 class TestCostLandscape:
     def test_minimum_at_identity(self, identical):
         levels, warp = identical
-        land = cost_landscape(levels, levels, warp, range=0.05, n=(7, 5))
+        land = cost_landscape(levels, levels, warp, extent=0.05, n=(7, 5))
         assert isinstance(land, CostLandscape)
         assert land.costs.shape == (3, 7, 5) and land.overlap.shape == (3, 7, 5)
         assert land.minimum.tolist() == [[3, 2]] * 3
-        assert land.names == ["level1", "level2", "level3"] and land.strides[2] == (4.0, 4.0)
+        assert land.names == ["level0", "level1", "level2"] and land.strides[2] == (4.0, 4.0)
         assert land.labels == ("pan (rad)", "tilt (rad)")
         assert torch.isfinite(land.costs).all()
 
-    def test_matches_direct_evaluation(self, identical, rendered):
+    def test_matches_explicit_l2_cost(self, rendered):
         template_levels, reference_levels, warp, _ = rendered
         center = torch.tensor([0.01, 0.0, 0.0])
         values = (torch.tensor([-0.03, 0.0, 0.02]), torch.tensor([-0.01, 0.025]))
         land = cost_landscape(template_levels, reference_levels, warp, values=values, center=center, chunk_size=4)
-        for level in (0, 2):
-            tpl, ref = template_levels[level].features, reference_levels[level].features
-            frame = template_levels[level].input_from_level() @ pixel_from_normalized(tpl.shape[-2], tpl.shape[-1], tpl)
-            solver = LevelSolver(warp.in_frame(frame), tpl, ref, SolverOptions())
-            for i, j in ((0, 1), (2, 0)):
-                params = center.clone()
-                params[1] += values[0][i]
-                params[0] += values[1][j]
-                cost, _, _, overlap = solver.evaluate(warp.params_to_frame(params[None], frame), None)
-                assert land.costs[level, i, j] == pytest.approx(float(cost[0]), rel=1e-5)
-                assert land.overlap[level, i, j] == pytest.approx(float(overlap[0]), rel=1e-5)
+        for level in range(3):
+            for i in range(3):
+                for j in range(2):
+                    params = center.clone()
+                    params[1] += values[0][i]
+                    params[0] += values[1][j]
+                    matrix = warp.matrix(params[None].double())[0]
+                    cost, overlap = l2_cost(template_levels[level], reference_levels[level], matrix)
+                    assert land.costs[level, i, j] == pytest.approx(cost, rel=1e-4)
+                    assert land.overlap[level, i, j] == pytest.approx(overlap, rel=1e-5)
+
+    def test_chunks_and_homography(self, rendered):
+        template_levels, reference_levels, _, _ = rendered
+        values = (torch.tensor([-2.0, 0.5]), torch.tensor([-1.0, 0.0, 3.0]))
+        whole = cost_landscape(template_levels, reference_levels, Homography(), axes=(2, 5), values=values)
+        chunked = cost_landscape(
+            template_levels, reference_levels, Homography(), axes=(2, 5), values=values, chunk_size=1
+        )
+        assert torch.equal(whole.costs, chunked.costs) and torch.equal(whole.overlap, chunked.overlap)
+        matrix = torch.eye(3, dtype=torch.float64)
+        matrix[0, 2], matrix[1, 2] = 0.5, 3.0
+        cost, overlap = l2_cost(template_levels[1], reference_levels[1], matrix)
+        assert whole.costs[1, 1, 2] == pytest.approx(cost, rel=1e-4)
+        assert whole.overlap[1, 1, 2] == pytest.approx(overlap, rel=1e-5)
 
 
 class TestConvergenceBasin:
     def test_identical_pair_full_basin(self, identical):
         levels, warp = identical
-        basin = convergence_basin(levels, levels, warp, torch.zeros(3), range=0.03, n=5, iterations=50, threshold=0.005)
+        basin = convergence_basin(
+            levels, levels, warp, torch.zeros(3), extent=0.03, n=5, iterations=50, threshold=0.005
+        )
         assert isinstance(basin, ConvergenceBasin)
         assert basin.success.shape == (3, 5, 5) and basin.final_error.shape == (3, 5, 5)
         assert basin.whole_success.shape == (5, 5)
@@ -135,19 +179,19 @@ class TestConvergenceBasin:
             reference_levels,
             warp,
             truth,
-            range=0.04,
+            extent=0.04,
             n=5,
             iterations=50,
             threshold=0.005,
             levels=[0, 2],
             progress=lambda done, total, name: calls.append((done, total, name)),
         )
-        assert calls == [(1, 3, "level1"), (2, 3, "level3"), (3, 3, "whole")]
+        assert calls == [(1, 3, "level0"), (2, 3, "level2"), (3, 3, "whole")]
         assert basin.levels == [0, 2]
         # The start at the ground truth (grid centre) stays there, on each level and coarse-to-fine.
         assert basin.success[0, 2, 2] and basin.success[2, 2, 2] and basin.whole_success[2, 2]
         assert basin.whole_area > 0.5
-        # Level 2 did not run on its own.
+        # Level 1 did not run on its own.
         assert not basin.success[1].any() and torch.isnan(basin.final_error[1]).all()
 
     def test_matrix_warp_corner_error(self, identical):
@@ -158,7 +202,7 @@ class TestConvergenceBasin:
             Homography(),
             torch.zeros(8),
             axes=(2, 5),
-            range=1.5,
+            extent=1.5,
             n=3,
             iterations=50,
             threshold=0.1,
@@ -176,20 +220,20 @@ class TestConvergenceBasin:
             raise KeyboardInterrupt
 
         with pytest.raises(KeyboardInterrupt):
-            convergence_basin(levels, levels, warp, torch.zeros(3), n=3, range=0.01, iterations=5, progress=stop)
+            convergence_basin(levels, levels, warp, torch.zeros(3), n=3, extent=0.01, iterations=5, progress=stop)
 
 
 class TestPlots:
     def test_plots(self, identical):
         levels, warp = identical
-        land = cost_landscape(levels, levels, warp, range=0.05, n=5)
+        land = cost_landscape(levels, levels, warp, extent=0.05, n=5)
         ax = plot_landscape(land, level=1)
         assert ax.figure is not None
         ax3d = plot_landscape(land, level=2, kind="surface")
         assert hasattr(ax3d, "plot_surface")
         with pytest.raises(ValueError, match="kind"):
             plot_landscape(land, kind="contour")
-        basin = convergence_basin(levels, levels, warp, torch.zeros(3), range=0.02, n=3, iterations=10)
+        basin = convergence_basin(levels, levels, warp, torch.zeros(3), extent=0.02, n=3, iterations=10)
         fig = plot_basin(basin)
         assert len([a for a in fig.axes if a.get_visible()]) == 4
         import matplotlib.pyplot as plt
@@ -199,7 +243,7 @@ class TestPlots:
 
 def _record(areas, whole, strides):
     levels = [
-        {"level": i + 1, "name": f"l{i + 1}", "stride": [s, s], "area": a, "success": [[a > 0.5]]}
+        {"name": f"l{i}", "stride": [s, s], "area": a, "success": [[a > 0.5]]}
         for i, (a, s) in enumerate(zip(areas, strides, strict=True))
     ]
     return {"levels": levels, "whole": {"area": whole, "success": [[whole > 0.5]]}}
@@ -220,16 +264,26 @@ def study_document():
 
 class TestStudyReport:
     def test_mean_areas(self, study_document):
-        rows = {(r["method"], r["level"]): r for r in mean_areas(study_document)}
-        assert rows[("rgb", 2)]["mean"] == pytest.approx(0.5) and rows[("rgb", 2)]["pairs"] == 2
-        assert rows[("rgb", 0)]["name"] == "whole" and rows[("rgb", 0)]["mean"] == pytest.approx(0.25)
-        assert rows[("vgg16", 2)]["group"] == 0 and rows[("vgg16", 3)]["group"] == 1
-        same = {(r["method"], r["level"]): r for r in mean_areas(study_document, same_frame=True)}
-        assert all(row["mean"] == 1.0 for row in same.values())
+        rows = mean_areas(study_document)
+        assert [(r["method"], r["name"], r["level"]) for r in rows] == [
+            ("rgb", "l0", 0),
+            ("rgb", "l1", 1),
+            ("rgb", "whole", None),
+            ("vgg16", "l0", 0),
+            ("vgg16", "l1", 1),
+            ("vgg16", "l2", 2),
+            ("vgg16", "whole", None),
+        ]
+        rows = {(r["method"], r["name"]): r for r in rows}
+        assert rows[("rgb", "l1")]["mean"] == pytest.approx(0.5) and rows[("rgb", "l1")]["pairs"] == 2
+        assert rows[("rgb", "whole")]["mean"] == pytest.approx(0.25) and rows[("rgb", "whole")]["group"] is None
+        assert rows[("vgg16", "l1")]["group"] == 0 and rows[("vgg16", "l2")]["group"] == 1
+        same = mean_areas(study_document, same_frame=True)
+        assert all(row["mean"] == 1.0 for row in same)
 
     def test_markdown_and_figure(self, study_document, tmp_path):
         table = study_markdown({"scene": study_document, "again": study_document})
-        assert "| rgb | l2 | 2 | 0.50 | 0.50 | 0.50 |" in table
+        assert "| rgb | l1 | 2 | 0.50 | 0.50 | 0.50 |" in table
         assert "| vgg16 | whole | - | 1.00 | 1.00 | 1.00 |" in table
         figure = plot_basin_study(study_document, tmp_path / "study.png", title="t")
         assert (tmp_path / "study.png").stat().st_size > 0
@@ -238,3 +292,45 @@ class TestStudyReport:
         assert len(figure.axes[0].patches) == 2 + 3 + 2
         with pytest.raises(ValueError, match="no pairs"):
             plot_basin_study({"pairs": {}})
+
+
+class TestBasinStudy:
+    def test_document(self, crop, tmp_path):
+        frames = {"a": crop[..., :32, :48].contiguous(), "b": crop[..., 4:36, 2:50].contiguous()}
+        warp = Rotation.from_fov(60.0, 32, 48)
+        labels = []
+        document = basin_study(
+            frames,
+            {"rgb": ImagePyramid(2, min_size=8)},
+            warp,
+            torch.zeros(3),
+            tmp_path,
+            progress=labels.append,
+            pairs=[("a", "a"), ("a", "b")],
+            settings={"fov": 60.0, "note": ("kept", "as text")},
+            extent=0.01,
+            n=3,
+            iterations=5,
+        )
+        assert labels == ["a->a rgb", "a->b rgb"]
+        assert json.loads((tmp_path / "basins.json").read_text()) == document
+        settings = document["settings"]
+        assert settings["size"] == [32, 48] and settings["warp"] == "rotation" and settings["extent"] == 0.01
+        assert settings["note"] == "('kept', 'as text')"
+        record = document["pairs"]["a->a"]["rgb"]
+        assert [entry["name"] for entry in record["levels"]] == ["level0", "level1"]
+        assert set(record["levels"][0]) == {"name", "stride", "area", "success", "mean_iterations"}
+        assert record["whole"]["area"] == 1.0 and len(record["whole"]["success"]) == 3
+        assert set(document["timing"]["rgb"]) >= {"features_s", "basins_s", "frames"}
+        figure = plot_basin_study(document, tmp_path / "study.png")
+        assert [label.get_text() for label in figure.axes[0].get_xticklabels()] == ["48", "24", "c2f"]
+        import matplotlib.pyplot as plt
+
+        plt.close(figure)
+
+    def test_exceptions(self, crop, tmp_path):
+        frames = {"a": crop[..., :32, :32], "b": crop[..., :32, :40]}
+        with pytest.raises(ValueError, match="one size"):
+            basin_study(frames, {}, Rotation.from_fov(60.0, 32, 32), torch.zeros(3), tmp_path)
+        with pytest.raises(ValueError, match="unknown"):
+            basin_study(frames, {}, Rotation.from_fov(60.0, 32, 32), torch.zeros(3), tmp_path, pairs=[("a", "c")])

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import builtins
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
@@ -14,6 +13,7 @@ from kornia_lk.evaluation.landscape import (
     _check_axes,
     _check_pyramids,
     axis_labels,
+    detached,
     grid_values,
     level_names,
     parameter_grid,
@@ -118,7 +118,7 @@ def convergence_basin(
     truth: Tensor,
     axes: Sequence[int] = (1, 0),
     values: Tensor | Sequence[Tensor] | None = None,
-    range: float | Sequence[float] = 0.2,
+    extent: float | Sequence[float] = 0.2,
     n: int | Sequence[int] = 11,
     iterations: int = 1000,
     threshold: float = 0.07,
@@ -155,8 +155,8 @@ def convergence_basin(
         truth: ``(P,)`` or ``(1, P)`` ground-truth parameters (template -> reference, input-frame convention; use
             ``warp.from_matrix`` for a pixel matrix).
         axes: the two parameter indices offset; default ``(1, 0)``: pan then tilt for rotations.
-        values: offsets per axis (see :func:`~kornia_lk.evaluation.grid_values`); ``None`` uses ``range``, ``n``.
-        range: half-width of the offsets when ``values`` is ``None``.
+        values: offsets per axis (see :func:`~kornia_lk.evaluation.grid_values`); ``None`` uses ``extent``, ``n``.
+        extent: half-width of the symmetric offsets when ``values`` is ``None``.
         n: points per axis when ``values`` is ``None``.
         iterations: iteration cap per level.
         threshold: success threshold, in the units of ``warp.error`` (radians for rotations; for matrix warps
@@ -183,14 +183,14 @@ def convergence_basin(
         >>> from kornia_lk.warps import Rotation
         >>> levels = ImagePyramid(2, min_size=8)(torch.rand(1, 3, 32, 32))
         >>> basin = convergence_basin(levels, levels, Rotation.from_fov(60.0, 32, 32), torch.zeros(3), n=3,
-        ...                           range=0.01, iterations=20)
+        ...                           extent=0.01, iterations=20)
         >>> basin.success.shape, bool(basin.whole_success.all())
         (torch.Size([2, 3, 3]), True)
     """
     _check_pyramids(template_levels, reference_levels)
     axes = _check_axes(warp, axes)
     num_levels = len(template_levels)
-    run_levels = list(builtins.range(num_levels)) if levels is None else [int(level) for level in levels]
+    run_levels = list(range(num_levels)) if levels is None else [int(level) for level in levels]
     if any(not 0 <= level < num_levels for level in run_levels):
         raise ValueError(f"levels must be indices in [0, {num_levels}), got {run_levels}")
     if iterations < 1:
@@ -200,7 +200,7 @@ def convergence_basin(
     like = reference_levels[0].features
     warp = warp.to(device=like.device, dtype=like.dtype)
     truth = _center(warp, truth, like, "truth")
-    values = grid_values(values, range, n, like)
+    values = grid_values(values, extent, n, like)
     starts = parameter_grid(truth, axes, values)
     if image_size is None:
         finest = template_levels[0]
@@ -208,8 +208,7 @@ def convergence_basin(
         image_size = (round(height * finest.stride[1]), round(width * finest.stride[0]))
     grid_shape = (values[0].numel(), values[1].numel())
     grid_area = _span(values[0]) * _span(values[1])
-    template_levels = [level.with_features(level.features.detach()) for level in template_levels]
-    reference_levels = [level.with_features(level.features.detach()) for level in reference_levels]
+    template_levels, reference_levels = detached(template_levels), detached(reference_levels)
 
     strides = [max(level.stride) for level in template_levels]
     if stall is not None and not stall > 0:
@@ -228,7 +227,7 @@ def convergence_basin(
         lk = LucasKanade(warp, pyramid=None, iterations=schedule, tol=tol, detach=True, **options)
         size = starts.shape[0] if chunk_size is None else chunk_size
         errors, counts = [], []
-        for first in builtins.range(0, starts.shape[0], size):
+        for first in range(0, starts.shape[0], size):
             init = starts[first : first + size]
             batch = init.shape[0]
             result = lk.align_levels(template_levels, reference_levels, init)

@@ -3,14 +3,14 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import torch
 from torch import Tensor
 
-from kornia_lk.geometry import pixel_from_normalized
+from kornia_lk.lk import LucasKanade
 from kornia_lk.pyramids import PyramidLevel
-from kornia_lk.solver import LevelSolver, SolverOptions
+from kornia_lk.solver.options import SolverOptions
 from kornia_lk.warps import Warp
 
 __all__ = ["CostLandscape", "axis_labels", "cost_landscape", "grid_values", "parameter_grid"]
@@ -33,7 +33,7 @@ class CostLandscape:
         axes: the two parameter indices that vary.
         values: ``(Na,)`` and ``(Nb,)`` offsets along ``axes[0]`` and ``axes[1]`` (warp input-frame units).
         center: ``(P,)`` parameters at the grid's centre (input-frame convention).
-        names: level names (``"level1"`` ... where a level has none).
+        names: level names (``"level0"`` ... where a level has none: 0-based, finest first).
         strides: level strides ``(sx, sy)`` in input pixels.
         labels: axis labels for plots.
     """
@@ -64,15 +64,15 @@ def axis_labels(warp: Warp, axes: tuple[int, int]) -> tuple[str, str]:
 
 def grid_values(
     values: Tensor | Sequence[Tensor] | None = None,
-    range: float | Sequence[float] = 0.1,
+    extent: float | Sequence[float] = 0.1,
     n: int | Sequence[int] = 21,
     like: Tensor | None = None,
 ) -> tuple[Tensor, Tensor]:
     """The two 1-D offset vectors of a grid.
 
     Args:
-        values: one ``(N,)`` tensor for both axes, a pair of them, or ``None`` to use ``range`` and ``n``.
-        range: half-width of the symmetric interval ``[-range, range]`` (one for both axes, or a pair).
+        values: one ``(N,)`` tensor for both axes, a pair of them, or ``None`` to use ``extent`` and ``n``.
+        extent: half-width of the symmetric interval ``[-extent, extent]`` (one for both axes, or a pair).
         n: number of points per axis (one, or a pair); odd counts put a point at 0.
         like: tensor whose device and dtype the values take.
 
@@ -81,11 +81,13 @@ def grid_values(
     """
     like = like if like is not None else torch.zeros(())
     if values is None:
-        ranges = (float(range), float(range)) if isinstance(range, (int, float)) else tuple(float(r) for r in range)
+        extents = (float(extent),) * 2 if isinstance(extent, (int, float)) else tuple(float(e) for e in extent)
         counts = (int(n), int(n)) if isinstance(n, int) else tuple(int(c) for c in n)
-        if len(ranges) != 2 or len(counts) != 2 or min(counts) < 1 or min(ranges) < 0:
-            raise ValueError(f"range and n must be non-negative numbers or pairs, got {range!r} and {n!r}")
-        pair = tuple(torch.linspace(-r, r, c) if c > 1 else torch.zeros(1) for r, c in zip(ranges, counts, strict=True))
+        if len(extents) != 2 or len(counts) != 2 or min(counts) < 1 or min(extents) < 0:
+            raise ValueError(f"extent and n must be non-negative numbers or pairs, got {extent!r} and {n!r}")
+        pair = tuple(
+            torch.linspace(-e, e, c) if c > 1 else torch.zeros(1) for e, c in zip(extents, counts, strict=True)
+        )
     elif isinstance(values, Tensor):
         pair = (values, values)
     else:
@@ -132,15 +134,16 @@ def _check_pyramids(template_levels: Sequence[PyramidLevel], reference_levels: S
             f"template and reference pyramids must have the same, non-zero number of levels, got "
             f"{len(template_levels)} and {len(reference_levels)}"
         )
-    for index, (tpl, ref) in enumerate(zip(template_levels, reference_levels, strict=True)):
+    names = level_names(template_levels)
+    for name, tpl, ref in zip(names, template_levels, reference_levels, strict=True):
         if tpl.features.shape[0] != 1 or ref.features.shape[0] != 1:
             raise ValueError(
-                f"level {index + 1}: template and reference must have batch size 1, got "
+                f"level {name}: template and reference must have batch size 1, got "
                 f"{tpl.features.shape[0]} and {ref.features.shape[0]}"
             )
         if tpl.features.shape != ref.features.shape:
             raise ValueError(
-                f"level {index + 1}: template {tuple(tpl.features.shape)} and reference "
+                f"level {name}: template {tuple(tpl.features.shape)} and reference "
                 f"{tuple(ref.features.shape)} features differ in shape"
             )
 
@@ -157,8 +160,18 @@ def _center(warp: Warp, center: Tensor | None, like: Tensor, name: str = "center
 
 
 def level_names(levels: Sequence[PyramidLevel]) -> list[str]:
-    """The levels' names, ``"level<i>"`` (1-based, finest first) where a level has none."""
-    return [level.name or f"level{index + 1}" for index, level in enumerate(levels)]
+    """The levels' names, ``"level<i>"`` (``i`` 0-based, finest first) where a level has none."""
+    return [level.name or f"level{index}" for index, level in enumerate(levels)]
+
+
+def detached(levels: Sequence[PyramidLevel]) -> list[PyramidLevel]:
+    """The levels with their features detached from any autograd graph."""
+    return [level.with_features(level.features.detach()) for level in levels]
+
+
+def _lk_arguments(options: SolverOptions) -> dict:
+    """:class:`~kornia_lk.LucasKanade` arguments that give its solver exactly ``options``."""
+    return {option.name: getattr(options, option.name) for option in fields(options)}
 
 
 @torch.no_grad()
@@ -168,7 +181,7 @@ def cost_landscape(
     warp: Warp,
     axes: Sequence[int] = (1, 0),
     values: Tensor | Sequence[Tensor] | None = None,
-    range: float | Sequence[float] = 0.1,
+    extent: float | Sequence[float] = 0.1,
     n: int | Sequence[int] = 21,
     center: Tensor | None = None,
     options: SolverOptions | None = None,
@@ -176,20 +189,20 @@ def cost_landscape(
 ) -> CostLandscape:
     """Evaluate the alignment cost at every point of a 2-D grid of warp parameters, on every pyramid level.
 
-    The cost is the one :meth:`~kornia_lk.solver.LevelSolver.evaluate` computes (with the default L2 options:
-    the mean over valid template pixels of the squared residual summed over channels), for the warp mapping
-    template pixels to reference pixels. All grid points of a level go through the solver as one batch, in
-    chunks of ``chunk_size`` to bound memory.
+    The cost is the one the solver minimises, from :meth:`~kornia_lk.LucasKanade.cost_at` (with the default L2
+    options: the mean over valid template pixels, weighted by the soft border of the reference, of the squared
+    residual summed over channels), for the warp mapping template pixels to reference pixels. The template side
+    is prepared once (:meth:`~kornia_lk.LucasKanade.prepare`); the grid points go through ``cost_at`` as batches
+    of ``chunk_size`` to bound memory.
 
     Args:
         template_levels: template pyramid, finest first, batch 1.
         reference_levels: reference pyramid, same geometry, batch 1.
-        warp: the warp model, in input-image pixels (converted to each level's frame inside, as
-            :class:`~kornia_lk.LucasKanade` does).
+        warp: the warp model, in input-image pixels (the LK layer expresses it in each level's frame).
         axes: the two parameter indices that vary. The default ``(1, 0)`` is pan (rotation about the camera ``y``
             axis) then tilt (about ``x``) for :class:`~kornia_lk.warps.Rotation`.
-        values: offsets per axis (see :func:`grid_values`); ``None`` uses ``range`` and ``n``.
-        range: half-width of the offsets when ``values`` is ``None``.
+        values: offsets per axis (see :func:`grid_values`); ``None`` uses ``extent`` and ``n``.
+        extent: half-width of the symmetric offsets when ``values`` is ``None``.
         n: points per axis when ``values`` is ``None``.
         center: ``(P,)`` or ``(1, P)`` parameters at the grid's centre (default: the identity).
         options: solver options (robust loss, border); default :class:`~kornia_lk.solver.SolverOptions`.
@@ -206,7 +219,7 @@ def cost_landscape(
         >>> from kornia_lk.pyramids import ImagePyramid
         >>> from kornia_lk.warps import Rotation
         >>> levels = ImagePyramid(2, min_size=8)(torch.rand(1, 3, 32, 32))
-        >>> land = cost_landscape(levels, levels, Rotation.from_fov(60.0, 32, 32), range=0.05, n=5)
+        >>> land = cost_landscape(levels, levels, Rotation.from_fov(60.0, 32, 32), extent=0.05, n=5)
         >>> land.costs.shape, land.minimum.tolist()
         (torch.Size([2, 5, 5]), [[2, 2], [2, 2]])
     """
@@ -214,32 +227,19 @@ def cost_landscape(
     axes = _check_axes(warp, axes)
     if chunk_size < 1:
         raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
-    options = options or SolverOptions()
     like = reference_levels[0].features
     warp = warp.to(device=like.device, dtype=like.dtype)
     center = _center(warp, center, like)
-    values = grid_values(values, range, n, like)
+    values = grid_values(values, extent, n, like)
     params = parameter_grid(center, axes, values)
+    lk = LucasKanade(warp, pyramid=None, detach=True, **_lk_arguments(options or SolverOptions()))
+    prepared = lk.prepare(detached(template_levels))
+    reference_levels = detached(reference_levels)
+    chunks = [lk.cost_at(prepared, reference_levels, chunk) for chunk in params.split(chunk_size)]
     shape = (len(template_levels), values[0].numel(), values[1].numel())
-    costs = torch.empty(shape, device=like.device, dtype=like.dtype)
-    overlap = torch.empty_like(costs)
-    for level, (tpl_level, ref_level) in enumerate(zip(template_levels, reference_levels, strict=True)):
-        tpl, ref = tpl_level.features.detach(), ref_level.features.detach()
-        frame = tpl_level.input_from_level() @ pixel_from_normalized(tpl.shape[-2], tpl.shape[-1], tpl)
-        level_warp = warp.in_frame(frame)
-        framed = warp.params_to_frame(params, frame)
-        level_costs, level_overlap = [], []
-        for start in torch.arange(0, framed.shape[0], chunk_size).tolist():
-            chunk = framed[start : start + chunk_size]
-            solver = LevelSolver(level_warp, tpl, ref.expand(chunk.shape[0], -1, -1, -1), options)
-            cost, _, _, chunk_overlap = solver.evaluate(chunk, None)
-            level_costs.append(cost)
-            level_overlap.append(chunk_overlap)
-        costs[level] = torch.cat(level_costs).view(shape[1:])
-        overlap[level] = torch.cat(level_overlap).view(shape[1:])
     return CostLandscape(
-        costs=costs,
-        overlap=overlap,
+        costs=torch.cat([chunk.cost for chunk in chunks], dim=1).view(shape),
+        overlap=torch.cat([chunk.overlap for chunk in chunks], dim=1).view(shape),
         axes=axes,
         values=values,
         center=center,

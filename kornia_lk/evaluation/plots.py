@@ -1,16 +1,23 @@
-"""Matplotlib figures of cost landscapes and convergence basins (matplotlib is imported only when called)."""
+"""Matplotlib figures of cost landscapes, convergence basins and basin studies (matplotlib is imported only when
+a figure is drawn)."""
 
 from __future__ import annotations
 
 import math
 import os
 import sys
+from collections.abc import Mapping, Sequence
+from pathlib import Path
 from typing import Any
 
 from kornia_lk.evaluation.basin import ConvergenceBasin
 from kornia_lk.evaluation.landscape import CostLandscape
+from kornia_lk.evaluation.report import level_group, study_methods
 
-__all__ = ["plot_basin", "plot_landscape"]
+__all__ = ["METHOD_COLOURS", "plot_basin", "plot_basin_study", "plot_landscape"]
+
+#: Bar colours per method: RGB red, SIFT green, CONV (VGG-16) blue, as in the paper.
+METHOD_COLOURS = {"rgb": "tab:red", "gray": "tab:orange", "sift": "tab:green", "vgg16": "tab:blue", "ecc": "tab:purple"}
 
 
 def _pyplot() -> Any:
@@ -113,3 +120,105 @@ def plot_basin(basin: ConvergenceBasin, ax: Any = None, whole: bool = True) -> A
     fig.suptitle(f"convergence basin (error < {basin.threshold:g})", fontsize=10)
     fig.tight_layout()
     return fig
+
+
+def _frames(pairs: Sequence[str]) -> tuple[list[str], list[str]]:
+    templates, references = [], []
+    for pair in pairs:
+        template, reference = pair.split("->")
+        templates += [template] if template not in templates else []
+        references += [reference] if reference not in references else []
+    return templates, references
+
+
+def _image_width(size: Any) -> int | None:
+    """The frames' width from a study's ``size`` setting: ``[height, width]``, an int (square frames, as older
+    documents record it) or ``"HxW"``; ``None`` when it is none of these."""
+    if isinstance(size, (int, float)) and not isinstance(size, bool):
+        return int(size)
+    if isinstance(size, (list, tuple)) and len(size) == 2:
+        return int(size[1])
+    if isinstance(size, str) and size.count("x") == 1 and size.replace("x", "").isdigit():
+        return int(size.split("x")[1])
+    return None
+
+
+def _draw_pair(axis: Any, record: Mapping[str, Any], methods: Sequence[str], width: int | None) -> None:
+    """Bars of one pair: resolution groups left to right (finest first), then the whole schedule."""
+    groups = sorted(
+        {level_group(entry) for method in methods if method in record for entry in record[method]["levels"]}
+    )
+    x, ticks, labels = 0.0, [], []
+    for group in groups:
+        start = x
+        for method in methods:
+            for entry in (e for e in record.get(method, {}).get("levels", []) if level_group(e) == group):
+                axis.bar(x, entry["area"], width=0.9, color=METHOD_COLOURS.get(method, "tab:gray"))
+                x += 1
+        ticks.append((start + x - 1) / 2)
+        labels.append(str(round(width / 2**group)) if width else f"1/{2**group}")
+        x += 1
+    start = x
+    for method in methods:
+        if "whole" in record.get(method, {}):
+            axis.bar(x, record[method]["whole"]["area"], width=0.9, color=METHOD_COLOURS.get(method, "tab:gray"))
+            x += 1
+    ticks.append((start + x - 1) / 2)
+    labels.append("c2f")
+    axis.set_xticks(ticks, labels, fontsize=7)
+    axis.set_ylim(0, 1.02)
+    axis.tick_params(axis="y", labelsize=7)
+
+
+def plot_basin_study(
+    document: Mapping[str, Any],
+    path: str | Path | None = None,
+    methods: Sequence[str] | None = None,
+    title: str | None = None,
+    labels: Mapping[str, str] | None = None,
+) -> Any:
+    """The paper's figure: per ordered pair, per level, one bar per method (basin area as a fraction of the grid).
+
+    Pairs are laid out as a grid, template frames down, reference frames across (cells of pairs not in the study
+    stay empty). Within a pair, levels are grouped by resolution (label: level width in pixels when the
+    document's settings hold the frames' ``size``), finest left; ``c2f`` is the whole coarse-to-fine schedule.
+
+    Args:
+        document: a basin study document (``{"pairs": {"t->r": {method: record}}, "settings": ...}``); records of
+            other tools in the same layout (e.g. an ECC benchmark's) may be merged into its pairs.
+        path: where to save the figure (PNG, PDF, ...); ``None`` only returns it.
+        methods: methods to draw, in order; default all found.
+        title: figure title.
+        labels: frame name -> label for the panel titles (e.g. the lighting of each frame).
+
+    Returns:
+        The matplotlib figure.
+    """
+    plt = _pyplot()
+    pairs = list(document["pairs"])
+    if not pairs:
+        raise ValueError("document holds no pairs")
+    methods = study_methods(document, methods)
+    templates, references = _frames(pairs)
+    rows, cols = len(templates), len(references)
+    width = _image_width(document.get("settings", {}).get("size"))
+    figure, axes = plt.subplots(rows, cols, figsize=(3.4 * cols, 2.3 * rows), squeeze=False, sharey=True)
+    for axis in axes.flat:
+        axis.set_visible(False)
+    for pair in pairs:
+        template, reference = pair.split("->")
+        axis = axes[templates.index(template)][references.index(reference)]
+        axis.set_visible(True)
+        _draw_pair(axis, document["pairs"][pair], methods, width)
+        names = (labels.get(template, template), labels.get(reference, reference)) if labels else (template, reference)
+        axis.set_title(" -> ".join(names), fontsize=8)
+    for row in axes:
+        row[0].set_ylabel("basin area", fontsize=8)
+    handles = [plt.Rectangle((0, 0), 1, 1, color=METHOD_COLOURS.get(m, "tab:gray")) for m in methods]
+    figure.legend(handles, methods, loc="upper right", fontsize=8, ncol=len(methods))
+    if title:
+        figure.suptitle(title, fontsize=10, x=0.02, ha="left")
+    figure.tight_layout(rect=(0, 0, 1, 0.95))
+    if path is not None:
+        figure.savefig(path, dpi=110)
+    return figure

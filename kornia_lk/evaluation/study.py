@@ -2,10 +2,7 @@
 
 from __future__ import annotations
 
-import json
 import math
-import os
-import tempfile
 import time
 from collections.abc import Callable, Mapping, Sequence
 from itertools import product
@@ -16,9 +13,12 @@ import torch
 from torch import Tensor
 
 from kornia_lk.evaluation.basin import ConvergenceBasin, convergence_basin
+from kornia_lk.io import write_json_atomic
 from kornia_lk.lk import LucasKanade
 from kornia_lk.pyramids import CroppedPyramid, make_pyramid
 from kornia_lk.warps import Warp
+
+__all__ = ["basin_record", "basin_study", "blurred_pairs", "study_pyramids"]
 
 
 def study_pyramids(names: Sequence[str], weights: str | None = "hed", crop: int = 0) -> dict[str, Callable]:
@@ -50,27 +50,9 @@ def blurred_pairs(frames: dict[str, Tensor], sigma: float) -> list[tuple[str, st
     return pairs
 
 
-__all__ = ["basin_record", "basin_study", "blurred_pairs", "study_pyramids", "write_json_atomic"]
-
-
-def write_json_atomic(path: str | Path, document: Any) -> None:
-    """Write JSON to ``path`` through a temporary file and a rename, so an interrupted run leaves no half file."""
-    path = Path(path)
-    handle, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(handle, "w") as stream:
-            json.dump(document, stream, indent=1)
-            stream.write("\n")
-        os.replace(temporary, path)
-    except BaseException:
-        Path(temporary).unlink(missing_ok=True)
-        raise
-
-
 def _entries(basin: ConvergenceBasin) -> list:
     return [
         {
-            "level": index + 1,
             "name": basin.names[index],
             "stride": list(basin.strides[index]),
             "area": float(basin.area[index]),
@@ -82,10 +64,11 @@ def _entries(basin: ConvergenceBasin) -> list:
 
 
 def basin_record(basin: ConvergenceBasin) -> dict[str, Any]:
-    """The JSON form of a basin: ``levels`` (``level`` 1 is the finest) and ``whole``.
+    """The JSON form of a basin: ``levels`` (the levels that ran alone, finest first) and ``whole``.
 
-    Each entry holds ``level``, ``name``, ``stride``, ``area`` (fraction of grid points that converged),
-    ``success`` (the 2-D boolean grid, rows along the first axis) and ``mean_iterations`` (per start).
+    Each entry of ``levels`` holds ``name`` (the level's name), ``stride``, ``area`` (fraction of grid points that
+    converged), ``success`` (the 2-D boolean grid, rows along the first axis) and ``mean_iterations`` (per start);
+    ``whole`` holds ``area``, ``success`` and ``mean_iterations`` of the coarse-to-fine schedule.
     """
     record: dict[str, Any] = {
         "levels": _entries(basin),
@@ -116,9 +99,10 @@ def basin_study(
     """Convergence basins of ordered pairs of ``frames`` (template, reference) for every pyramid.
 
     The JSON document ``out/basins.json`` is rewritten atomically after every pair and method, so an interrupted
-    study keeps what it finished and never leaves a half-written file. It also records, per method, the seconds
-    spent extracting features and running the basins (``timing``: wall-clock ``*_s`` and this process's CPU time
-    ``*_cpu_s``, all threads, which other jobs on a shared machine inflate less).
+    study keeps what it finished and never leaves a half-written file. Its ``settings`` hold the basin options, the
+    given ``settings``, the warp's name and ``size``, the frames' ``[height, width]``. It also records, per method,
+    the seconds spent extracting features and running the basins (``timing``: wall-clock ``*_s`` and this process's
+    CPU time ``*_cpu_s``, all threads, which other jobs on a shared machine inflate less).
 
     Args:
         frames: name -> ``(1, 3, H, W)`` image in ``[0, 1]``, all the same size.
@@ -129,8 +113,9 @@ def basin_study(
         progress: called with a label before each pair and method.
         pairs: ``(template, reference)`` names; default every ordered pair, a frame with itself included (its basin
             is the control: only the warp differs).
-        settings: further settings to record in the document (e.g. ``size``, ``fov``).
-        **basin_options: :func:`~kornia_lk.evaluation.convergence_basin` options (``values``, ``range``, ``n``,
+        settings: further settings to record in the document (e.g. ``fov``); numbers, strings and ``None`` are
+            recorded as they are, other values as their ``str``.
+        **basin_options: :func:`~kornia_lk.evaluation.convergence_basin` options (``values``, ``extent``, ``n``,
             ``iterations``, ``threshold``, ``axes``, ...).
 
     Returns:
@@ -142,13 +127,17 @@ def basin_study(
     missing = sorted({name for pair in pairs for name in pair} - set(frames))
     if missing or not pairs:
         raise ValueError(f"pairs must name frames of `frames`; unknown: {missing or 'no pairs given'}")
+    sizes = sorted({tuple(image.shape[-2:]) for image in frames.values()})
+    if len(sizes) != 1:
+        raise ValueError(f"frames must all be of one size, got (height, width) {sizes}")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     settings = {
         key: (value if isinstance(value, (int, float, str)) or value is None else str(value))
         for key, value in {**basin_options, **(settings or {})}.items()
     }
-    document: dict[str, Any] = {"settings": {**settings, "warp": warp.name}, "pairs": {}, "timing": {}}
+    settings |= {"warp": warp.name, "size": list(sizes[0])}
+    document: dict[str, Any] = {"settings": settings, "pairs": {}, "timing": {}}
     with torch.no_grad():
         for method, pyramid in pyramids.items():
             lk = LucasKanade(warp, pyramid=pyramid)
