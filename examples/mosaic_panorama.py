@@ -6,7 +6,7 @@ side of the best), and the candidate with the highest sum of the qualities of it
 tracker's normalised cross-correlation of image gradients after the warp, which drops when the rotation warp
 ``K R K^-1`` does not fit the images, as it does with a wrong ``K``; the first frame counts 1). A field of view is an
 angle, so it does not depend on the image scale: the Adobe sequences (gray, downscaled 0.25x, see their
-``NOTE_SCALE.txt``) need no correction, and the weir photographs are downscaled to ``--max-side`` pixels first.
+``NOTE_SCALE.txt``) need no correction, and the weir photographs are downscaled to ``--max-size`` pixels first.
 
 Every tracked frame of the winning run is projected onto an equirectangular panorama and feather-blended
 (:func:`kornia_lk.mosaic.render_panorama`). Writes ``OUT/<name>.png`` (``<name>_vgg16.png`` with ``--pyramid vgg16``)
@@ -14,31 +14,28 @@ and ``OUT/<name>_poses.json`` (the field-of-view search, ``K``, and per frame th
 keyframe and tracked flags, cost and quality), and prints a table.
 
 Run: ``python examples/mosaic_panorama.py [--sequences halfdome,goldengate,weir] [--pyramid rgb|vgg16]
-[--fovs 30,40,50,60,70,80] [--refine 5] [--fov DEG] [--max-side 480] [--keyframe-overlap 0.9] [--out out/mosaic]
+[--fovs 30,40,50,60,70,80] [--refine 5] [--fov DEG] [--max-size 480] [--keyframe-overlap 0.9] [--out out/mosaic]
 [--threads N]``.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 import time
 from pathlib import Path
 from typing import Any, NamedTuple
 
-import numpy as np
 import torch
-import torch.nn.functional as F
-from PIL import Image
 from torch import Tensor
 from tqdm import tqdm
 
-from kornia_lk.io import load_image
-from kornia_lk.mosaic import RotationTracker, TrackedFrame, render_panorama
-from kornia_lk.mosaic.command import DEFAULT_VGG_LEVELS, frame_size
+from kornia_lk.io import load_image, save_image, write_json_atomic
+from kornia_lk.mosaic import RotationTracker, TrackedFrame, TrackerConfig, render_panorama
+from kornia_lk.mosaic.tracker import TRACKER_VGG16_LEVELS
 from kornia_lk.pyramids import VGG16Pyramid
+from kornia_lk.pyramids.resize import fit_size, resize_images
 
 __all__ = ["SEQUENCES", "FovTrial", "Sequence", "load_frames", "main", "search_fov", "track"]
 
@@ -47,7 +44,7 @@ PANORAMAS = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "pa
 
 class Sequence(NamedTuple):
     """An image sequence under ``../shared/data/panoramas``: folder, file pattern (sorted order), whether its
-    frames are large (downscaled to ``--max-side``) and what it is."""
+    frames are large (downscaled to ``--max-size``) and what it is."""
 
     folder: str
     pattern: str
@@ -88,25 +85,27 @@ class FovTrial(NamedTuple):
         return sum(frame.quality if index else 1.0 for index, frame in enumerate(self.frames) if frame.tracked)
 
 
-def load_frames(sequence: Sequence, max_side: int | None) -> tuple[list[Path], Tensor]:
-    """The sequence's files and frames ``(N, 3, H, W)`` (gray read as RGB), downscaled to ``max_side``."""
+def load_frames(sequence: Sequence, max_size: int | None) -> tuple[list[Path], Tensor]:
+    """The sequence's files and frames ``(N, 3, H, W)`` (gray read as RGB), downscaled so that the longer side is
+    at most ``max_size`` pixels (:func:`~kornia_lk.pyramids.resize.fit_size`)."""
     paths = sorted((PANORAMAS / sequence.folder).glob(sequence.pattern))
     frames = torch.cat([load_image(path) for path in paths])
-    size = frame_size(*frames.shape[-2:], max_side)
+    size = fit_size(*frames.shape[-2:], max_size)
     if size != tuple(frames.shape[-2:]):
-        frames = F.interpolate(frames, size=size, mode="bilinear", align_corners=False, antialias=True).clamp(0, 1)
+        frames = resize_images(frames, size).clamp(0, 1)
     return paths, frames
 
 
 def _pyramid(name: str) -> str | torch.nn.Module:
     if name == "vgg16":
-        return VGG16Pyramid(levels=DEFAULT_VGG_LEVELS.split(","), weights="hed")
+        return VGG16Pyramid(levels=list(TRACKER_VGG16_LEVELS), weights="hed")
     return name
 
 
 def track(frames: Tensor, fov: float, args: argparse.Namespace, label: str) -> FovTrial:
     """Track ``frames`` with a fresh tracker at horizontal field of view ``fov`` degrees."""
-    tracker = RotationTracker(pyramid=_pyramid(args.pyramid), fov=fov, keyframe_overlap=args.keyframe_overlap)
+    config = TrackerConfig(fov=fov, keyframe_overlap=args.keyframe_overlap)
+    tracker = RotationTracker(pyramid=_pyramid(args.pyramid), config=config)
     start = time.perf_counter()
     results = tracker.track_sequence(list(frames[:, None]), progress=False)
     tqdm.write(
@@ -127,11 +126,6 @@ def search_fov(frames: Tensor, args: argparse.Namespace, label: str) -> list[Fov
         extra = [fov for fov in (best.fov - refine, best.fov + refine) if 0 < fov < 180 and fov not in tried]
         trials += [track(frames, fov, args, label) for fov in extra]
     return sorted(trials, key=lambda trial: trial.score, reverse=True)
-
-
-def _save_png(path: Path, image: Tensor) -> None:
-    array = (image.clamp(0, 1).permute(1, 2, 0).cpu().double().numpy() * 255.0).round().astype(np.uint8)
-    Image.fromarray(array).save(path)
 
 
 def _poses(paths: list[Path], trials: list[FovTrial], pyramid: str) -> dict[str, Any]:
@@ -161,7 +155,7 @@ def _poses(paths: list[Path], trials: list[FovTrial], pyramid: str) -> dict[str,
 def build(name: str, args: argparse.Namespace) -> dict[str, Any]:
     """Search the field of view of one sequence, render its panorama and write the files; returns a table row."""
     sequence = SEQUENCES[name]
-    paths, frames = load_frames(sequence, args.max_side if sequence.large else None)
+    paths, frames = load_frames(sequence, args.max_size if sequence.large else None)
     trials = search_fov(frames, args, name)
     best = trials[0]
     chosen = [i for i, frame in enumerate(best.frames) if frame.tracked]
@@ -170,8 +164,8 @@ def build(name: str, args: argparse.Namespace) -> dict[str, Any]:
         panorama = render_panorama(frames[chosen], rotations.to(frames), best.tracker.K.to(frames))
     suffix = "" if args.pyramid == "rgb" else f"_{args.pyramid}"
     image_path, poses_path = args.out / f"{name}{suffix}.png", args.out / f"{name}{suffix}_poses.json"
-    _save_png(image_path, panorama.image)
-    poses_path.write_text(json.dumps(_poses(paths, trials, args.pyramid), indent=1) + "\n")
+    save_image(image_path, panorama.image)
+    write_json_atomic(poses_path, _poses(paths, trials, args.pyramid))
     return {
         "sequence": name,
         "frames": len(best.frames),
@@ -223,12 +217,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--fovs", type=_floats, default=_floats("30,40,50,60,70,80"), help="candidate fovs")
     parser.add_argument("--refine", type=float, default=5.0, help="also try the best fov +- this (default: 5)")
     parser.add_argument("--fov", type=float, default=None, help="use this fov, no search")
-    parser.add_argument("--max-side", type=int, default=480, help="longest side of the weir photographs")
+    parser.add_argument("--max-size", type=int, default=480, help="longest side of the weir photographs (default: 480)")
     parser.add_argument(
         "--keyframe-overlap",
         type=float,
         default=0.9,
-        help="RotationTracker keyframe_overlap (default: 0.9, every photograph of a sparse set becomes a keyframe)",
+        help="TrackerConfig keyframe_overlap (default: 0.9, every photograph of a sparse set becomes a keyframe)",
     )
     parser.add_argument("--out", type=Path, default=Path("out/mosaic"), help="output folder (default: out/mosaic)")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")

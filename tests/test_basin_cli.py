@@ -29,8 +29,8 @@ def _basin_argv(frames, out, *extra):
         *frames,
         "--pyramids",
         "rgb",
-        "--size",
-        "48",
+        "--max-size",
+        "48x48",
         "--grid",
         "3",
         "--range",
@@ -49,9 +49,9 @@ def test_identical_frames_have_a_full_basin(twin_frames, tmp_path, capsys):
     document = json.loads((out / "basins.json").read_text())
     assert set(document["pairs"]) == {"first->second", "second->first", "first->first", "second->second"}
     record = document["pairs"]["first->second"]["rgb"]
-    assert [entry["level"] for entry in record["levels"]] == list(range(1, len(record["levels"]) + 1))
+    assert [entry["name"] for entry in record["levels"]] == [f"level{i}" for i in range(len(record["levels"]))]
     for entry in record["levels"]:
-        assert {"level", "stride", "area", "success"} <= set(entry)
+        assert {"name", "stride", "area", "success"} <= set(entry)
         assert len(entry["success"]) == 3 and all(len(row) == 3 for row in entry["success"])
     assert record["whole"]["area"] == 1.0
     assert all(entry["area"] == 1.0 for entry in record["levels"])

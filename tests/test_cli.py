@@ -226,7 +226,7 @@ BAD_CASES = [
     (["align", G1, G2, "--levels", "relu3_3"], "--levels"),
     (["align", G1, G2, "--pyramid", "vgg16", "--levels", "relu9_9"], "levels"),
     (["align", G1, G2, "--pyramid", "vgg16", "--weights", "nowhere.pt"], "--weights"),
-    (["align", G1, G2, "--pyramid", "vgg16", "--normalize"], "--normalize"),
+    (["align", G1, G2, "--pyramid", "vgg16", "--normalize", "std"], "--normalize"),
     (["align", G1, G2, "--damping", "-1"], "--damping"),
     (["align", G1, G2, "--damping", "nan"], "--damping"),
     (["align", G1, G2, "--warp", "perspective"], "--warp"),

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 from pathlib import Path
@@ -13,10 +12,9 @@ import torch
 from helpers import bundled_image
 from PIL import Image
 
-import kornia_lk.cli as cli
 import kornia_lk.mosaic as mosaic
+from kornia_lk.cli import main
 from kornia_lk.mosaic import pan_tilt_rotation, render_rotation_sequence
-from kornia_lk.mosaic.command import add_mosaic_parser
 from kornia_lk.warps import intrinsics_from_fov
 
 #: The sequence: frames of this size and field of view, panning and tilting in front of graf1.jpg.
@@ -34,25 +32,6 @@ FRAME_KEYS = {
     "quality",
     "strong",
 }
-
-
-def _subcommands(parser: argparse.ArgumentParser) -> set[str]:
-    actions = [action for action in parser._actions if isinstance(action, argparse._SubParsersAction)]
-    return set(actions[0].choices) if actions else set()
-
-
-@pytest.fixture
-def main(monkeypatch):
-    """``kornia_lk.cli.main`` with ``mosaic`` registered: as it is once ``build_parser`` adds it, else added here."""
-    if "mosaic" not in _subcommands(cli.build_parser()):
-        add_basin = cli._add_basin_parser
-
-        def add_basin_and_mosaic(subparsers: argparse._SubParsersAction) -> None:
-            add_basin(subparsers)
-            add_mosaic_parser(subparsers)
-
-        monkeypatch.setattr(cli, "_add_basin_parser", add_basin_and_mosaic)
-    return cli.main
 
 
 def _save(path: Path, image: torch.Tensor) -> str:
@@ -85,7 +64,7 @@ def sequence(tmp_path_factory) -> dict:
     return {"paths": paths, "truth": truth, "K": K.double(), "folder": folder}
 
 
-def test_mosaic_writes_panorama_and_poses(main, sequence, tmp_path, capsys):
+def test_mosaic_writes_panorama_and_poses(sequence, tmp_path, capsys):
     pano, poses = tmp_path / "pano.png", tmp_path / "poses.json"
     argv = ["mosaic", *sequence["paths"], "--fov", str(FOV), "--out", str(pano), "--poses", str(poses)]
     assert main(argv) == 0
@@ -111,11 +90,11 @@ def test_mosaic_writes_panorama_and_poses(main, sequence, tmp_path, capsys):
     assert not list(tmp_path.glob(".*.tmp"))
 
 
-def test_intrinsics_file_with_downscaling(main, sequence, tmp_path):
+def test_intrinsics_file_with_downscaling(sequence, tmp_path):
     K_file = tmp_path / "K.txt"
     np.savetxt(K_file, sequence["K"].numpy())
     pano, poses = tmp_path / "pano.jpg", tmp_path / "poses.json"
-    argv = ["mosaic", *sequence["paths"][:4], "--K", str(K_file), "--size", "64", "--out", str(pano)]
+    argv = ["mosaic", *sequence["paths"][:4], "--K", str(K_file), "--max-size", "64", "--out", str(pano)]
     assert main([*argv, "--poses", str(poses), "--keyframes-only", "--pano-width", "150"]) == 0
     document = json.loads(poses.read_text())
     assert document["size"] == [64, 64] and document["input_size"] == list(SIZE)
@@ -128,7 +107,7 @@ def test_intrinsics_file_with_downscaling(main, sequence, tmp_path):
     assert max(errors) < 0.3, f"rotation errors (degrees) at 64x64: {[round(e, 3) for e in errors]}"
 
 
-def test_interrupt_keeps_the_frames_tracked(main, sequence, tmp_path, monkeypatch, capsys):
+def test_interrupt_keeps_the_frames_tracked(sequence, tmp_path, monkeypatch, capsys):
     real, calls = mosaic.RotationTracker.track, []
 
     def interrupt_third(self, frame):
@@ -176,7 +155,7 @@ def bad_inputs(sequence) -> dict:
         (["{frame}", "--fov", "40", "--pyramid", "vgg16", "--weights", "missing.pt"], "--weights"),
     ],
 )
-def test_bad_input_is_one_line_and_exit_2(main, bad_inputs, extra, word, tmp_path, monkeypatch, capsys):
+def test_bad_input_is_one_line_and_exit_2(bad_inputs, extra, word, tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
     argv = ["mosaic", *(item.format(**bad_inputs) for item in extra), "--out", "pano.png"]
     assert main(argv) == 2
@@ -186,7 +165,7 @@ def test_bad_input_is_one_line_and_exit_2(main, bad_inputs, extra, word, tmp_pat
 
 
 @pytest.mark.parametrize(("out", "word"), [("no_dir/pano.png", "does not exist"), ("pano.xyz", "extension")])
-def test_bad_output_path(main, bad_inputs, out, word, tmp_path, monkeypatch, capsys):
+def test_bad_output_path(bad_inputs, out, word, tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
     assert main(["mosaic", bad_inputs["frame"], "--fov", "40", "--out", out]) == 2
     err = capsys.readouterr().err.strip().splitlines()

@@ -1,0 +1,63 @@
+"""Command line interface: ``kornia-lk {align,basin,mosaic} ... [options]``.
+
+Each subcommand is one module of this package with ``add_parser(subparsers)`` and ``run(args) -> int``
+(:mod:`~kornia_lk.cli.align`, :mod:`~kornia_lk.cli.basin`, :mod:`~kornia_lk.cli.mosaic`); what they share is in
+:mod:`~kornia_lk.cli.common`. User errors (missing or unreadable files, bad option values, images of different
+sizes, an unavailable device) print a single line ``kornia-lk: error: ...`` to stderr and exit with status 2.
+Nothing in the library imports this package.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from kornia_lk import __version__
+from kornia_lk.cli import align, basin, mosaic
+from kornia_lk.cli.common import EXIT_USAGE, PROG, CliError, Parser
+
+__all__ = ["CliError", "build_parser", "main"]
+
+#: The subcommands, in the order ``--help`` lists them.
+COMMANDS = (align, basin, mosaic)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``kornia-lk`` argument parser with one subparser per subcommand."""
+    parser = Parser(prog=PROG, description="Robust dense image alignment (inverse-compositional Lucas-Kanade).")
+    parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
+    subparsers = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    for command in COMMANDS:
+        command.add_parser(subparsers)
+    return parser
+
+
+def _error(message: str) -> int:
+    print(f"{PROG}: error: {' '.join(str(message).split())}", file=sys.stderr)
+    return EXIT_USAGE
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the command line.
+
+    Args:
+        argv: arguments without the program name (default: ``sys.argv[1:]``).
+
+    Returns:
+        Exit status: 0 on success, 2 on a user error (reported as one line on stderr), 130 when interrupted.
+    """
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+    except CliError as error:
+        return _error(str(error))
+    except SystemExit as done:  # --help, --version
+        return done.code if isinstance(done.code, int) else 0
+    try:
+        return args.handler(args)
+    except (CliError, FileNotFoundError, ValueError) as error:
+        return _error(str(error))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,225 @@
+"""``kornia-lk align TEMPLATE REFERENCE``: align one image pair and print (``--json``: write) the result."""
+
+from __future__ import annotations
+
+import argparse
+import time
+from collections.abc import Sequence
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from kornia_lk import align
+from kornia_lk.cli.common import (
+    CliError,
+    add_command,
+    check_device,
+    check_writable,
+    device_option,
+    field_of_view,
+    finite_or_none,
+    int_at_least,
+    intrinsics,
+    max_size,
+    positive_float,
+    read_image,
+    read_matrix,
+    synchronize,
+    write_json,
+)
+from kornia_lk.cli.features import add_feature_options, make_pyramid
+from kornia_lk.result import AlignmentResult
+from kornia_lk.robust import ROBUST_NAMES
+from kornia_lk.solver import Status
+from kornia_lk.warps import WARP_NAMES, Rotation
+
+__all__ = ["add_parser", "run"]
+
+
+def add_parser(subparsers: argparse._SubParsersAction) -> None:
+    """Register the ``align`` subcommand on the ``kornia-lk`` subparsers."""
+    parser = add_command(
+        subparsers,
+        "align",
+        help="align a reference image to a template image",
+        description=(
+            "Align REFERENCE to TEMPLATE with coarse-to-fine inverse-compositional Lucas-Kanade and print the "
+            "template -> reference pixel matrix (x_r ~ M x_t)."
+        ),
+    )
+    parser.add_argument("template", metavar="TEMPLATE", help="template image file (RGB, any format Pillow reads)")
+    parser.add_argument("reference", metavar="REFERENCE", help="reference image file, same size as the template")
+    parser.add_argument("--warp", choices=WARP_NAMES, default="homography", help="warp model")
+    add_feature_options(
+        parser,
+        "features: Gaussian image pyramid (rgb, gray), VGG-16 conv layers (vgg16) or dense SIFT (sift)",
+    )
+    parser.add_argument(
+        "--init",
+        metavar="FILE",
+        help=(
+            "initial warp: a 3x3 text matrix mapping template to reference pixels; for --warp rotation a 3x3 "
+            "rotation matrix R or an axis-angle 3-vector (radians) instead (default: identity)"
+        ),
+    )
+    group = parser.add_mutually_exclusive_group()
+    group.add_argument(
+        "--fov",
+        metavar="DEG",
+        type=field_of_view,
+        help="horizontal field of view in degrees, principal point at the image centre (--warp rotation)",
+    )
+    group.add_argument(
+        "--K", metavar="FILE", dest="intrinsics", help="3x3 intrinsics in the input images' pixels (--warp rotation)"
+    )
+    parser.add_argument("--robust", choices=ROBUST_NAMES, default="l2", help="robust loss for IRLS")
+    parser.add_argument(
+        "--max-size",
+        metavar="N|HxW",
+        type=max_size(8),
+        help="align on downscaled images: N keeps the aspect with the longer side at most N pixels (never up), "
+        "HxW resizes to exactly that; the result is in the input images' pixels (default: off)",
+    )
+    parser.add_argument("--iterations", metavar="N", type=int_at_least(0), default=50, help="iterations per level")
+    parser.add_argument(
+        "--damping",
+        metavar="LAMBDA",
+        type=positive_float,
+        help="initial Levenberg-Marquardt lambda (default: plain Gauss-Newton)",
+    )
+    parser.add_argument("--json", metavar="FILE", help="also write the result as JSON to FILE")
+    parser.add_argument("--device", type=device_option, default="cpu", help="'cpu', 'cuda' or 'cuda:N'")
+    parser.set_defaults(handler=run)
+
+
+def _intrinsics(args: argparse.Namespace, height: int, width: int) -> Tensor | None:
+    """``K`` ``(3, 3)`` float64 for a rotation from ``--K`` or ``--fov``, else ``None``."""
+    if args.warp != "rotation":
+        if args.fov is not None or args.intrinsics is not None:
+            raise CliError(f"--fov and --K only apply to --warp rotation, not --warp {args.warp}")
+        return None
+    if args.fov is None and args.intrinsics is None:
+        raise CliError("--warp rotation needs intrinsics: pass --fov DEG or --K FILE")
+    return intrinsics(args, (height, width))
+
+
+def _initial_warp(args: argparse.Namespace, K: Tensor | None) -> Tensor | None:
+    """``--init`` as ``(1, 3, 3)`` pixel matrices, or ``(1, 3)`` axis-angle for a rotation; ``None`` if absent."""
+    if args.init is None:
+        return None
+    if args.warp != "rotation":
+        matrix = read_matrix(args.init, ((3, 3),), "--init")
+        determinant, size = abs(float(torch.det(matrix))), float(matrix.abs().max())
+        if determinant == 0.0 or determinant < 1e-12 * size**3:
+            raise CliError(f"--init {args.init}: the matrix is singular")
+        if args.warp == "homography" and abs(float(matrix[2, 2])) < 1e-12:
+            raise CliError(f"--init {args.init}: a homography needs a non-zero bottom-right entry")
+        return matrix[None]
+    values = read_matrix(args.init, ((3, 3), (3,)), "--init")
+    if values.shape == (3,):
+        return values[None]
+    orthogonality = float((values.T @ values - torch.eye(3, dtype=values.dtype)).abs().max())
+    if orthogonality > 1e-3 or float(torch.det(values)) <= 0:
+        raise CliError(
+            f"--init {args.init}: for --warp rotation the 3x3 matrix must be a rotation matrix R "
+            f"(R^T R = I, det R = +1; off by {orthogonality:.2g}), not a pixel matrix"
+        )
+    return Rotation(K if K is not None else torch.eye(3, dtype=values.dtype)).from_rotation_matrix(values[None])
+
+
+def _report(result: AlignmentResult, seconds: float, K: Tensor | None) -> dict[str, Any]:
+    """The JSON document of a batch-1 result."""
+    report: dict[str, Any] = {
+        "matrix": result.matrix[0].double().cpu().tolist(),
+        "params": result.params[0].double().cpu().tolist(),
+        "converged": bool(result.converged[0]),
+        "final_status": Status(int(result.final_status[0])).name,
+        "cost": finite_or_none(float(result.cost[0])),
+        "iterations": [int(n) for n in result.iterations[0]],
+        "status": [Status(int(code)).name for code in result.status[0]],
+        "overlap": float(result.overlap[0]),
+        "seconds": seconds,
+    }
+    if isinstance(result.warp, Rotation):
+        report["rotation"] = result.warp.rotation_matrix(result.params)[0].double().cpu().tolist()
+        report["axis_angle"] = report["params"]
+        report["K"] = K.double().cpu().tolist() if K is not None else None
+    return report
+
+
+def _format_matrix(matrix: Sequence[Sequence[float]], indent: str = "  ") -> str:
+    return "\n".join(indent + " ".join(f"{value:13.6e}" for value in row) for row in matrix)
+
+
+def _summary(args: argparse.Namespace, report: dict[str, Any], height: int, width: int) -> str:
+    cost = "n/a" if report["cost"] is None else f"{report['cost']:.6g}"
+    lines = [
+        f"{args.warp} alignment of {args.reference} to {args.template} ({width}x{height} px, {args.pyramid} pyramid)",
+        f"converged: {'yes' if report['converged'] else 'no'}   cost: {cost}   time: {report['seconds']:.3f} s",
+        f"iterations per level (finest first): {' '.join(map(str, report['iterations']))}",
+        f"status per level (finest first): {' '.join(name.lower() for name in report['status'])}",
+        "matrix (template -> reference pixels):",
+        _format_matrix(report["matrix"]),
+    ]
+    if "axis_angle" in report:
+        lines.append("axis-angle (rad): " + " ".join(f"{value:.6g}" for value in report["axis_angle"]))
+        lines.append("rotation R:")
+        lines.append(_format_matrix(report["rotation"]))
+    return "\n".join(lines)
+
+
+def run(args: argparse.Namespace) -> int:
+    """The ``align`` subcommand: align, print a summary, optionally write JSON.
+
+    Args:
+        args: parsed options of the ``align`` subparser.
+
+    Returns:
+        Exit status 0 (non-convergence is reported, not an error).
+
+    Raises:
+        CliError, FileNotFoundError, ValueError: user errors, reported by :func:`kornia_lk.cli.main`.
+    """
+    device = check_device(args.device)
+    check_writable(args.json, "--json")
+    template = read_image(args.template, "TEMPLATE")
+    reference = read_image(args.reference, "REFERENCE")
+    if template.shape[-2:] != reference.shape[-2:]:
+        (th, tw), (rh, rw) = template.shape[-2:], reference.shape[-2:]
+        raise CliError(
+            f"template and reference must have the same size, got {tw}x{th} ({args.template}) and "
+            f"{rw}x{rh} ({args.reference})"
+        )
+    height, width = template.shape[-2:]
+    K = _intrinsics(args, height, width)
+    init = _initial_warp(args, K)
+
+    pyramid = make_pyramid(args)
+    template, reference = template.to(device), reference.to(device)
+    if init is not None:
+        init = init.to(device=device, dtype=template.dtype)
+    K_device = K.to(device=device, dtype=template.dtype) if K is not None else None
+
+    synchronize(device)
+    start = time.perf_counter()
+    result = align(
+        template,
+        reference,
+        warp=args.warp,
+        pyramid=pyramid,
+        init=init,
+        K=K_device,
+        max_size=args.max_size,
+        iterations=args.iterations,
+        damping=args.damping,
+        robust=args.robust,
+        detach=True,
+    )
+    synchronize(device)
+    seconds = time.perf_counter() - start
+
+    report = _report(result, seconds, K)
+    print(_summary(args, report, height, width))
+    write_json(args.json, report, "--json")
+    return 0

@@ -1,0 +1,204 @@
+"""``kornia-lk basin FRAMES... --out DIR``: convergence basins of every ordered frame pair, per pyramid and level."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from kornia_lk.cli.common import (
+    CliError,
+    add_command,
+    field_of_view,
+    int_at_least,
+    max_size,
+    positive_float,
+    read_image,
+)
+from kornia_lk.pyramids import PYRAMID_NAMES
+from kornia_lk.pyramids.resize import fit_size, resize_images
+from kornia_lk.warps import Rotation, intrinsics_from_fov
+
+__all__ = ["add_parser", "run"]
+
+
+def _stall(text: str) -> float | None:
+    if text.strip().lower() == "none":
+        return None
+    return positive_float(text)
+
+
+def add_parser(subparsers: argparse._SubParsersAction) -> None:
+    """Register the ``basin`` subcommand on the ``kornia-lk`` subparsers."""
+    parser = add_command(
+        subparsers,
+        "basin",
+        help="convergence basins of every ordered frame pair, per pyramid level and coarse to fine",
+        description=(
+            "Run Lucas-Kanade from every point of a pan/tilt grid of rotations around the identity (a static "
+            "camera) for every ordered pair of FRAMES and every pyramid, per level and over the whole schedule; "
+            "write DIR/basins.json (rewritten atomically after each pair) and the chart DIR/basins.png."
+        ),
+    )
+    parser.add_argument("frames", metavar="FRAMES", nargs="+", help="image files of one static scene")
+    parser.add_argument("--pyramids", default="rgb,sift,vgg16", help="comma-separated pyramids")
+    parser.add_argument("--warp", choices=("rotation",), default="rotation", help="warp model")
+    parser.add_argument("--fov", metavar="DEG", type=field_of_view, default=60.0, help="horizontal field of view")
+    parser.add_argument(
+        "--max-size",
+        metavar="N|HxW",
+        type=max_size(16),
+        default="224x224",
+        help="resize the frames: HxW to exactly that size, N so that the longer side is at most N (aspect kept, "
+        "never up; the frames must then come out of one size)",
+    )
+    parser.add_argument("--grid", metavar="N", type=int_at_least(1), default=11, help="grid points per axis")
+    parser.add_argument(
+        "--range", metavar="RAD", dest="extent", type=positive_float, default=0.2, help="grid half-width (rad)"
+    )
+    parser.add_argument("--iterations", metavar="N", type=int_at_least(1), default=1000, help="iterations per level")
+    parser.add_argument("--threshold", metavar="RAD", type=positive_float, default=0.07, help="success threshold (rad)")
+    parser.add_argument(
+        "--stall",
+        metavar="F",
+        type=_stall,
+        default="0.5",
+        help="stop a start that creeps slower than F grid widths per iteration cap ('none': off)",
+    )
+    parser.add_argument(
+        "--crop",
+        metavar="N",
+        type=int_at_least(0),
+        default=0,
+        help="vgg16: drop N pixels of zero-padding border from every level of at least 16 pixels",
+    )
+    parser.add_argument(
+        "--pairs",
+        choices=("all", "distinct"),
+        default="all",
+        help="all ordered pairs, a frame with itself included, or only pairs of different frames",
+    )
+    parser.add_argument(
+        "--blur",
+        metavar="SIGMA",
+        type=positive_float,
+        default=None,
+        help="instead: each frame against a copy blurred by a Gaussian of SIGMA pixels, both ways (default: off)",
+    )
+    parser.add_argument("--weights", default="hed", help="VGG-16 weights: hed, imagenet, none or a file")
+    parser.add_argument("--out", metavar="DIR", required=True, help="output folder")
+    parser.set_defaults(handler=run)
+
+
+def _frames(args: argparse.Namespace) -> dict[str, Tensor]:
+    """The frames by file stem, resized to ``--max-size``, all of one size."""
+    frames: dict[str, Tensor] = {}
+    for path in args.frames:
+        image = read_image(path, "FRAMES")
+        size = fit_size(*image.shape[-2:], args.max_size)
+        frames[Path(path).stem] = resize_images(image, size).clamp(0, 1)
+    if len(frames) < len(args.frames):
+        raise CliError("FRAMES: two frames share a file name; give distinct files")
+    sizes = {tuple(image.shape[-2:]) for image in frames.values()}
+    if len(sizes) > 1:
+        listed = ", ".join(f"{w}x{h}" for h, w in sorted(sizes))
+        raise CliError(
+            f"FRAMES: --max-size {args.max_size} gives frames of different sizes ({listed}, width x height); "
+            "give --max-size HxW"
+        )
+    return frames
+
+
+def _pairs(frames: dict[str, Tensor], args: argparse.Namespace) -> list[tuple[str, str]]:
+    """The ordered (template, reference) pairs of a basin study; ``--blur`` adds the blurred copies to ``frames``."""
+    from kornia_lk.evaluation import blurred_pairs
+
+    if args.blur is not None:
+        return blurred_pairs(frames, args.blur)
+    return [(t, r) for t in frames for r in frames if args.pairs == "all" or t != r]
+
+
+def _save_figures(document: dict[str, Any], out: Path) -> None:
+    """The study's figure: per pair, per level, one bar per method."""
+    import matplotlib.pyplot as plt
+
+    from kornia_lk.evaluation import plot_basin_study
+
+    plt.close(plot_basin_study(document, out / "basins.png"))
+
+
+def _table(document: dict[str, Any]) -> str:
+    lines = []
+    for pair, methods in document["pairs"].items():
+        for method, record in methods.items():
+            areas = " ".join(f"{entry['area']:.2f}" for entry in record["levels"])
+            whole = record.get("whole", {}).get("area", float("nan"))
+            lines.append(f"{pair:<40} {method:<6} levels (finest first): {areas}   whole: {whole:.2f}")
+    return "\n".join(lines)
+
+
+def run(args: argparse.Namespace) -> int:
+    """The ``basin`` subcommand: a basin study over every ordered pair of frames.
+
+    Returns:
+        Exit status: 0, or 130 when interrupted (Ctrl-C), ``DIR/basins.json`` then holding the pairs finished.
+    """
+    from tqdm import tqdm
+
+    from kornia_lk.evaluation import basin_study, study_pyramids
+
+    if len(args.frames) < (1 if args.blur else 2):
+        raise CliError("FRAMES: give at least two image files (or one with --blur)")
+    names = [item.strip() for item in args.pyramids.split(",") if item.strip()]
+    unknown = [name for name in names if name not in PYRAMID_NAMES]
+    if not names or unknown:
+        raise CliError(f"--pyramids {args.pyramids}: expected a comma-separated subset of {', '.join(PYRAMID_NAMES)}")
+    weights = None if args.weights == "none" else args.weights
+    frames = _frames(args)
+    height, width = next(iter(frames.values())).shape[-2:]
+    pairs = _pairs(frames, args)
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise CliError(f"--out {args.out}: exists and is not a directory")
+    warp = Rotation(intrinsics_from_fov(args.fov, height, width))
+    pyramids = study_pyramids(names, weights, crop=args.crop)
+    total = len(pyramids) * len(pairs)
+    bar = tqdm(total=total, desc="basins", unit="pair")
+
+    started = [0]
+
+    def step(label: str) -> None:  # called before each pair and method: the bar counts those finished
+        bar.n = started[0]
+        bar.set_postfix_str(label)
+        started[0] += 1
+
+    try:
+        document = basin_study(
+            frames,
+            pyramids,
+            warp,
+            torch.zeros(3),
+            out,
+            progress=step,
+            pairs=pairs,
+            settings={"fov": args.fov, "blur": args.blur, "crop": args.crop},
+            extent=args.extent,
+            n=args.grid,
+            iterations=args.iterations,
+            threshold=args.threshold,
+            stall=args.stall,
+        )
+    except KeyboardInterrupt:
+        bar.close()
+        print(f"interrupted: {out / 'basins.json'} holds the pairs finished so far", file=sys.stderr)
+        return 130
+    bar.n = total
+    bar.close()
+    _save_figures(document, out)
+    print(_table(document))
+    print(f"wrote {out / 'basins.json'}")
+    return 0

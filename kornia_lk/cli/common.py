@@ -1,0 +1,273 @@
+"""What every ``kornia-lk`` subcommand shares: one-line user errors, option types, inputs and outputs.
+
+A user error (a missing or unreadable file, a bad option value, an unavailable device, an output that cannot be
+written) is a :class:`CliError`; :func:`kornia_lk.cli.main` prints it as one line ``kornia-lk: error: ...`` on
+stderr and exits with :data:`EXIT_USAGE`. The parser's own errors raise it too (:class:`Parser`), so a bad option
+value reads the same as a bad file.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import warnings
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any, NoReturn
+
+import torch
+from torch import Tensor
+
+from kornia_lk.io import load_image, load_matrix, write_json_atomic
+from kornia_lk.warps import intrinsics_from_fov, scale_intrinsics
+
+__all__ = [
+    "EXIT_USAGE",
+    "PROG",
+    "CliError",
+    "HelpFormatter",
+    "Parser",
+    "add_command",
+    "check_device",
+    "check_image_output",
+    "check_writable",
+    "device_option",
+    "field_of_view",
+    "finite_or_none",
+    "fraction",
+    "image_size",
+    "int_at_least",
+    "intrinsics",
+    "max_size",
+    "positive_float",
+    "read_image",
+    "read_matrix",
+    "synchronize",
+    "write_json",
+]
+
+PROG = "kornia-lk"
+
+#: Exit status of every user error (the one argparse uses).
+EXIT_USAGE = 2
+
+
+class CliError(Exception):
+    """A user error: reported as one ``kornia-lk: error: ...`` line and exit status :data:`EXIT_USAGE`."""
+
+
+class Parser(argparse.ArgumentParser):
+    """An argument parser whose errors raise :class:`CliError` (one line, no usage block) instead of exiting."""
+
+    def error(self, message: str) -> NoReturn:
+        raise CliError(f"{message} (see '{self.prog} --help')")
+
+
+class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """``--help`` shows every option's default: ``(default: ...)`` is added unless the text states it already or
+    the default is ``None`` / ``False`` (those options say in words what their absence means)."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        if "(default" in text or action.default is None or action.default is False:
+            return text
+        return super()._get_help_string(action)
+
+
+def add_command(subparsers: argparse._SubParsersAction, name: str, **kwargs: Any) -> argparse.ArgumentParser:
+    """A subcommand's parser (a :class:`Parser`, defaults in its ``--help``)."""
+    return subparsers.add_parser(name, formatter_class=HelpFormatter, **kwargs)
+
+
+# -- option types ---------------------------------------------------------------------------------------------------
+def int_at_least(minimum: int) -> Callable[[str], int]:
+    """The option type of an integer ``>= minimum``."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+        if value < minimum:
+            raise argparse.ArgumentTypeError(f"must be >= {minimum}, got {value}")
+        return value
+
+    return parse
+
+
+def _number(text: str, what: str = "a number") -> float:
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}") from None
+
+
+def positive_float(text: str) -> float:
+    """The option type of a finite number ``> 0``."""
+    value = _number(text)
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text}")
+    return value
+
+
+def fraction(text: str) -> float:
+    """The option type of a number in ``(0, 1)``."""
+    value = _number(text, "a number in (0, 1)")
+    if not 0.0 < value < 1.0:
+        raise argparse.ArgumentTypeError(f"must be in (0, 1), got {text}")
+    return value
+
+
+def field_of_view(text: str) -> float:
+    """The option type of a horizontal field of view in degrees, in ``(0, 180)``."""
+    value = _number(text, "a number of degrees")
+    if not 0.0 < value < 180.0:
+        raise argparse.ArgumentTypeError(f"horizontal field of view must be in (0, 180) degrees, got {text}")
+    return value
+
+
+def device_option(text: str) -> torch.device:
+    """The option type of ``--device``: ``cpu``, ``cuda`` or ``cuda:N`` (availability: :func:`check_device`)."""
+    try:
+        device = torch.device(text)
+    except RuntimeError:
+        raise argparse.ArgumentTypeError(f"expected 'cpu', 'cuda' or 'cuda:N', got {text!r}") from None
+    if device.type not in ("cpu", "cuda"):
+        raise argparse.ArgumentTypeError(f"expected 'cpu', 'cuda' or 'cuda:N', got {text!r}")
+    return device
+
+
+def max_size(minimum: int) -> Callable[[str], int | tuple[int, int]]:
+    """The option type of ``--max-size``: ``N`` (an int: the longer side at most ``N``, aspect kept, never up) or
+    ``HxW`` (a ``(height, width)`` pair: exactly that size), every side ``>= minimum``; the value is the
+    ``max_size`` of :func:`kornia_lk.pyramids.resize.fit_size`.
+
+    Example:
+        >>> max_size(8)("480"), max_size(8)("224x224")
+        (480, (224, 224))
+    """
+
+    def parse(text: str) -> int | tuple[int, int]:
+        parts = text.strip().lower().split("x")
+        try:
+            values = [int(part) for part in parts]
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected N or HxW (e.g. 480 or 224x224), got {text!r}") from None
+        if len(values) not in (1, 2):
+            raise argparse.ArgumentTypeError(f"expected N or HxW (e.g. 480 or 224x224), got {text!r}")
+        if min(values) < minimum:
+            raise argparse.ArgumentTypeError(f"every side must be >= {minimum} pixels, got {text}")
+        return values[0] if len(values) == 1 else (values[0], values[1])
+
+    return parse
+
+
+# -- inputs ---------------------------------------------------------------------------------------------------------
+def read_matrix(path: str, shapes: tuple[tuple[int, ...], ...], what: str) -> Tensor:
+    """A text matrix (float64), errors prefixed by ``what``; numpy's warning on an empty file is silenced."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        try:
+            return load_matrix(path, shapes=shapes)
+        except (FileNotFoundError, ValueError) as error:
+            raise CliError(f"{what}: {error}") from None
+
+
+def read_image(path: str, what: str) -> Tensor:
+    """An image file as ``(1, 3, H, W)`` in ``[0, 1]``, errors prefixed by ``what``."""
+    try:
+        return load_image(path)
+    except (FileNotFoundError, ValueError) as error:
+        raise CliError(f"{what}: {error}") from None
+
+
+def image_size(path: str, what: str) -> tuple[int, int]:
+    """``(height, width)`` of an image file from its header (no decoding), errors prefixed by ``what``."""
+    from PIL import Image, UnidentifiedImageError
+
+    if not Path(path).is_file():
+        raise CliError(f"{what}: image file not found: {path}")
+    try:
+        with Image.open(path) as image:
+            width, height = image.size
+    except (UnidentifiedImageError, OSError) as error:
+        raise CliError(f"{what}: cannot read image {path}: {error}") from None
+    return height, width
+
+
+def intrinsics(args: argparse.Namespace, size_in: tuple[int, int], size: tuple[int, int] | None = None) -> Tensor:
+    """``K`` ``(3, 3)`` float64 in the pixels of images of ``size`` (default ``size_in``) from ``--K`` or ``--fov``.
+
+    ``--K FILE`` (``args.intrinsics``) holds a 3x3 matrix in the pixels of the input images (``size_in``): its last
+    row must be ``0 0 1`` and its focal lengths ``K[0, 0]``, ``K[1, 1]`` positive; it is scaled to ``size``.
+    ``--fov DEG`` (``args.fov``) gives square pixels and the principal point at the centre of ``size``.
+    """
+    size = size_in if size is None else size
+    if args.intrinsics is not None:
+        K = read_matrix(args.intrinsics, ((3, 3),), "--K")
+        if not torch.allclose(K[2], K.new_tensor([0.0, 0.0, 1.0]), atol=1e-9):
+            raise CliError(f"--K {args.intrinsics}: the last row of an intrinsics matrix must be 0 0 1")
+        if abs(float(torch.det(K))) < 1e-12:
+            raise CliError(f"--K {args.intrinsics}: the intrinsics matrix is singular")
+        if float(K[0, 0]) <= 0 or float(K[1, 1]) <= 0:
+            raise CliError(
+                f"--K {args.intrinsics}: expected positive focal lengths K[0, 0] and K[1, 1], got "
+                f"{float(K[0, 0]):g} and {float(K[1, 1]):g}"
+            )
+        return K if tuple(size) == tuple(size_in) else scale_intrinsics(K, size_in, size)
+    if args.fov is not None:
+        return intrinsics_from_fov(args.fov, *size, dtype=torch.float64)
+    raise CliError("intrinsics needed: pass --fov DEG or --K FILE")
+
+
+def check_device(device: torch.device) -> torch.device:
+    """``device``, after checking that this machine has it."""
+    if device.type == "cuda":
+        if not torch.cuda.is_available():
+            raise CliError(f"--device {device}: CUDA is not available on this machine")
+        if device.index is not None and device.index >= torch.cuda.device_count():
+            raise CliError(f"--device {device}: only {torch.cuda.device_count()} CUDA device(s) available")
+    return device
+
+
+def synchronize(device: torch.device) -> None:
+    """Wait for the device's queued work (for timings)."""
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+# -- outputs --------------------------------------------------------------------------------------------------------
+def check_writable(path: str | None, option: str) -> None:
+    """Refuse an output ``path`` that is a directory or lies in a missing one (before any long work)."""
+    if path is None:
+        return
+    target = Path(path)
+    if target.is_dir():
+        raise CliError(f"{option} {path}: is a directory")
+    if not target.parent.is_dir():
+        raise CliError(f"{option} {path}: directory {target.parent} does not exist")
+
+
+def check_image_output(path: str, option: str) -> None:
+    """:func:`check_writable`, and an image extension Pillow knows."""
+    from PIL import Image
+
+    check_writable(path, option)
+    suffix = Path(path).suffix.lower()
+    if suffix not in Image.registered_extensions():
+        raise CliError(f"{option} {path}: unknown image extension {suffix or '(none)'!r}; use .png or .jpg")
+
+
+def write_json(path: str | None, document: Any, option: str) -> None:
+    """Write ``document`` as JSON to ``path`` atomically (nothing when ``path`` is ``None``)."""
+    if path is None:
+        return
+    try:
+        write_json_atomic(path, document)
+    except OSError as error:
+        raise CliError(f"{option} {path}: cannot write: {error.strerror or error}") from None
+
+
+def finite_or_none(value: float) -> float | None:
+    """``value``, or ``None`` (JSON ``null``) when it is not finite."""
+    return value if math.isfinite(value) else None

@@ -1,0 +1,333 @@
+"""``kornia-lk mosaic FRAMES... --fov DEG --out pano.png``: track a camera turning in place, unroll a panorama.
+
+The frames are read in order and tracked with :class:`~kornia_lk.mosaic.RotationTracker` against its keyframe map;
+the tracked frames are rendered onto an equirectangular panorama with :func:`~kornia_lk.mosaic.render_panorama`
+and written as an image; ``--poses`` writes the per-frame rotations as JSON. Both are written atomically.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+import sys
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from kornia_lk.cli.common import (
+    CliError,
+    add_command,
+    check_device,
+    check_image_output,
+    check_writable,
+    device_option,
+    field_of_view,
+    finite_or_none,
+    fraction,
+    image_size,
+    int_at_least,
+    intrinsics,
+    max_size,
+    read_image,
+    synchronize,
+    write_json,
+)
+from kornia_lk.cli.features import add_feature_options, make_pyramid
+from kornia_lk.io import save_image
+from kornia_lk.mosaic import RotationTracker, TrackedFrame, TrackerConfig, render_panorama
+from kornia_lk.mosaic.projection import footprint_extent
+from kornia_lk.mosaic.tracker import TRACKER_VGG16_LEVELS
+from kornia_lk.pyramids.resize import fit_size, resize_images
+from kornia_lk.solver import Status
+
+__all__ = ["add_parser", "run"]
+
+
+def _tracker_defaults() -> dict[str, Any]:
+    """The defaults of the :class:`~kornia_lk.mosaic.TrackerConfig` settings that have one (for the help)."""
+    return {f.name: f.default for f in dataclasses.fields(TrackerConfig) if f.default is not dataclasses.MISSING}
+
+
+def add_parser(subparsers: argparse._SubParsersAction) -> None:
+    """Register the ``mosaic`` subcommand on the ``kornia-lk`` subparsers."""
+    defaults = _tracker_defaults()
+    parser = add_command(
+        subparsers,
+        "mosaic",
+        help="track a camera turning in place over FRAMES and write a spherical panorama",
+        description=(
+            "Track the rotation of each of FRAMES (in order; a camera turning about its centre) against a keyframe "
+            "map with inverse-compositional Lucas-Kanade, render the tracked frames onto an equirectangular "
+            "panorama and write it to --out; --poses writes each frame's world-from-camera rotation as JSON."
+        ),
+    )
+    parser.add_argument("frames", metavar="FRAMES", nargs="+", help="image files of one sequence, all of one size")
+    group = parser.add_mutually_exclusive_group(required=True)
+    group.add_argument(
+        "--fov",
+        metavar="DEG",
+        type=field_of_view,
+        help="horizontal field of view in degrees, square pixels, principal point at the image centre",
+    )
+    group.add_argument(
+        "--K", metavar="FILE", dest="intrinsics", help="3x3 intrinsics in the pixels of the input frames"
+    )
+    add_feature_options(
+        parser,
+        "features to track: rgb or gray (Gaussian pyramids), vgg16 (VGG-16 ReLU outputs), sift (dense SIFT)",
+        vgg_levels=TRACKER_VGG16_LEVELS,
+    )
+    parser.add_argument(
+        "--max-size",
+        metavar="N|HxW",
+        type=max_size(16),
+        default=None,
+        help="downscale the frames (antialiased) for tracking and for the panorama: N so that the longer side is at "
+        "most N pixels (aspect kept, never up), HxW to exactly that size (default: as they are)",
+    )
+    parser.add_argument(
+        "--iterations",
+        metavar="N",
+        type=int_at_least(1),
+        default=None,
+        help=f"LK iterations per pyramid level (default: {defaults['iterations']})",
+    )
+    parser.add_argument(
+        "--keyframe-overlap",
+        metavar="F",
+        type=fraction,
+        default=None,
+        help="a tracked frame whose view overlaps every keyframe by less than F becomes a keyframe (default: "
+        f"{defaults['keyframe_overlap']:g}; sparse photo sets with large steps need more, e.g. 0.9)",
+    )
+    parser.add_argument(
+        "--pano-width",
+        metavar="N",
+        type=int_at_least(16),
+        default=None,
+        help="panorama width in pixels; the height follows at the same angular resolution (default: about the "
+        "frames' resolution)",
+    )
+    parser.add_argument(
+        "--keyframes-only",
+        action="store_true",
+        help="composite the keyframes only, not every tracked frame (less ghosting, less coverage)",
+    )
+    parser.add_argument("--out", metavar="FILE", required=True, help="panorama image file (.png, .jpg, ...)")
+    parser.add_argument("--poses", metavar="FILE", help="also write the per-frame rotations as JSON to FILE")
+    parser.add_argument("--device", type=device_option, default="cpu", help="'cpu', 'cuda' or 'cuda:N'")
+    parser.set_defaults(handler=run)
+
+
+# -- inputs ---------------------------------------------------------------------------------------------------------
+def _check_frames(paths: list[str]) -> tuple[int, int]:
+    """The common ``(height, width)`` of all frames; every file is checked before any work starts."""
+    if not paths:
+        raise CliError("FRAMES: give at least one image file")
+    first = image_size(paths[0], "FRAMES")
+    for path in paths[1:]:
+        size = image_size(path, "FRAMES")
+        if size != first:
+            raise CliError(
+                f"FRAMES: all frames must have the same size, got {first[1]}x{first[0]} ({paths[0]}) and "
+                f"{size[1]}x{size[0]} ({path})"
+            )
+    return first
+
+
+def _load_frame(path: str, size: tuple[int, int], device: torch.device) -> Tensor:
+    image = read_image(path, "FRAMES").to(device)
+    if tuple(image.shape[-2:]) != size:
+        image = resize_images(image, size).clamp(0, 1)
+    return image
+
+
+def _make_tracker(args: argparse.Namespace, K: Tensor, device: torch.device) -> RotationTracker:
+    """The tracker of the options: a :class:`~kornia_lk.mosaic.TrackerConfig` with its defaults where none is
+    given."""
+    options: dict[str, Any] = {}
+    if args.iterations is not None:
+        options["iterations"] = args.iterations
+    if args.keyframe_overlap is not None:
+        options["keyframe_overlap"] = args.keyframe_overlap
+    pyramid = make_pyramid(args, vgg_levels=TRACKER_VGG16_LEVELS)
+    try:
+        return RotationTracker(K.float(), pyramid, config=TrackerConfig(**options), device=device)
+    except ValueError as error:
+        raise CliError(str(error)) from None
+
+
+# -- tracking -------------------------------------------------------------------------------------------------------
+@dataclass
+class _Run:
+    """What the tracking loop produced so far."""
+
+    records: list[dict[str, Any]] = field(default_factory=list)
+    images: list[Tensor] = field(default_factory=list)
+    seconds: float = 0.0
+
+
+def _record(path: str, tracked: TrackedFrame) -> dict[str, Any]:
+    """The JSON entry of one tracked frame."""
+    return {
+        "file": path,
+        "index": int(tracked.index),
+        "rotation": tracked.rotation.double().cpu().tolist(),
+        "keyframe": bool(tracked.keyframe),
+        "tracked": bool(tracked.tracked),
+        "cost": finite_or_none(float(tracked.cost)),
+        "keyframe_index": int(tracked.keyframe_index),
+        "overlap": finite_or_none(float(tracked.overlap)),
+        "quality": finite_or_none(float(tracked.quality)),
+        "status": Status(int(tracked.status)).name if int(tracked.status) >= 0 else None,
+        "attempts": int(tracked.attempts),
+        "strong": bool(tracked.strong),
+    }
+
+
+def _track(args: argparse.Namespace, tracker: RotationTracker, size: tuple[int, int], run: _Run) -> None:
+    """Track every frame in order, appending to ``run`` as it goes (so an interruption keeps what was done)."""
+    from tqdm import tqdm
+
+    device = args.device
+    bar = tqdm(args.frames, desc="tracking", unit="frame")
+    try:
+        for path in bar:
+            frame = _load_frame(path, size, device)
+            synchronize(device)
+            start = time.perf_counter()
+            with torch.no_grad():
+                tracked = tracker.track(frame)
+            synchronize(device)
+            run.seconds += time.perf_counter() - start
+            run.records.append(_record(path, tracked))
+            run.images.append(frame.cpu())
+            lost = sum(not record["tracked"] for record in run.records)
+            bar.set_postfix(keyframes=len(tracker.keyframes), lost=lost, refresh=False)
+    finally:
+        bar.close()
+
+
+def _document(args: argparse.Namespace, K: Tensor, size_in: tuple[int, int], size: tuple[int, int], run: _Run) -> dict:
+    """The ``--poses`` JSON document."""
+    return {
+        "convention": (
+            "rotation: 3x3 world-from-camera (a ray r in the camera maps to R r in the world; world = the first "
+            "tracked frame); "
+            "K: intrinsics in the pixels of the tracked frames (size, height x width), pixel centres at integers"
+        ),
+        "K": K.double().cpu().tolist(),
+        "fov": args.fov,
+        "input_size": list(size_in),
+        "size": list(size),
+        "pyramid": args.pyramid,
+        "frames_total": len(args.frames),
+        "frames": run.records,
+        "keyframes": [record["index"] for record in run.records if record["keyframe"]],
+        "tracking_seconds": run.seconds,
+    }
+
+
+# -- panorama -------------------------------------------------------------------------------------------------------
+def _panorama_size(width: int, rotations: Tensor, K: Tensor, size: tuple[int, int]) -> tuple[int, int]:
+    """``(height, width)`` of a panorama ``width`` pixels wide at the aspect of the frames' angular extent."""
+    lon0, lon1, lat0, lat1 = footprint_extent(rotations, K, size)
+    height = max(2, round(width * (lat1 - lat0) / max(lon1 - lon0, 1e-9)))
+    return height, width
+
+
+def _panorama(args: argparse.Namespace, tracker: RotationTracker, K: Tensor, run: _Run) -> Any:
+    """Composite the tracked frames (or the keyframes) onto the sphere; ``None`` when no frame was tracked."""
+    device = args.device
+    if args.keyframes_only:
+        images = [keyframe.image for keyframe in tracker.keyframes]
+        rotations = [keyframe.rotation for keyframe in tracker.keyframes]
+    else:
+        chosen = [i for i, record in enumerate(run.records) if record["tracked"]]
+        images = [run.images[i] for i in chosen]
+        rotations = [torch.tensor(run.records[i]["rotation"], dtype=torch.float64) for i in chosen]
+    if not images:
+        return None
+    stack = torch.cat([image.to(device) for image in images])
+    rotation = torch.stack([r.to(device=device, dtype=stack.dtype) for r in rotations])
+    size = None
+    if args.pano_width is not None:
+        size = _panorama_size(args.pano_width, rotation, K.to(stack), tuple(stack.shape[-2:]))
+    with torch.no_grad():
+        return render_panorama(stack, rotation, K.to(device=device, dtype=stack.dtype), size=size)
+
+
+def _summary(document: dict, run: _Run, panorama: Any, out: str) -> str:
+    frames = document["frames"]
+    tracked = sum(record["tracked"] for record in frames)
+    fps = len(frames) / run.seconds if run.seconds > 0 else math.nan
+    lines = [
+        f"frames: {len(frames)}   tracked: {tracked}   lost: {len(frames) - tracked}   "
+        f"keyframes: {len(document['keyframes'])}   ({document['size'][1]}x{document['size'][0]} px, "
+        f"{document['pyramid']} pyramid)",
+        f"tracking: {run.seconds:.2f} s, {fps:.2f} frames/s (features included, loading excluded)",
+    ]
+    if panorama is None:
+        lines.append(f"panorama: none written to {out} (no frame was tracked)")
+    else:
+        height, width = panorama.image.shape[-2:]
+        lines.append(f"panorama: {width}x{height} px -> {out}")
+    return "\n".join(lines)
+
+
+# -- the subcommand -------------------------------------------------------------------------------------------------
+def run(args: argparse.Namespace) -> int:
+    """The ``mosaic`` subcommand: track every frame, write the panorama and (``--poses``) the rotations.
+
+    Args:
+        args: parsed options of the ``mosaic`` subparser.
+
+    Returns:
+        Exit status: 0, or 130 when interrupted (Ctrl-C), after writing the poses tracked so far to ``--poses``.
+
+    Raises:
+        CliError, FileNotFoundError, ValueError: user errors, reported by :func:`kornia_lk.cli.main`.
+    """
+    check_device(args.device)
+    check_image_output(args.out, "--out")
+    check_writable(args.poses, "--poses")
+    size_in = _check_frames(args.frames)
+    size = fit_size(*size_in, args.max_size)
+    K = intrinsics(args, size_in, size)
+    tracker = _make_tracker(args, K, args.device)
+
+    run_ = _Run()
+    kept = f"{args.poses} holds the frames tracked" if args.poses else "no poses written"
+    try:
+        _track(args, tracker, size, run_)
+    except KeyboardInterrupt:
+        write_json(args.poses, _document(args, K, size_in, size, run_), "--poses")
+        print(
+            f"interrupted after {len(run_.records)} of {len(args.frames)} frames: {kept}; no panorama written",
+            file=sys.stderr,
+        )
+        return 130
+    document = _document(args, K, size_in, size, run_)
+    write_json(args.poses, document, "--poses")
+    try:
+        panorama = _panorama(args, tracker, K, run_)
+        if panorama is not None:
+            try:
+                save_image(args.out, panorama.image)
+            except OSError as error:
+                raise CliError(f"--out {args.out}: cannot write: {error.strerror or error}") from None
+    except KeyboardInterrupt:
+        print(f"interrupted while compositing: {kept}; no panorama written", file=sys.stderr)
+        return 130
+    if panorama is not None:
+        extent = [float(value) for value in panorama.extent]
+        document["panorama"] = {"file": args.out, "size": list(panorama.size), "extent": extent}
+        write_json(args.poses, document, "--poses")
+    print(_summary(document, run_, panorama, args.out))
+    if args.poses is not None:
+        print(f"poses: {args.poses}")
+    return 0
