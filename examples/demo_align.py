@@ -34,14 +34,13 @@ import kornia
 import matplotlib
 import matplotlib.ticker
 import torch
-import torch.nn.functional as F
 from torch import Tensor
 from tqdm import tqdm
 
 import kornia_lk
 from kornia_lk.geometry import apply_matrix, corner_error, image_corners
-from kornia_lk.io import load_image, load_matrix
-from kornia_lk.pyramids import DenseSIFTPyramid, ImagePyramid, PyramidLevel, VGG16Pyramid, as_levels, compose_geometry
+from kornia_lk.io import load_image, load_matrix, write_atomic
+from kornia_lk.pyramids import DenseSIFTPyramid, ImagePyramid, PyramidLevel, ResizedPyramid, VGG16Pyramid
 from kornia_lk.warps import Rotation, intrinsics_from_fov
 
 matplotlib.use("Agg")
@@ -103,7 +102,7 @@ WEBCAM = WebcamPair(
 PYRAMIDS: dict[str, Callable[..., Any]] = {
     "rgb": lambda **_: ImagePyramid(mode="rgb"),
     "gray": lambda **_: ImagePyramid(mode="gray"),
-    "rgb-normalised": lambda **_: ImagePyramid(mode="rgb", normalize=True),
+    "rgb-normalised": lambda **_: ImagePyramid(mode="rgb", normalize="std"),
     "sift": lambda **_: DenseSIFTPyramid(),
     "vgg16": lambda levels=None, weights="hed", normalize="std", **_: VGG16Pyramid(
         levels=levels, weights=weights, normalize=normalize
@@ -144,18 +143,11 @@ def perturbed_rotation(angle: float, generator: torch.Generator) -> Tensor:
     return torch.tensor([[angle * torch.cos(torch.tensor(theta)), angle * torch.sin(torch.tensor(theta)), 0.0]])
 
 
-def _levels(pyramid: Any, image: Tensor, max_size: int | None) -> list[PyramidLevel]:
-    """The pyramid of ``image``, downscaled (antialiased) to a longer side of at most ``max_size`` first, with
-    each level's geometry expressed in the pixels of ``image`` (as :func:`kornia_lk.align` does)."""
-    height, width = image.shape[-2:]
-    scale = 1.0 if max_size is None else min(1.0, max_size / max(height, width))
-    size = (max(2, round(height * scale)), max(2, round(width * scale)))
-    if size != (height, width):
-        image = F.interpolate(image, size=size, mode="bilinear", align_corners=False, antialias=True).clamp(0, 1)
-    sx, sy = width / size[1], height / size[0]
-    outer = ((sx, sy), ((sx - 1) / 2, (sy - 1) / 2))
-    levels = as_levels(pyramid(image), size[0], size[1])
-    return [PyramidLevel(lv.features, *compose_geometry(outer, (lv.stride, lv.offset)), lv.name) for lv in levels]
+def _levels(pyramid: Any, image: Tensor, max_size: int | tuple[int, int] | None) -> list[PyramidLevel]:
+    """The pyramid of ``image`` resized to ``max_size`` first (:class:`~kornia_lk.pyramids.ResizedPyramid`: an int
+    bounds the longer side, ``(h, w)`` is exact), values clamped to [0, 1] after the resize, with each level's
+    geometry expressed in the pixels of ``image``."""
+    return ResizedPyramid(lambda resized: pyramid(resized.clamp(0, 1)), max_size)(image)
 
 
 def run_levels(
@@ -185,8 +177,8 @@ def run_levels(
         seconds += time.perf_counter() - start
         params = result.params
         iterations[index] = int(result.iterations[0, 0])
-        status[index] = kornia_lk.Status(int(result.status[0, 0])).name
-        names.append(template_levels[index].name or f"level{index + 1}")
+        status[index] = kornia_lk.Status(int(result.final_status[0])).name
+        names.append(template_levels[index].name or f"level{index}")
         errors.append(error(result))
     return {
         "result": result,
@@ -363,7 +355,7 @@ def run_demo(
     pyramids: list[str],
     distance: float = 8.0,
     seed: int = 0,
-    max_size: int | None = None,
+    max_size: int | tuple[int, int] | None = None,
     device: torch.device | None = None,
     rotation_pyramids: list[str] | None = None,
     rotation_angle: float = 0.1,
@@ -378,11 +370,12 @@ def run_demo(
         pyramids: keys of :data:`PYRAMIDS` for the homography pairs.
         distance: corner perturbation of the starting homography, in reference pixels.
         seed: seed of the perturbations (corner directions, rotation axis).
-        max_size: optional longest side the images are downscaled to before building the pyramids.
+        max_size: resize the images before building the pyramids: an int bounds the longer side (aspect kept, never
+            up), an ``(h, w)`` pair is the exact size, ``None`` keeps them as they are.
         device: where to align (default CPU).
         rotation_pyramids: keys of :data:`PYRAMIDS` for the webcam pair (rotation warp); empty or ``None``: skip it.
         rotation_angle: angle of the starting rotation of the webcam pair, in radians.
-        vgg_levels: the levels of the ``"vgg16"`` pyramid (names or 1-based indices; ``None``: all 13).
+        vgg_levels: the levels of the ``"vgg16"`` pyramid (names or 0-based indices; ``None``: all 13).
         vgg_weights: the ``weights`` of the ``"vgg16"`` pyramid (``None``: random, for quick tests only).
         vgg_normalize: the ``normalize`` of the ``"vgg16"`` pyramid (``"std"`` or ``None`` for raw activations).
 
@@ -443,7 +436,7 @@ def run_demo(
             "perturbation_px": distance,
             "rotation_perturbation_rad": rotation_angle,
             "seed": seed,
-            "max_size": max_size,
+            "max_size": list(max_size) if isinstance(max_size, tuple) else max_size,
             "vgg16": {"levels": vgg_levels or "all", "weights": vgg_weights, "normalize": vgg_normalize},
             "device": str(device),
             "torch_threads": torch.get_num_threads(),
@@ -454,7 +447,7 @@ def run_demo(
         },
         "pairs": {record["pair"].name: _pair_report(record) for record in records},
     }
-    (out / "report.json").write_text(json.dumps(report, indent=2) + "\n")
+    write_atomic(out / "report.json", json.dumps(report, indent=2) + "\n")
     _figure(records, out / "demo.png")
     return report
 
@@ -512,6 +505,17 @@ def _pyramid_list(text: str) -> list[str]:
     return names
 
 
+def _max_size(text: str) -> int | tuple[int, int]:
+    """``--max-size``: ``N`` (the longer side at most N pixels) or ``HxW`` (exactly that size), sides >= 8."""
+    try:
+        sides = tuple(int(side) for side in text.lower().split("x"))
+    except ValueError:
+        sides = ()
+    if len(sides) not in (1, 2) or min(sides) < 8:
+        raise argparse.ArgumentTypeError(f"expected N or HxW with sides >= 8 pixels, got {text!r}")
+    return sides[0] if len(sides) == 1 else sides
+
+
 def _vgg_levels(text: str) -> list[str | int] | None:
     if text == "all":
         return None
@@ -539,12 +543,18 @@ def main(argv: list[str] | None = None) -> int:
         "--rotation-perturbation", type=float, default=0.1, help="starting rotation of the webcam pair (default: 0.1)"
     )
     parser.add_argument("--seed", type=int, default=0, help="seed of the perturbations (default: 0)")
-    parser.add_argument("--max-size", type=int, default=None, help="align at most this long side (default: full)")
+    parser.add_argument(
+        "--max-size",
+        type=_max_size,
+        default=None,
+        help="resize the images first: N bounds the longer side (aspect kept, never up), HxW is the exact size "
+        "(default: full size)",
+    )
     parser.add_argument(
         "--vgg-levels",
         type=_vgg_levels,
         default=None,
-        help="comma-separated VGG-16 levels, names or 1-based indices, or 'all' (default: all 13)",
+        help="comma-separated VGG-16 levels, names or 0-based indices, or 'all' (default: all 13)",
     )
     parser.add_argument(
         "--vgg-weights",
@@ -568,8 +578,6 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if not args.pyramids and not args.rotation_pyramids:
         parser.error("give at least one pyramid in --pyramids or --rotation-pyramids")
-    if args.max_size is not None and args.max_size < 8:
-        parser.error(f"--max-size must be >= 8 pixels, got {args.max_size}")
     device = torch.device(args.device)
     if device.type == "cuda" and not torch.cuda.is_available():
         parser.error("--device cuda: CUDA is not available")

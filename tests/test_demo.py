@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import importlib.util
 import json
 import sys
@@ -68,3 +69,11 @@ def test_demo_reduced_run(demo, tmp_path, capsys):
 def test_demo_rejects_unknown_pyramid(demo):
     with pytest.raises(SystemExit):
         demo.main(["--pyramids", "nope"])
+
+
+def test_demo_max_size_option(demo):
+    assert demo._max_size("96") == 96
+    assert demo._max_size("64x80") == (64, 80)
+    for bad in ("4", "64x4", "x", "big"):
+        with pytest.raises(argparse.ArgumentTypeError):
+            demo._max_size(bad)
