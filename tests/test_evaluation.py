@@ -285,6 +285,10 @@ class TestStudyReport:
         table = study_markdown({"scene": study_document, "again": study_document})
         assert "| rgb | l1 | 2 | 0.50 | 0.50 | 0.50 |" in table
         assert "| vgg16 | whole | - | 1.00 | 1.00 | 1.00 |" in table
+        # Levels are matched by index: a study whose levels are named otherwise (ECC's HxW names) shares the rows.
+        renamed = json.loads(json.dumps(study_document).replace('"l1"', '"other"'))
+        table = study_markdown({"scene": study_document, "renamed": renamed})
+        assert "| rgb | l1 | 2 | 0.50 | 0.50 | 0.50 |" in table and "other" not in table
         figure = plot_basin_study(study_document, tmp_path / "study.png", title="t")
         assert (tmp_path / "study.png").stat().st_size > 0
         assert len([axis for axis in figure.axes if axis.get_visible()]) == 4

@@ -12,6 +12,7 @@ from helpers import perturbed_corners, render, shared_path
 import kornia_lk as kl
 from kornia_lk.geometry import corner_error
 from kornia_lk.io import load_image, load_matrix
+from kornia_lk.pyramids import resize_images
 from kornia_lk.warps import intrinsics_from_fov
 
 pytestmark = pytest.mark.slow
@@ -33,14 +34,13 @@ def test_oxford_pair_from_perturbed_ground_truth(scene, ext):
 def _webcam_frame() -> torch.Tensor:
     folder = shared_path("webcam", "mexico")
     first = sorted(folder.glob("*.png"))[0]
-    frame = load_image(first)
-    return torch.nn.functional.interpolate(frame, size=(224, 224), mode="bilinear", antialias=True).clamp(0, 1)
+    return resize_images(load_image(first), (224, 224)).clamp(0, 1)
 
 
 def test_synthetic_homographies_on_hpatches():
     folder = shared_path("hpatches", "v_churchill")
     image = load_image(sorted(folder.glob("1.*"))[0])
-    image = torch.nn.functional.interpolate(image, scale_factor=0.5, mode="bilinear", antialias=True).clamp(0, 1)
+    image = resize_images(image, (image.shape[-2] // 2, image.shape[-1] // 2)).clamp(0, 1)
     height, width = image.shape[-2:]
     truth = perturbed_corners(torch.eye(3)[None].expand(4, 3, 3), height, width, pixels=0.04 * width, seed=3)
     result = kl.align(image, render(image, truth), warp="homography")

@@ -2,8 +2,10 @@
 
 Levels of different pyramids are compared at equal resolution, as the paper does: a level's resolution group is
 its stride rounded to a power of two, so the RGB and SIFT levels of stride 4 sit next to VGG-16's ``relu3_1`` to
-``relu3_3``. Levels are told apart by their names (``relu4_3``, ``level0``); the whole coarse-to-fine schedule is
-the row named ``whole``.
+``relu3_3``. Within a method, levels are matched across pairs and studies by their 0-based index (finest first) and
+shown by the name they have in the first record (``relu4_3``, ``level0``; a benchmark whose level names hold the
+image size, such as ECC's ``224x224``, keeps one row per level); the whole coarse-to-fine schedule is the row named
+``whole``.
 """
 
 from __future__ import annotations
@@ -47,12 +49,12 @@ def mean_areas(document: Mapping[str, Any], same_frame: bool = False) -> list[di
             of the pairs of different frames.
 
     Returns:
-        One row per method (sorted by name) and level (finest first, then ``whole``): ``method``, ``name`` (the
-        level's name, ``"whole"`` for the coarse-to-fine schedule), ``level`` (0-based index, ``None`` for
-        ``whole``), ``stride``, ``group`` (:func:`level_group`; ``None`` for ``whole``), ``mean``, ``min``, ``max``
-        and ``pairs``.
+        One row per method (sorted by name) and level (finest first, then ``whole``): ``method``, ``level``
+        (0-based index, ``None`` for ``whole``), ``name`` (the level's name in the first pair that has it,
+        ``"whole"`` for the coarse-to-fine schedule), ``stride``, ``group`` (:func:`level_group`; ``None`` for
+        ``whole``), ``mean``, ``min``, ``max`` and ``pairs``.
     """
-    collected: dict[tuple[str, str], dict[str, Any]] = {}
+    collected: dict[tuple[str, int | None], dict[str, Any]] = {}
     for pair, record in document["pairs"].items():
         template, reference = pair.split("->")
         if (template == reference) != same_frame:
@@ -60,12 +62,12 @@ def mean_areas(document: Mapping[str, Any], same_frame: bool = False) -> list[di
         for method, result in record.items():
             for level, entry in _runs(result):
                 row = collected.setdefault(
-                    (method, entry["name"]),
+                    (method, level),
                     {"method": method, "name": entry["name"], "level": level, "stride": entry["stride"], "areas": []},
                 )
                 row["areas"].append(entry["area"])
     rows = []
-    for row in sorted(collected.values(), key=lambda row: (row["method"], row["level"] is None)):
+    for row in sorted(collected.values(), key=lambda row: (row["method"], _position(row))):
         areas = row.pop("areas")
         group = None if row["level"] is None else level_group(row)
         rows.append(
@@ -84,11 +86,11 @@ def mean_areas(document: Mapping[str, Any], same_frame: bool = False) -> list[di
 def study_markdown(documents: Mapping[str, Mapping[str, Any]], methods: Sequence[str] | None = None) -> str:
     """A markdown table of mean basin areas over the pairs of different frames, one column per study.
 
-    Rows are method and level (by name, finest first); the ``whole`` row is the coarse-to-fine schedule.
+    Rows are method and level (finest first); the ``whole`` row is the coarse-to-fine schedule.
     """
     names = list(documents)
-    tables = {name: {(r["method"], r["name"]): r for r in mean_areas(doc)} for name, doc in documents.items()}
-    rows: dict[tuple[str, str], dict[str, Any]] = {}
+    tables = {name: {(r["method"], r["level"]): r for r in mean_areas(doc)} for name, doc in documents.items()}
+    rows: dict[tuple[str, int | None], dict[str, Any]] = {}
     for table in tables.values():
         rows |= {key: row for key, row in table.items() if key not in rows}
     order = study_methods(next(iter(documents.values())), methods)
