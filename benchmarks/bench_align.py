@@ -11,11 +11,13 @@ Usage::
 Part 1 aligns real Oxford pairs (image 1 -> image 2, ground truth ``H1to2p``) resized to each size (``HxW``); every
 method starts from the same initial homography (the ground truth with its corners moved by a fixed, seeded random
 offset) and is scored by wall time (median over repeats, after a warm-up) and mean corner error in pixels. Part 1b
-splits one ``align`` call into the per-level precompute and iterations of the solver.
+splits one ``align`` call per level into the solver's setup (template side included) and its iterations, from the
+``torch.profiler`` ranges ``kornia_lk.prepare`` and ``kornia_lk.iterate`` that the LK layer marks.
 
-Part 2 times one inverse-compositional iteration on a 64-channel 224x224 level, compares it with the time needed
-just to stream the data it must read (template, sampled reference and two gradient channels per feature channel) at
-the measured copy bandwidth, and lists its most expensive operators (torch.profiler).
+Part 2 times one inverse-compositional iteration on a 64-channel 224x224 level (``LucasKanade(iterations=1)
+.align_levels`` on a prepared one-level template), compares it with the time needed just to stream the data it must
+read (template, sampled reference and two gradient channels per feature channel) at the measured copy bandwidth, and
+lists its most expensive operators (torch.profiler).
 
 ``--json`` writes every measured row, ``--markdown`` the printed tables and notes as Markdown (for a results page).
 """
@@ -23,37 +25,33 @@ the measured copy bandwidth, and lists its most expensive operators (torch.profi
 from __future__ import annotations
 
 import argparse
-import json
 import math
-import os
-import platform
 import statistics
 import sys
 import time
 import zlib
+from collections import defaultdict
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
-import kornia
 import numpy as np
 import torch
 import torch.nn.functional as F
+from _common import DATA_ROOT, Report, environment, load_average, parse_sizes, synchronize, time_call, write_outputs
 from ecc import ECC_EPS, ECC_GAUSS, ECC_ITERATIONS, ECC_MIN_SIDE, ecc_align, ecc_levels, gray_numpy, resize_frame
 from kornia.filters import gaussian_blur2d
 from kornia.geometry.transform import HomographyWarper, ImageRegistrator
 from kornia.geometry.transform.image_registrator import Homography as RegistratorHomography
 from torch import Tensor
+from torch.profiler import ProfilerActivity, profile
 
 import kornia_lk
-from kornia_lk.geometry import apply_matrix, corner_error, pixel_from_normalized
+from kornia_lk.geometry import apply_matrix, corner_error
 from kornia_lk.io import load_image, load_matrix
-from kornia_lk.pyramids import ImagePyramid
-from kornia_lk.solver import LevelSolver, SolverOptions
-from kornia_lk.warps import make_warp
+from kornia_lk.pyramids import ImagePyramid, PyramidLevel, resize_images
 
-DATA_ROOT = Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
 OXFORD = DATA_ROOT / "oxford"
 DEFAULT_PAIRS = ("graf", "boat", "leuven", "bikes")
 #: Each corner coordinate of the initial homography is moved by up to this fraction of the image width.
@@ -62,109 +60,13 @@ PERTURBATION = 0.04
 FAST_TOL = 0.03
 FAST_LABEL = f"kornia_lk tuned (tol={FAST_TOL})"
 NORMALISED_LABEL = "kornia_lk rgb-normalised"
+#: The ranges the LK layer marks for torch.profiler: a level's solver setup (template side included) and iterations.
+PREPARE, ITERATE = "kornia_lk.prepare", "kornia_lk.iterate"
 
 
 # ---------------------------------------------------------------------------------------------------------------------
 # small utilities
 # ---------------------------------------------------------------------------------------------------------------------
-def synchronize(device: torch.device) -> None:
-    """Wait for queued device work (a no-op on the CPU)."""
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
-
-
-def time_call(fn: Callable[[], object], repeats: int, device: torch.device, warmup: int = 1) -> tuple[float, object]:
-    """Median wall time in ms of ``fn()`` over ``repeats`` calls after ``warmup`` calls; also the last result."""
-    result = None
-    for _ in range(warmup):
-        result = fn()
-    synchronize(device)
-    times = []
-    for _ in range(max(repeats, 1)):
-        start = time.perf_counter()
-        result = fn()
-        synchronize(device)
-        times.append((time.perf_counter() - start) * 1e3)
-    return statistics.median(times), result
-
-
-class Report:
-    """Prints the benchmark's text and keeps the same text as Markdown (for ``--markdown``)."""
-
-    def __init__(self) -> None:
-        self.markdown: list[str] = []
-
-    def heading(self, text: str) -> None:
-        """A title line (a Markdown heading)."""
-        print(text)
-        self.markdown += [f"# {text}", ""]
-
-    def line(self, text: str) -> None:
-        """A plain line after a blank one (a Markdown paragraph)."""
-        print(f"\n{text}")
-        self.markdown += [text, ""]
-
-    def note(self, *lines: str) -> None:
-        """Indented remarks, one per line; a line break inside one continues it, indented (a Markdown bullet)."""
-        for line in lines:
-            first, *rest = line.split("\n")
-            print("\n".join([f"  {first}", *(f"    {more}" for more in rest)]))
-            self.markdown.append("- " + " ".join([first, *rest]))
-        self.markdown.append("")
-
-    def table(self, title: str, headers: list[str], rows: list[list[object]]) -> None:
-        """A table under a title line; numbers right-aligned."""
-        cells = [[_cell(value) for value in row] for row in rows]
-        widths = [max(len(h), *(len(row[i]) for row in cells)) if cells else len(h) for i, h in enumerate(headers)]
-        print(f"\n{title}")
-        line = "  ".join(h.ljust(w) for h, w in zip(headers, widths, strict=True))
-        print(line)
-        print("-" * len(line))
-        for row in cells:
-            print(
-                "  ".join(
-                    value.rjust(w) if _numeric(value) else value.ljust(w) for value, w in zip(row, widths, strict=True)
-                )
-            )
-        numeric = [bool(cells) and all(_numeric(row[i]) for row in cells if row[i]) for i in range(len(headers))]
-        self.markdown += [
-            f"## {title}",
-            "",
-            _markdown_row(headers),
-            _markdown_row(["---:" if right else "---" for right in numeric]),
-            *(_markdown_row(row) for row in cells),
-            "",
-        ]
-
-    def write_markdown(self, path: Path) -> None:
-        """Write everything reported so far as one Markdown file."""
-        path.write_text("\n".join(self.markdown).rstrip() + "\n")
-
-
-def _markdown_row(cells: list[str]) -> str:
-    return "| " + " | ".join(cell.replace("|", "\\|") for cell in cells) + " |"
-
-
-def _cell(value: object) -> str:
-    if isinstance(value, float):
-        if math.isnan(value):
-            return "nan"
-        if abs(value) >= 100:
-            return f"{value:.0f}"
-        if abs(value) >= 10:
-            return f"{value:.1f}"
-        return f"{value:.3g}" if abs(value) < 0.01 and value != 0 else f"{value:.2f}"
-    return str(value)
-
-
-def _numeric(text: str) -> bool:
-    try:
-        float(text.rstrip("x%"))
-    except ValueError:
-        return False
-    return True
-
-
 def homography_from_corners(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
     """The 3x3 homography (float64) mapping four points ``src`` onto ``dst`` (each ``(4, 2)``)."""
     rows, rhs = [], []
@@ -230,11 +132,16 @@ def registrator_align(
     return np.linalg.inv(norm) @ matrix @ norm, "ok"
 
 
-def lk_align(template: Tensor, reference: Tensor, init: np.ndarray, options: dict) -> tuple[np.ndarray, str]:
+def lk_result(template: Tensor, reference: Tensor, init: np.ndarray, options: dict) -> kornia_lk.AlignmentResult:
     """``kornia_lk.align(template, reference, warp="homography", init=init, **options)``, ``pyramid="rgb"`` unless
     ``options`` has one."""
     init_t = torch.from_numpy(init).to(template)[None]
-    result = kornia_lk.align(template, reference, warp="homography", init=init_t, **{"pyramid": "rgb", **options})
+    return kornia_lk.align(template, reference, warp="homography", init=init_t, **{"pyramid": "rgb", **options})
+
+
+def lk_align(template: Tensor, reference: Tensor, init: np.ndarray, options: dict) -> tuple[np.ndarray, str]:
+    """:func:`lk_result`'s matrix and a note: converged or not, iterations per level."""
+    result = lk_result(template, reference, init, options)
     its = ",".join(str(int(n)) for n in result.iterations[0].tolist())
     note = f"{'conv' if bool(result.converged[0]) else 'NOT conv'}; it/level={its}"
     return result.matrix[0].detach().double().cpu().numpy(), note
@@ -267,10 +174,7 @@ def load_pair(name: str, size: tuple[int, int], device: torch.device) -> Pair:
     truth_full = load_matrix(folder / "H1to2p").numpy()
     height0, width0 = images[0].shape[-2:]
     height, width = size
-    resized = [
-        F.interpolate(im, size=size, mode="bilinear", align_corners=False, antialias=True).clamp(0.0, 1.0)
-        for im in images
-    ]
+    resized = [resize_images(image, size).clamp(0.0, 1.0) for image in images]
     scale = resize_frame(width0, height0, width, height)
     truth = np.linalg.inv(scale) @ truth_full @ scale
     truth = truth / truth[2, 2]
@@ -348,7 +252,7 @@ def bench_pairs(
     rows: list[dict] = []
     split: list[dict] = []
     pairs_by_size = {size: [load_pair(name, size, device) for name in args.pairs] for size in args.sizes}
-    normalised = {"pyramid": ImagePyramid(normalize=True)}  # standardised per level and channel
+    normalised = {"pyramid": ImagePyramid(normalize="std")}  # standardised per level and channel
     for size, pairs in pairs_by_size.items():
         height, width = size
         levels = ecc_levels(height, width)
@@ -410,46 +314,52 @@ def bench_pairs(
     return rows, checks, split
 
 
+def profiled_ranges(fn: Callable[[], object], device: torch.device) -> tuple[float, list[tuple[str, float]]]:
+    """One call of ``fn`` under ``torch.profiler`` (CPU activity): its wall time in ms and the LK layer's ranges
+    (``PREPARE``, ``ITERATE``) in the order they ran, with their durations in ms. The profiler records every
+    operator, which slows the call down: compare ranges with the profiled call's time, not with an unprofiled one."""
+    synchronize(device)
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        start = time.perf_counter()
+        fn()
+        synchronize(device)
+        total = (time.perf_counter() - start) * 1e3
+    ranges = sorted((e for e in prof.events() if e.name in (PREPARE, ITERATE)), key=lambda e: e.time_range.start)
+    return total, [(e.name, e.cpu_time_total / 1e3) for e in ranges]
+
+
 def align_time_split(pair: Pair, options: dict, device: torch.device) -> list[dict]:
-    """Where one ``kornia_lk.align`` call spends its time: per level, the ``LevelSolver`` precompute and iterations
-    (timed by wrapping the class that ``kornia_lk.lk`` uses for the duration of one call), and the rest."""
-    import kornia_lk.lk as lk_module
+    """Where one ``kornia_lk.align`` call spends its time: per level that runs (coarsest first), the solver's setup
+    (``kornia_lk.prepare``: the template side and the level's solver) and its iterations (``kornia_lk.iterate``),
+    from one profiled call; the rest of that call; and the time of the same call without the profiler."""
 
-    original = lk_module.LevelSolver
-    records: list[dict] = []
+    def run() -> kornia_lk.AlignmentResult:
+        return lk_result(pair.template, pair.reference, pair.init, options)
 
-    class TimedSolver(original):
-        def __init__(self, *args, **kwargs) -> None:
-            synchronize(device)
-            start = time.perf_counter()
-            super().__init__(*args, **kwargs)
-            synchronize(device)
-            records.append(
-                {"level": f"{self.height}x{self.width}", "precompute_ms": (time.perf_counter() - start) * 1e3}
-            )
-
-        def run(self, params: Tensor, iterations: int):
-            synchronize(device)
-            start = time.perf_counter()
-            outcome = super().run(params, iterations)
-            synchronize(device)
-            records[-1]["iterate_ms"] = (time.perf_counter() - start) * 1e3
-            records[-1]["iterations"] = int(outcome.iterations.max())
-            return outcome
-
-    lk_align(pair.template, pair.reference, pair.init, options)  # warm-up, unwrapped
-    lk_module.LevelSolver = TimedSolver
-    try:
-        total, _ = time_call(lambda: lk_align(pair.template, pair.reference, pair.init, options), 1, device, warmup=0)
-    finally:
-        lk_module.LevelSolver = original
-    for record in records:
-        record["ms_per_iteration"] = record["iterate_ms"] / max(record["iterations"], 1)
-    inside = sum(r["precompute_ms"] + r["iterate_ms"] for r in records)
-    records.append(
-        {"level": "rest (pyramids, checks, frames)", "precompute_ms": math.nan, "iterate_ms": total - inside}
-    )
-    records.append({"level": "total align()", "precompute_ms": math.nan, "iterate_ms": total})
+    result = run()  # warm-up
+    unprofiled, _ = time_call(run, 1, device, warmup=0)
+    total, ranges = profiled_ranges(run, device)
+    levels = ImagePyramid(mode="rgb")(pair.template)
+    ran = [index for index in reversed(range(len(levels))) if int(result.iterations[0, index]) > 0]
+    prepare = [ms for name, ms in ranges if name == PREPARE]
+    iterate = [ms for name, ms in ranges if name == ITERATE]
+    records = []
+    for index, prepare_ms, iterate_ms in zip(ran, prepare, iterate, strict=True):
+        height, width = levels[index].features.shape[-2:]
+        iterations = int(result.iterations[0, index])
+        records.append(
+            {
+                "level": f"{height}x{width}",
+                "prepare_ms": prepare_ms,
+                "iterate_ms": iterate_ms,
+                "iterations": iterations,
+                "ms_per_iteration": iterate_ms / iterations,
+            }
+        )
+    inside = sum(r["prepare_ms"] + r["iterate_ms"] for r in records)
+    records.append({"level": "rest (pyramids, checks, frames)", "prepare_ms": math.nan, "iterate_ms": total - inside})
+    records.append({"level": "total align(), profiled", "prepare_ms": math.nan, "iterate_ms": total})
+    records.append({"level": "total align(), not profiled", "prepare_ms": math.nan, "iterate_ms": unprofiled})
     return records
 
 
@@ -567,15 +477,16 @@ def print_pairs(
         ],
     )
     report.table(
-        "Part 1b: where one kornia_lk.align call spends its time (one call, first pair; LevelSolver wrapped)",
-        ["pair", "size", "settings", "level", "precompute ms", "iterations", "iterate ms", "ms/iteration"],
+        "Part 1b: where one kornia_lk.align call spends its time (first pair; torch.profiler ranges "
+        f"{PREPARE} and {ITERATE} of one profiled call, which the profiler slows down)",
+        ["pair", "size", "settings", "level", "prepare ms", "iterations", "iterate ms", "ms/iteration"],
         [
             [
                 r["pair"],
                 r["size"],
                 r["settings"],
                 r["level"],
-                r["precompute_ms"],
+                r["prepare_ms"],
                 r.get("iterations", ""),
                 r["iterate_ms"],
                 r.get("ms_per_iteration", ""),
@@ -602,9 +513,9 @@ def smooth_features(channels: int, height: int, width: int, device: torch.device
     return ((blurred - low) / (high - low)).to(device)
 
 
-def make_level(channels: int, height: int, width: int, device: torch.device) -> tuple[LevelSolver, Tensor, Callable]:
-    """A level solver (homography, normalised frame) on smooth features; the reference is the template moved by a
-    small homography. Returns the solver, start parameters (identity) and a solver factory."""
+def make_level(channels: int, height: int, width: int, device: torch.device) -> tuple[PyramidLevel, PyramidLevel]:
+    """A one-level pyramid of smooth features (stride 1: level pixels are input pixels) and its reference, the
+    template moved by a small homography."""
     template = smooth_features(channels, height, width, device)
     corners = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]], dtype=np.float64)
     truth = homography_from_corners(corners, corners + np.array([[1, -1], [-1, 2], [2, 1], [-1, -1]]) * 2 / width)
@@ -612,13 +523,7 @@ def make_level(channels: int, height: int, width: int, device: torch.device) -> 
     points = points.flip(0).permute(1, 2, 0).reshape(-1, 2).double()
     grid = apply_matrix(torch.from_numpy(np.linalg.inv(truth)), points).float().view(1, height, width, 2)
     reference = F.grid_sample(template, grid.to(device), mode="bilinear", padding_mode="border", align_corners=True)
-    warp = make_warp("homography", None).to(device=device, dtype=template.dtype)
-    level_warp = warp.in_frame(pixel_from_normalized(height, width, template))
-
-    def build() -> LevelSolver:
-        return LevelSolver(level_warp, template, reference, SolverOptions())
-
-    return build(), warp.identity(1, device=device, dtype=template.dtype), build
+    return tuple(PyramidLevel(features, (1.0, 1.0), (0.0, 0.0), "level0") for features in (template, reference))
 
 
 def copy_bandwidth(device: torch.device, megabytes: int = 256, repeats: int = 7) -> float:
@@ -629,31 +534,46 @@ def copy_bandwidth(device: torch.device, megabytes: int = 256, repeats: int = 7)
     return 2 * src.numel() * 4 / (ms * 1e-3) / 1e9
 
 
-def profile_iteration(solver: LevelSolver, params: Tensor, device: torch.device, runs: int) -> list[dict]:
-    """Top operators of ``solver.run(params, 1)`` by self time (torch.profiler)."""
-    from torch.profiler import ProfilerActivity, profile
-
+def profile_iteration(iteration: Callable[[], object], device: torch.device, runs: int) -> list[dict]:
+    """Top operators of ``iteration()`` (one ``align_levels`` call of one iteration) by self time (torch.profiler),
+    counting only those inside the LK layer's ``kornia_lk.iterate`` range."""
     activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if device.type == "cuda" else [])
     for _ in range(2):
-        solver.run(params, 1)
+        iteration()
     synchronize(device)
     with profile(activities=activities, record_shapes=True) as prof:
         for _ in range(runs):
-            solver.run(params, 1)
+            iteration()
         synchronize(device)
     key = "self_device_time_total" if device.type == "cuda" else "self_cpu_time_total"
-    events = sorted(prof.key_averages(group_by_input_shape=True), key=lambda e: getattr(e, key), reverse=True)
-    total = sum(getattr(e, key) for e in events) or 1.0
+    totals: dict[tuple[str, str], list[float]] = defaultdict(lambda: [0.0, 0])
+    for event in prof.events():
+        if event.name != ITERATE and _inside(event, ITERATE):
+            total = totals[(event.name, str(event.input_shapes)[:70])]
+            total[0] += getattr(event, key)
+            total[1] += 1
+    overall = sum(total for total, _ in totals.values()) or 1.0
+    ranked = sorted(totals.items(), key=lambda item: item[1][0], reverse=True)
     return [
         {
-            "op": e.key,
-            "shapes": str(e.input_shapes)[:70],
-            "ms_per_iteration": getattr(e, key) / 1e3 / runs,
-            "share": getattr(e, key) / total,
-            "calls_per_iteration": e.count / runs,
+            "op": op,
+            "shapes": shapes,
+            "ms_per_iteration": total / 1e3 / runs,
+            "share": total / overall,
+            "calls_per_iteration": count / runs,
         }
-        for e in events[:10]
+        for (op, shapes), (total, count) in ranked[:10]
     ]
+
+
+def _inside(event: object, label: str) -> bool:
+    """Whether a profiler event ran within a range named ``label``."""
+    parent = event.cpu_parent
+    while parent is not None:
+        if parent.name == label:
+            return True
+        parent = parent.cpu_parent
+    return False
 
 
 def bench_iteration(args: argparse.Namespace, device: torch.device) -> dict:
@@ -661,12 +581,23 @@ def bench_iteration(args: argparse.Namespace, device: torch.device) -> dict:
     bandwidth = copy_bandwidth(device)
     out: dict = {"copy_bandwidth_gbs": bandwidth, "levels": []}
     configs = [(64, 224, 224, True), (3, 480, 640, False)]
+    lk = kornia_lk.LucasKanade("homography", pyramid=None, iterations=1, detach=True)
     for channels, height, width, main in configs:
-        solver, params, build = make_level(channels, height, width, device)
+        template, reference = make_level(channels, height, width, device)
+        prepared = lk.prepare([template])
+        identity = lk.warp.identity(1, device=device, dtype=template.features.dtype)
+
+        def iteration(prepared=prepared, reference=reference) -> object:
+            return lk.align_levels(prepared, [reference])
+
         runs = args.iteration_runs if main else max(5, args.iteration_runs // 2)
-        precompute_ms, _ = time_call(build, max(3, runs // 4), device)
-        evaluate_ms, _ = time_call(lambda s=solver, p=params: s.evaluate(p, None), runs, device, warmup=2)
-        iteration_ms, _ = time_call(lambda s=solver, p=params: s.run(p, 1), runs, device, warmup=2)
+        prepare_ms, _ = time_call(lambda t=template: lk.prepare([t]), max(3, runs // 4), device)
+        cost_ms, _ = time_call(
+            lambda p=prepared, r=reference, i=identity: lk.cost_at(p, [r], i), runs, device, warmup=2
+        )
+        iteration_ms, _ = time_call(iteration, runs, device, warmup=2)
+        ranges = [profiled_ranges(iteration, device)[1] for _ in range(max(3, runs // 4))]
+        iterate_ms = statistics.median(sum(ms for name, ms in found if name == ITERATE) for found in ranges)
         nbytes = 4 * channels * height * width * 4
         bound_ms = nbytes / (bandwidth * 1e9) * 1e3
         by_threads = {}
@@ -674,19 +605,20 @@ def bench_iteration(args: argparse.Namespace, device: torch.device) -> dict:
             default_threads = torch.get_num_threads()
             for threads in sorted({1, default_threads}):
                 torch.set_num_threads(threads)
-                by_threads[threads], _ = time_call(lambda s=solver, p=params: s.run(p, 1), runs, device, warmup=2)
+                by_threads[threads], _ = time_call(iteration, runs, device, warmup=2)
             torch.set_num_threads(default_threads)
         level = {
             "features": f"{channels}x{height}x{width}",
             "iteration_ms_by_threads": by_threads,
-            "precompute_ms": precompute_ms,
-            "evaluate_ms": evaluate_ms,
+            "prepare_ms": prepare_ms,
+            "cost_at_ms": cost_ms,
             "iteration_ms": iteration_ms,
+            "iterate_range_ms": iterate_ms,
             "bytes": nbytes,
             "bound_ms": bound_ms,
             "ratio": iteration_ms / bound_ms,
             "main": main,
-            "profile": profile_iteration(solver, params, device, max(5, runs // 2)),
+            "profile": profile_iteration(iteration, device, max(5, runs // 2)),
         }
         out["levels"].append(level)
     return out
@@ -699,8 +631,9 @@ def print_iteration(result: dict, report: Report) -> None:
         [
             lv["features"],
             lv["iteration_ms"],
-            lv["evaluate_ms"],
-            lv["precompute_ms"],
+            lv["iterate_range_ms"],
+            lv["cost_at_ms"],
+            lv["prepare_ms"],
             f"{lv['bytes'] / 1e6:.1f} MB",
             bandwidth,
             lv["bound_ms"],
@@ -710,9 +643,21 @@ def print_iteration(result: dict, report: Report) -> None:
         for lv in result["levels"]
     ]
     report.table(
-        "Part 2: one LK iteration (homography, L2), time = LevelSolver.run(params, 1) after precompute "
-        "(evaluate + solve + update + bookkeeping), median",
-        ["features", "iter ms", "evaluate ms", "precompute ms", "bytes", "copy GB/s", "bound ms", "ratio", "target"],
+        "Part 2: one LK iteration (homography, L2): iter ms = LucasKanade(iterations=1).align_levels(prepared, "
+        "[reference]) on a one-level pyramid (the level's solver set up from the prepared template, then one "
+        "evaluate + solve + update), median",
+        [
+            "features",
+            "iter ms",
+            f"{ITERATE} ms",
+            "cost_at ms",
+            "prepare ms",
+            "bytes",
+            "copy GB/s",
+            "bound ms",
+            "ratio",
+            "target",
+        ],
         rows,
     )
     report.note(
@@ -722,12 +667,15 @@ def print_iteration(result: dict, report: Report) -> None:
             for lv in result["levels"]
             for threads, ms in lv["iteration_ms_by_threads"].items()
         ),
+        f"{ITERATE} ms: the iteration alone (the layer's profiler range, median of profiled calls); cost_at ms: "
+        "LucasKanade.cost_at(prepared, [reference], identity), the setup and one evaluation; prepare ms: "
+        "LucasKanade.prepare([template]), the template side.",
         "bytes = 4 x C x H x W x 4 (template, sampled reference, 2 gradient channels, float32); bound = bytes / "
-        "copy bandwidth (dst.copy_(src), 256 MB float32, read + write counted).",
+        "copy bandwidth (dst.copy_(src), 256 MB float32, read + write counted); ratio = iter ms / bound.",
     )
     for lv in result["levels"]:
         report.table(
-            f"Part 2 profile, {lv['features']}: top operators of run(params, 1) by self time",
+            f"Part 2 profile, {lv['features']}: top operators inside {ITERATE} by self time",
             ["op", "input shapes", "ms/iter", "share", "calls/iter"],
             [
                 [p["op"], p["shapes"], p["ms_per_iteration"], f"{p['share']:.0%}", p["calls_per_iteration"]]
@@ -739,15 +687,6 @@ def print_iteration(result: dict, report: Report) -> None:
 # ---------------------------------------------------------------------------------------------------------------------
 # main
 # ---------------------------------------------------------------------------------------------------------------------
-def parse_sizes(text: str) -> list[tuple[int, int]]:
-    """``"224x224,480x640"`` -> ``[(224, 224), (480, 640)]`` (height x width)."""
-    sizes = []
-    for item in text.split(","):
-        height, width = (int(v) for v in item.lower().split("x"))
-        sizes.append((height, width))
-    return sizes
-
-
 def main(argv: list[str] | None = None) -> int:
     """Run the benchmark and print its tables."""
     parser = argparse.ArgumentParser(
@@ -775,20 +714,8 @@ def main(argv: list[str] | None = None) -> int:
         torch.set_num_threads(args.threads)
     cv2.setNumThreads(torch.get_num_threads())
     started = time.perf_counter()
-    load = os.getloadavg() if hasattr(os, "getloadavg") else (math.nan,) * 3
-    meta = {
-        "python": platform.python_version(),
-        "torch": torch.__version__,
-        "kornia": kornia.__version__,
-        "opencv": cv2.__version__,
-        "numpy": np.__version__,
-        "device": args.device + (f" ({torch.cuda.get_device_name(device)})" if device.type == "cuda" else ""),
-        "cpu": platform.processor() or platform.machine(),
-        "cpu_count": os.cpu_count(),
-        "torch_threads": torch.get_num_threads(),
-        "opencv_threads": cv2.getNumThreads(),
-        "load_average_at_start": load,
-    }
+    meta = {**environment(device), "opencv_threads": cv2.getNumThreads()}
+    load = meta["load_average_at_start"]
     report = Report()
     report.heading("kornia_lk alignment benchmark")
     report.note(
@@ -811,14 +738,9 @@ def main(argv: list[str] | None = None) -> int:
             output["iteration"] = bench_iteration(args, device)
         print_iteration(output["iteration"], report)
     meta["total_seconds"] = time.perf_counter() - started
-    meta["load_average_at_end"] = os.getloadavg() if hasattr(os, "getloadavg") else (math.nan,) * 3
+    meta["load_average_at_end"] = load_average()
     report.line(f"total {meta['total_seconds']:.0f} s; load average at end {meta['load_average_at_end'][0]:.2f}")
-    if args.json is not None:
-        args.json.write_text(json.dumps(output, indent=2, default=str))
-        print(f"wrote {args.json}")
-    if args.markdown is not None:
-        report.write_markdown(args.markdown)
-        print(f"wrote {args.markdown}")
+    write_outputs(output, report, args.json, args.markdown)
     return 0
 
 

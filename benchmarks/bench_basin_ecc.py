@@ -49,8 +49,13 @@ import cv2
 import kornia
 import numpy as np
 import torch
-import torch.nn.functional as F
-from bench_align import Report
+from _common import (
+    BASIN,
+    DATA_ROOT,
+    Report,
+    load_average,
+    load_resized,
+)
 from ecc import (
     ECC_GAUSS,
     ecc_coarse_to_fine,
@@ -67,28 +72,19 @@ from torch import Tensor
 from tqdm import tqdm
 
 from kornia_lk.evaluation import grid_values, parameter_grid
-from kornia_lk.evaluation.study import write_json_atomic
 from kornia_lk.geometry import corner_error
-from kornia_lk.io import load_image, load_matrix
+from kornia_lk.io import load_image, load_matrix, write_json_atomic
 from kornia_lk.warps import Homography, Rotation, Warp, intrinsics_from_fov
 
-DATA_ROOT = Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
 WEBCAM = DATA_ROOT / "webcam"
 BIKES = DATA_ROOT / "oxford" / "bikes"
-#: Frames of the lighting study, per scene: file stem -> the light it shows.
-SCENE_FRAMES = {
-    "chamonix": {"20130630_081600": "morning sun", "20130602_174600": "dull evening", "20130721_062000": "dawn"},
-    "courbevoie": {"20140402_132703": "sunny midday", "20140428_185701": "dusk, lamps on", "20140604_025707": "night"},
-    "mexico": {"20130123_091713": "clear morning", "20130123_143213": "orange sky", "20130517_054725": "overcast"},
-}
-#: Webcam frames are resized to SIZE x SIZE; the rotation warp's intrinsics have a FOV degree horizontal field of view.
-SIZE, FOV = 224, 60.0
-#: Rotation grid: pan (axis 1) and tilt (axis 0) offsets within +-ROTATION_RANGE rad; success below the threshold.
-ROTATION_AXES, ROTATION_RANGE, ROTATION_THRESHOLD = (1, 0), 0.2, 0.07
-#: The blurred copy of BLUR_FRAME: Gaussian kernel size and sigma (pixels of the 224x224 frame).
-BLUR_FRAME, BLUR_KERNEL, BLUR_SIGMA = ("courbevoie", "20140402_132703"), 25, 4.0
-#: bikes: size (H, W), the homography grid's axes (translation x, y), half-width (px) and success threshold (px).
-BIKES_SIZE, BIKES_AXES, BIKES_RANGE, BIKES_THRESHOLD = (224, 320), (2, 5), 40.0, 3.0
+#: Rotation grid: pan (axis 1) and tilt (axis 0) offsets within +-ROTATION_EXTENT rad; success below the threshold.
+ROTATION_AXES, ROTATION_EXTENT, ROTATION_THRESHOLD = (1, 0), 0.2, 0.07
+#: The Gaussian kernel of the blurred copy of ``BASIN.blur_frame`` (pixels of the 224x224 frame; that of the
+#: library's study, ``2 ceil(3 sigma) + 1``).
+BLUR_KERNEL = 25
+#: bikes: the homography grid's axes (translation x, y).
+BIKES_AXES = (2, 5)
 #: Single levels run: the image and four halvings (224x224 -> 14x14).
 LEVELS = 5
 #: Smallest side of the library's RGB pyramid (``ImagePyramid``'s ``min_size``): the levels of the whole schedule.
@@ -152,20 +148,16 @@ class BasinPair:
         return error, corner_error(matrices, self.truth_matrix(), height, width)
 
 
-def load_resized(path: Path, size: tuple[int, int]) -> Tensor:
-    """An image as ``kornia-lk basin`` prepares it: ``(1, 3, H, W)`` in [0, 1], antialiased bilinear resize."""
-    return F.interpolate(load_image(path), size=size, mode="bilinear", antialias=True).clamp(0, 1)
-
-
-def rotation_warp(size: int = SIZE) -> Rotation:
-    """The study's rotation warp: intrinsics of a ``FOV`` degree camera, float64."""
-    return Rotation(intrinsics_from_fov(FOV, size, size, dtype=torch.float64))
+def rotation_warp(size: tuple[int, int] = BASIN.size) -> Rotation:
+    """The study's rotation warp for frames of ``size`` ``(h, w)``: intrinsics of a ``BASIN.fov`` degree camera,
+    float64."""
+    return Rotation(intrinsics_from_fov(BASIN.fov, *size, dtype=torch.float64))
 
 
 def rotation_pairs(frames: dict[str, np.ndarray], group: str, n: int) -> list[BasinPair]:
     """Every ordered pair of ``frames`` (name -> gray image) on the rotation grid around the identity."""
-    warp = rotation_warp(next(iter(frames.values())).shape[0])
-    values = grid_values(None, ROTATION_RANGE, n, torch.zeros((), dtype=torch.float64))
+    warp = rotation_warp(next(iter(frames.values())).shape[:2])
+    values = grid_values(None, ROTATION_EXTENT, n, torch.zeros((), dtype=torch.float64))
     truth = torch.zeros(3, dtype=torch.float64)
     return [
         BasinPair(
@@ -176,8 +168,8 @@ def rotation_pairs(frames: dict[str, np.ndarray], group: str, n: int) -> list[Ba
 
 
 def scene_frames(scene: str) -> dict[str, Tensor]:
-    """The study's three RGB frames of ``scene``, resized: stem -> ``(1, 3, SIZE, SIZE)``."""
-    return {stem: load_resized(WEBCAM / scene / f"{stem}.png", (SIZE, SIZE)) for stem in SCENE_FRAMES[scene]}
+    """The study's three RGB frames of ``scene``, resized: stem -> ``(1, 3, h, w)`` (``BASIN.size``)."""
+    return {stem: load_resized(WEBCAM / scene / f"{stem}.png", BASIN.size) for stem in BASIN.frames[scene]}
 
 
 def lighting_pairs(scene: str, n: int) -> list[BasinPair]:
@@ -187,22 +179,26 @@ def lighting_pairs(scene: str, n: int) -> list[BasinPair]:
 
 def blur_pairs(n: int) -> list[BasinPair]:
     """A frame against its blurred copy (both orders, rotation grid) and bikes 1 -> 6 (homography grid)."""
-    scene, stem = BLUR_FRAME
-    sharp = load_resized(WEBCAM / scene / f"{stem}.png", (SIZE, SIZE))
-    blurred = gaussian_blur2d(sharp, (BLUR_KERNEL, BLUR_KERNEL), (BLUR_SIGMA, BLUR_SIGMA), border_type="reflect")
+    scene, stem = BASIN.blur_frame
+    sharp = load_resized(WEBCAM / scene / f"{stem}.png", BASIN.size)
+    blurred = gaussian_blur2d(
+        sharp, (BLUR_KERNEL, BLUR_KERNEL), (BASIN.blur_sigma, BASIN.blur_sigma), border_type="reflect"
+    )
     frames = {f"{scene}_sharp": gray_numpy(sharp), f"{scene}_blur": gray_numpy(blurred)}
     pairs = rotation_pairs(frames, "blur", n)
 
-    height, width = BIKES_SIZE
+    height, width = BASIN.bikes_size
     images = [load_image(BIKES / f"img{i}.ppm") for i in (1, 6)]
     full_height, full_width = images[0].shape[-2:]
     scale = resize_frame(full_width, full_height, width, height)
     truth_matrix = np.linalg.inv(scale) @ load_matrix(BIKES / "H1to6p").double().numpy() @ scale
     warp = Homography()
     truth = warp.from_matrix(torch.from_numpy(truth_matrix)[None])[0]
-    gray = [gray_numpy(load_resized(BIKES / f"img{i}.ppm", BIKES_SIZE)) for i in (1, 6)]
-    values = grid_values(None, BIKES_RANGE, n, truth)
-    pairs.append(BasinPair("bikes1->bikes6", "blur", *gray, warp, truth, BIKES_AXES, values, BIKES_THRESHOLD, "px"))
+    gray = [gray_numpy(load_resized(BIKES / f"img{i}.ppm", BASIN.bikes_size)) for i in (1, 6)]
+    values = grid_values(None, BASIN.bikes_extent, n, truth)
+    pairs.append(
+        BasinPair("bikes1->bikes6", "blur", *gray, warp, truth, BIKES_AXES, values, BASIN.bikes_threshold, "px")
+    )
     return pairs
 
 
@@ -309,15 +305,16 @@ def level_name(image: np.ndarray) -> str:
 
 
 def pair_record(pair: BasinPair, templates: list[np.ndarray], results: list[StartResult], seconds: float) -> dict:
-    """The JSON record of one pair: ``levels`` (``level`` 1 the finest), ``whole`` and the grid's settings."""
+    """The JSON record of one pair: ``levels`` (finest first, named ``HxW``), ``whole`` and the grid's settings."""
     levels = []
     for index, (template, frame) in enumerate(zip(templates, level_frames(templates), strict=True)):
         entry = grid_entry(pair, [result.levels[index] for result in results])
         stride = [float(frame[0, 0]), float(frame[1, 1])]
-        levels.append({"level": index + 1, "name": level_name(template), "stride": stride, **entry})
+        levels.append({"name": level_name(template), "stride": stride, **entry})
     whole = grid_entry(pair, [result.whole for result in results])
     skip_failed = grid_entry(pair, [result.whole_skip_failed for result in results])
-    skip_failed["raised_levels"] = [[level + 1 for level in result.whole_failed] for result in results]
+    names = [level_name(template) for template in templates]
+    skip_failed["raised_levels"] = [[names[level] for level in result.whole_failed] for result in results]
     return {
         "levels": levels,
         "whole": whole,
@@ -374,7 +371,7 @@ def sanity_checks(frames: dict[str, Tensor], settings: EccSettings) -> list[dict
     name, rgb = next(iter(frames.items()))
     rotation = torch.tensor([RENDERED_ROTATION], dtype=torch.float64)
     matrix = warp.matrix(rotation)
-    rendered = warp_perspective(rgb.double(), matrix, (SIZE, SIZE), align_corners=True, padding_mode="border")
+    rendered = warp_perspective(rgb.double(), matrix, BASIN.size, align_corners=True, padding_mode="border")
     template, reference = (ecc_pyramid(gray_numpy(image), LEVELS, "area") for image in (rgb, rendered.float()))
     label = f"rendered rotation {list(RENDERED_ROTATION)} of {name}, from the identity"
     checks.append(_check(label, template, reference, warp, identity, rotation, settings))
@@ -472,9 +469,9 @@ def _value(value: float | None) -> object:
 def parse_scenes(text: str) -> list[str]:
     """``"chamonix,mexico"`` -> ``["chamonix", "mexico"]``; ``""`` -> ``[]``."""
     scenes = [item.strip() for item in text.split(",") if item.strip()]
-    unknown = [scene for scene in scenes if scene not in SCENE_FRAMES]
+    unknown = [scene for scene in scenes if scene not in BASIN.frames]
     if unknown:
-        raise argparse.ArgumentTypeError(f"unknown scenes {unknown}; expected a subset of {', '.join(SCENE_FRAMES)}")
+        raise argparse.ArgumentTypeError(f"unknown scenes {unknown}; expected a subset of {', '.join(BASIN.frames)}")
     return scenes
 
 
@@ -484,7 +481,7 @@ def build_parser() -> argparse.ArgumentParser:
         description=__doc__.split("\n\n")[0], formatter_class=argparse.RawTextHelpFormatter
     )
     parser.add_argument("--out", type=Path, required=True, help="output folder (DIR/ecc_basins.json)")
-    parser.add_argument("--scenes", type=parse_scenes, default=list(SCENE_FRAMES), help="comma-separated webcam scenes")
+    parser.add_argument("--scenes", type=parse_scenes, default=list(BASIN.frames), help="comma-separated webcam scenes")
     parser.add_argument("--blur", action="store_true", help="add the blur pairs (blurred copy, bikes 1 -> 6)")
     parser.add_argument("--grid", type=int, default=11, help="grid points per axis (default: %(default)s)")
     parser.add_argument("--iterations", type=int, default=1000, help="ECC iteration cap per level (default: 1000)")
@@ -496,9 +493,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def missing_data(scenes: list[str], blur: bool) -> list[Path]:
     """The input files that are not there."""
-    files = [WEBCAM / scene / f"{stem}.png" for scene in scenes for stem in SCENE_FRAMES[scene]]
+    files = [WEBCAM / scene / f"{stem}.png" for scene in scenes for stem in BASIN.frames[scene]]
     if blur:
-        files += [WEBCAM / BLUR_FRAME[0] / f"{BLUR_FRAME[1]}.png", BIKES / "img1.ppm", BIKES / "img6.ppm"]
+        files += [WEBCAM / BASIN.blur_frame[0] / f"{BASIN.blur_frame[1]}.png", BIKES / "img1.ppm", BIKES / "img6.ppm"]
         files.append(BIKES / "H1to6p")
     return [path for path in files if not path.is_file()]
 
@@ -516,7 +513,7 @@ def main(argv: list[str] | None = None) -> int:
     cv2.setNumThreads(1)
     torch.set_num_threads(1)
     started = time.perf_counter()
-    load_start = os.getloadavg()
+    load_start = load_average()
     args.out.mkdir(parents=True, exist_ok=True)
     path = args.out / "ecc_basins.json"
 
@@ -526,7 +523,7 @@ def main(argv: list[str] | None = None) -> int:
         print("nothing to do: no --scenes and no --blur", file=sys.stderr)
         return 2
     checks = sanity_checks(
-        scene_frames(args.scenes[0] if args.scenes else BLUR_FRAME[0]),
+        scene_frames(args.scenes[0] if args.scenes else BASIN.blur_frame[0]),
         settings_for(pairs[0], args.iterations, args.eps),
     )
     document: dict[str, Any] = {
@@ -543,18 +540,19 @@ def main(argv: list[str] | None = None) -> int:
             "the previous warp and goes on",
             "lighting": {
                 "warp": "rotation",
-                "fov_degrees": FOV,
-                "size": SIZE,
-                "range": ROTATION_RANGE,
+                "fov_degrees": BASIN.fov,
+                "size": list(BASIN.size),
+                "extent": ROTATION_EXTENT,
                 "axes": list(ROTATION_AXES),
                 "threshold_rad": ROTATION_THRESHOLD,
-                "frames": {scene: SCENE_FRAMES[scene] for scene in args.scenes},
+                "frames": {scene: BASIN.frames[scene] for scene in args.scenes},
             },
             "blur": {
-                "blurred_copy": f"{BLUR_FRAME[0]}/{BLUR_FRAME[1]}, gaussian_blur2d kernel {BLUR_KERNEL} sigma "
-                f"{BLUR_SIGMA}, reflect",
-                "bikes": f"img1 -> img6 at {BIKES_SIZE[1]}x{BIKES_SIZE[0]} (WxH), homography, axes "
-                f"{list(BIKES_AXES)} +-{BIKES_RANGE} px around H1to6p, threshold {BIKES_THRESHOLD} px corner error",
+                "blurred_copy": f"{BASIN.blur_frame[0]}/{BASIN.blur_frame[1]}, gaussian_blur2d kernel "
+                f"{BLUR_KERNEL} sigma {BASIN.blur_sigma}, reflect",
+                "bikes": f"img1 -> img6 at {BASIN.bikes_size[1]}x{BASIN.bikes_size[0]} (WxH), homography, axes "
+                f"{list(BIKES_AXES)} +-{BASIN.bikes_extent} px around H1to6p, threshold {BASIN.bikes_threshold} px "
+                "corner error",
             }
             if args.blur
             else None,
@@ -602,7 +600,7 @@ def main(argv: list[str] | None = None) -> int:
 
     report_tables(document, groups, report)
     seconds = time.perf_counter() - started
-    load_end = os.getloadavg()
+    load_end = load_average()
     document["settings"].update(total_seconds=seconds, load_average_start=load_start, load_average_end=load_end)
     write_json_atomic(path, document)
     report.note(

@@ -7,9 +7,9 @@ Usage::
                                                 [--stall 0.5|none] [--ecc out/ecc/ecc_basins.json]
                                                 [--out out/basins] [--markdown FILE] [--threads T]
 
-Lighting: for each webcam scene, three frames of clearly different lighting (``FRAMES``), resized to 224x224,
-every ordered pair (a frame with itself included, as a control), rotation warp with ``K`` from a 60 degree field
-of view, 11x11 pan/tilt starts over +-0.2 rad, up to 1000 iterations per level, success within 0.07 rad: the
+Lighting: for each webcam scene, three frames of clearly different lighting (``_common.BASIN.frames``), resized to
+224x224, every ordered pair (a frame with itself included, as a control), rotation warp with ``K`` from a 60 degree
+field of view, 11x11 pan/tilt starts over +-0.2 rad, up to 1000 iterations per level, success within 0.07 rad: the
 basin per level alone and for the whole coarse-to-fine schedule (``kornia-lk basin`` does the same for any frames).
 
 Blur: the courbevoie midday frame against a copy blurred by a Gaussian of sigma 4 px, both ways (rotation warp as
@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import platform
 import sys
 import time
@@ -34,54 +33,49 @@ from pathlib import Path
 from typing import Any
 
 import torch
-import torch.nn.functional as F
+from _common import (
+    BASIN,
+    DATA_ROOT,
+    load_average,
+    load_resized,
+)
 from torch import Tensor
 from tqdm import tqdm
 
-from kornia_lk.evaluation import grid_values
-from kornia_lk.evaluation.study import basin_study, blurred_pairs, study_pyramids
-from kornia_lk.evaluation.study_report import mean_areas, plot_basin_study, study_markdown
-from kornia_lk.io import load_image, load_matrix
+from kornia_lk.evaluation import (
+    basin_study,
+    blurred_pairs,
+    grid_values,
+    mean_areas,
+    plot_basin_study,
+    study_markdown,
+    study_pyramids,
+)
+from kornia_lk.io import load_image, load_matrix, write_atomic
 from kornia_lk.warps import Homography, Rotation, intrinsics_from_fov
-
-DATA_ROOT = Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
-#: Three frames per scene, of clearly different lighting.
-FRAMES = {
-    "chamonix": {"20130630_081600": "morning sun", "20130602_174600": "dull evening", "20130721_062000": "dawn"},
-    "courbevoie": {"20140402_132703": "sunny midday", "20140428_185701": "dusk, lamps on", "20140604_025707": "night"},
-    "mexico": {"20130123_091713": "clear morning", "20130123_143213": "orange sky", "20130517_054725": "overcast"},
-}
-BLUR_FRAME = ("courbevoie", "20140402_132703")
-BLUR_SIGMA = 4.0
-SIZE, FOV = 224, 60.0
-BIKES_SIZE = (224, 320)  # H, W
-BIKES_RANGE, BIKES_THRESHOLD = 40.0, 3.0
 
 
 def frame_labels() -> dict[str, str]:
     """Panel labels: each frame's lighting, and that of the blurred copy."""
-    labels = {name: text for frames in FRAMES.values() for name, text in frames.items()}
-    name = BLUR_FRAME[1]
+    labels = {name: text for frames in BASIN.frames.values() for name, text in frames.items()}
+    name = BASIN.blur_frame[1]
     return {
         **labels,
-        f"{name}_blur{BLUR_SIGMA:g}": f"{labels[name]}, blurred",
+        f"{name}_blur{BASIN.blur_sigma:g}": f"{labels[name]}, blurred",
         "bikes1": "bikes 1",
         "bikes6": "bikes 6",
     }
 
 
-def resize(image: Tensor, height: int, width: int) -> Tensor:
-    return F.interpolate(image, size=(height, width), mode="bilinear", antialias=True).clamp(0, 1)
-
-
 def webcam_frames(scene: str) -> dict[str, Tensor]:
-    return {
-        name: resize(load_image(DATA_ROOT / "webcam" / scene / f"{name}.png"), SIZE, SIZE) for name in FRAMES[scene]
-    }
+    """The scene's three frames, resized to ``BASIN.size``: stem -> ``(1, 3, h, w)``."""
+    folder = DATA_ROOT / "webcam" / scene
+    return {name: load_resized(folder / f"{name}.png", BASIN.size) for name in BASIN.frames[scene]}
 
 
 def rotation_study(args: argparse.Namespace, name: str, frames: dict, pairs: list | None, bar: tqdm) -> dict:
-    warp = Rotation(intrinsics_from_fov(FOV, SIZE, SIZE))
+    """A basin study of ``pairs`` of ``frames`` on the pan/tilt rotation grid around the identity."""
+    warp = Rotation(intrinsics_from_fov(BASIN.fov, *BASIN.size))
     return basin_study(
         frames,
         study_pyramids(args.pyramids, "hed", crop=args.crop),
@@ -90,8 +84,8 @@ def rotation_study(args: argparse.Namespace, name: str, frames: dict, pairs: lis
         args.out / name,
         progress=lambda label: bar.set_postfix_str(f"{name} {label}"),
         pairs=pairs,
-        settings={"size": SIZE, "fov": FOV, "crop": args.crop},
-        range=0.2,
+        settings={"fov": BASIN.fov, "crop": args.crop},
+        extent=0.2,
         n=args.grid,
         iterations=args.iterations,
         threshold=0.07,
@@ -111,11 +105,12 @@ def speed_study(args: argparse.Namespace, bar: tqdm) -> dict:
 def bikes_study(args: argparse.Namespace, bar: tqdm) -> dict:
     """oxford/bikes 1 -> 6 with the homography warp, starts offsetting the truth's translation."""
     folder = DATA_ROOT / "oxford" / "bikes"
-    first, sixth = load_image(folder / "img1.ppm"), load_image(folder / "img6.ppm")
-    height, width = BIKES_SIZE
-    scale = torch.diag(torch.tensor([width / first.shape[-1], height / first.shape[-2], 1.0], dtype=torch.float64))
+    full_height, full_width = load_image(folder / "img1.ppm").shape[-2:]
+    height, width = BASIN.bikes_size
+    # The ground truth scaled by the ratio of the sizes (corners to corners, not pixel centres: as the study ran).
+    scale = torch.diag(torch.tensor([width / full_width, height / full_height, 1.0], dtype=torch.float64))
     truth = (scale @ load_matrix(folder / "H1to6p") @ torch.linalg.inv(scale)).float()
-    frames = {"bikes1": resize(first, height, width), "bikes6": resize(sixth, height, width)}
+    frames = {f"bikes{i}": load_resized(folder / f"img{i}.ppm", BASIN.bikes_size) for i in (1, 6)}
     warp = Homography()
     return basin_study(
         frames,
@@ -125,19 +120,19 @@ def bikes_study(args: argparse.Namespace, bar: tqdm) -> dict:
         args.out / "blur_bikes",
         progress=lambda label: bar.set_postfix_str(f"bikes {label}"),
         pairs=[("bikes1", "bikes6")],
-        settings={"size": width, "crop": args.crop},
+        settings={"crop": args.crop},
         axes=(2, 5),
-        values=grid_values(None, BIKES_RANGE, args.grid),
+        values=grid_values(None, BASIN.bikes_extent, args.grid),
         iterations=args.iterations,
-        threshold=BIKES_THRESHOLD,
+        threshold=BASIN.bikes_threshold,
         stall=args.stall,
     )
 
 
 #: ECC benchmark pair names of the blur experiment -> this study's.
 ECC_PAIR_NAMES = {
-    "courbevoie_sharp->courbevoie_blur": f"{BLUR_FRAME[1]}->{BLUR_FRAME[1]}_blur{BLUR_SIGMA:g}",
-    "courbevoie_blur->courbevoie_sharp": f"{BLUR_FRAME[1]}_blur{BLUR_SIGMA:g}->{BLUR_FRAME[1]}",
+    "courbevoie_sharp->courbevoie_blur": f"{BASIN.blur_frame[1]}->{BASIN.blur_frame[1]}_blur{BASIN.blur_sigma:g}",
+    "courbevoie_blur->courbevoie_sharp": f"{BASIN.blur_frame[1]}_blur{BASIN.blur_sigma:g}->{BASIN.blur_frame[1]}",
 }
 
 
@@ -167,8 +162,8 @@ def whole_and_best(document: dict) -> list[str]:
     rows = mean_areas(document)
     for method in dict.fromkeys(row["method"] for row in rows):
         mine = [row for row in rows if row["method"] == method]
-        whole = next((row["mean"] for row in mine if row["level"] == 0), float("nan"))
-        best = max((row for row in mine if row["level"] != 0), key=lambda row: row["mean"])
+        whole = next((row["mean"] for row in mine if row["level"] is None), float("nan"))
+        best = max((row for row in mine if row["level"] is not None), key=lambda row: row["mean"])
         lines.append(f"  {method}: whole {whole:.2f}, best level {best['name']} {best['mean']:.2f}")
     return lines
 
@@ -177,7 +172,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--only", choices=("lighting", "blur", "speed"), default=None)
     parser.add_argument("--pairs", choices=("all", "distinct"), default="all", help="lighting pairs (all: with self)")
-    parser.add_argument("--scenes", default=",".join(FRAMES))
+    parser.add_argument("--scenes", default=",".join(BASIN.frames))
     parser.add_argument("--pyramids", default="rgb,sift,vgg16")
     parser.add_argument("--grid", type=int, default=11)
     parser.add_argument("--iterations", type=int, default=1000)
@@ -213,16 +208,16 @@ def main(argv: list[str] | None = None) -> int:
     if args.only == "speed":
         jobs += [("speed", lambda bar: speed_study(args, bar))]
     if args.only in (None, "blur"):
-        scene, frame = BLUR_FRAME
+        scene, frame = BASIN.blur_frame
 
         def blur_webcam(bar: tqdm) -> dict:
             frames = {frame: webcam_frames(scene)[frame]}
-            return rotation_study(args, "blur_webcam", frames, blurred_pairs(frames, BLUR_SIGMA), bar)
+            return rotation_study(args, "blur_webcam", frames, blurred_pairs(frames, BASIN.blur_sigma), bar)
 
         jobs += [("blur_webcam", blur_webcam), ("blur_bikes", lambda bar: bikes_study(args, bar))]
     lines = [
         f"Machine: {platform.processor() or platform.machine()}, torch {torch.__version__}, "
-        f"{torch.get_num_threads()} threads, load {os.getloadavg()[0]:.1f} at start; grid {args.grid}x{args.grid}, "
+        f"{torch.get_num_threads()} threads, load {load_average()[0]:.1f} at start; grid {args.grid}x{args.grid}, "
         f"{args.iterations} iterations, stall {args.stall}"
     ]
     if args.report_only:
@@ -253,7 +248,9 @@ def main(argv: list[str] | None = None) -> int:
         )
         lines += [*timing_lines(name, document, seconds), f"  pairs per method: {counts}"]
         lines += whole_and_best(merge_ecc(document, ecc))
-    lighting = {name: merge_ecc(doc, ecc) for name, (doc, _) in studies.items() if name in FRAMES or name == "speed"}
+    lighting = {
+        name: merge_ecc(doc, ecc) for name, (doc, _) in studies.items() if name in BASIN.frames or name == "speed"
+    }
     blur = {name: merge_ecc(doc, ecc) for name, (doc, _) in studies.items() if name.startswith("blur")}
     for title, group in (
         ("Lighting: mean basin area over the 6 pairs of different frames", lighting),
@@ -264,7 +261,7 @@ def main(argv: list[str] | None = None) -> int:
     text = "\n".join(lines)
     print(text)
     if args.markdown:
-        args.markdown.write_text(text + "\n")
+        write_atomic(args.markdown, text + "\n")
     return 0
 
 

@@ -3,7 +3,7 @@
 Usage::
 
     .venv/bin/python benchmarks/bench_features.py [--sizes 224x224,480x640] [--repeats N] [--device cpu|cuda]
-                                                  [--threads T] [--iterations 30] [--json FILE]
+                                                  [--threads T] [--iterations 30] [--json FILE] [--markdown FILE]
 
 Part 1 times feature extraction of one image (the bundled webcam frame resized to each ``HxW``; median of
 ``--repeats`` runs after a warm-up) per level: for ``VGG16Pyramid`` (``hed`` weights, all 13 levels) each level's
@@ -26,9 +26,6 @@ from __future__ import annotations
 
 import argparse
 import importlib.util
-import json
-import os
-import platform
 import statistics
 import sys
 import time
@@ -37,6 +34,7 @@ from pathlib import Path
 
 import torch
 import torch.nn.functional as F
+from _common import BUNDLED, Report, environment, load_resized, parse_sizes, synchronize, time_call, write_outputs
 from kornia.geometry.transform import pyrdown
 
 import kornia_lk
@@ -44,9 +42,8 @@ from kornia_lk.io import load_image
 from kornia_lk.pyramids import VGG16_LEVEL_NAMES, DenseSIFTPyramid, ImagePyramid, VGG16Pyramid
 from kornia_lk.warps import Rotation, intrinsics_from_fov
 
-DATA = Path(__file__).resolve().parents[1] / "data"
-TEMPLATE = DATA / "webcam_courbevoie_20140405_112704.jpg"
-REFERENCE = DATA / "webcam_courbevoie_20140604_025707.jpg"
+TEMPLATE = BUNDLED / "webcam_courbevoie_20140405_112704.jpg"
+REFERENCE = BUNDLED / "webcam_courbevoie_20140604_025707.jpg"
 FOV = 60.0
 ANGLE = 0.1
 SEED = 0
@@ -54,22 +51,9 @@ SEED = 0
 VGG_NORMALIZE = None
 
 
-def synchronize(device: torch.device) -> None:
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
-
-
 def median_ms(fn: Callable[[], object], repeats: int, device: torch.device) -> float:
     """Median wall time in ms of ``fn()`` over ``repeats`` calls after one warm-up call."""
-    fn()
-    synchronize(device)
-    times = []
-    for _ in range(max(repeats, 1)):
-        start = time.perf_counter()
-        fn()
-        synchronize(device)
-        times.append((time.perf_counter() - start) * 1e3)
-    return statistics.median(times)
+    return time_call(fn, repeats, device)[0]
 
 
 def step_times(steps: list[Callable[[object], object]], x: object, repeats: int, device: torch.device) -> list[float]:
@@ -89,8 +73,8 @@ def step_times(steps: list[Callable[[object], object]], x: object, repeats: int,
 
 
 def image(size: tuple[int, int], device: torch.device) -> torch.Tensor:
-    frame = load_image(TEMPLATE)
-    return F.interpolate(frame, size=size, mode="bilinear", antialias=True, align_corners=False).clamp(0, 1).to(device)
+    """The template frame resized to ``size`` ``(h, w)``, on ``device``."""
+    return load_resized(TEMPLATE, size).to(device)
 
 
 def vgg_rows(size, repeats, device) -> tuple[list[dict], float]:
@@ -203,7 +187,7 @@ def align_rows(name: str, iterations: int, repeats: int, device: torch.device) -
                 "channels": int(tpl[i].features.shape[1]),
                 "ms": ms,
                 "iterations": int(result.iterations[0, 0]),
-                "status": kornia_lk.Status(int(result.status[0, 0])).name,
+                "status": kornia_lk.Status(int(result.final_status[0])).name,
                 "error_after_rad": float(warp.error(params, identity)[0]),
             }
         )
@@ -222,31 +206,6 @@ def align_rows(name: str, iterations: int, repeats: int, device: torch.device) -
     }
 
 
-def _cell(value: object) -> str:
-    if isinstance(value, float):
-        return f"{value:.1f}" if abs(value) >= 1 else f"{value:.3g}"
-    return str(value)
-
-
-def print_table(title: str, headers: list[str], rows: list[list[object]]) -> None:
-    cells = [[_cell(value) for value in row] for row in rows]
-    widths = [max(len(h), *(len(r[i]) for r in cells)) for i, h in enumerate(headers)]
-    print(f"\n{title}")
-    line = "  ".join(h.rjust(w) for h, w in zip(headers, widths, strict=True))
-    print(line)
-    print("-" * len(line))
-    for row in cells:
-        print("  ".join(v.rjust(w) for v, w in zip(row, widths, strict=True)))
-
-
-def parse_sizes(text: str) -> list[tuple[int, int]]:
-    sizes = []
-    for item in text.split(","):
-        height, _, width = item.strip().partition("x")
-        sizes.append((int(height), int(width)))
-    return sizes
-
-
 def main(argv: list[str] | None = None) -> int:
     """Run the benchmark and print its tables."""
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -263,6 +222,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--only", choices=("features", "align"), default=None, help="run one part only")
     parser.add_argument("--json", type=Path, default=None, help="write all measured rows to this JSON file")
+    parser.add_argument("--markdown", type=Path, default=None, help="write the printed tables to this Markdown file")
     args = parser.parse_args(argv)
     if args.device == "cuda" and not torch.cuda.is_available():
         print("SKIPPED: --device cuda requested but torch.cuda.is_available() is False")
@@ -274,27 +234,20 @@ def main(argv: list[str] | None = None) -> int:
     if args.threads is not None:
         torch.set_num_threads(args.threads)
     device = torch.device(args.device)
-    load = os.getloadavg() if hasattr(os, "getloadavg") else None
-    output = {
-        "meta": {
-            "python": platform.python_version(),
-            "torch": torch.__version__,
-            "device": str(device),
-            "torch_threads": torch.get_num_threads(),
-            "cpu_count": os.cpu_count(),
-            "load_average": load,
-            "repeats": args.repeats,
-        },
-        "features": [],
-        "align": [],
-    }
-    print(f"torch {torch.__version__}, {device}, {torch.get_num_threads()} threads, load average {load}")
+    meta = {**environment(device), "repeats": args.repeats}
+    output = {"meta": meta, "features": [], "align": []}
+    report = Report()
+    report.heading("kornia_lk feature extraction and per-level alignment benchmark")
+    report.note(
+        f"torch {meta['torch']}, {meta['device']}, {meta['torch_threads']} threads, load average "
+        + " / ".join(f"{load:.2f}" for load in meta["load_average_at_start"])
+    )
     if args.only in (None, "features"):
         for size in args.sizes:
             for name, function in (("vgg16 (hed)", vgg_rows), ("dense sift", sift_rows), ("image rgb", image_rows)):
                 rows, total = function(size, args.repeats, device)
                 output["features"].append({"pyramid": name, "size": list(size), "levels": rows, "forward_ms": total})
-                print_table(
+                report.table(
                     f"feature extraction, {name}, {size[0]}x{size[1]}: whole forward {total:.1f} ms",
                     ["level", "HxW", "ms", "cumulative ms"],
                     [[r["level"], "x".join(map(str, r["shape"])), r["ms"], r["cumulative_ms"]] for r in rows],
@@ -303,7 +256,7 @@ def main(argv: list[str] | None = None) -> int:
         for name in args.align_pyramids:
             entry = align_rows(name, args.iterations, args.repeats, device)
             output["align"].append(entry)
-            print_table(
+            report.table(
                 f"alignment, {name}, webcam pair 224x224, rotation warp (fov {FOV:g}), "
                 f"<= {args.iterations} iterations per level, coarse to fine: "
                 f"align_levels {entry['align_levels_ms']:.0f} ms, error "
@@ -325,8 +278,7 @@ def main(argv: list[str] | None = None) -> int:
             )
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(output, indent=2) + "\n")
-        print(f"\nwrote {args.json}")
+    write_outputs(output, report, args.json, args.markdown)
     return 0
 
 

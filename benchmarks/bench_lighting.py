@@ -25,29 +25,25 @@ stops early and still prints and writes what was measured.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
-import platform
 import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
-import kornia
 import torch
-import torch.nn.functional as F
+from _common import DATA_ROOT, Report, environment, format_fine, write_outputs
 from kornia.geometry.transform import get_perspective_transform
 from torch import Tensor
 from tqdm import tqdm
 
 from kornia_lk import LucasKanade
-from kornia_lk.geometry import apply_matrix, corner_error, image_corners
+from kornia_lk.geometry import apply_matrix, corner_error, image_corners, input_from_level
 from kornia_lk.io import load_image, load_matrix
-from kornia_lk.pyramids import DenseSIFTPyramid, ImagePyramid, VGG16Pyramid
+from kornia_lk.pyramids import DenseSIFTPyramid, ImagePyramid, VGG16Pyramid, fit_size, resize_geometry, resize_images
 from kornia_lk.warps import Homography, Rotation, intrinsics_from_fov
 
-DATA_ROOT = Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
 SCENES = ("chamonix", "courbevoie", "mexico")
 MAGNITUDES = (0.05, 0.10, 0.15, 0.20, 0.25)
 FOV_DEGREES = 60.0
@@ -55,7 +51,8 @@ SIZE = 224
 ROT_SUCCESS = 0.02  # rad
 ROLL_STD = 0.2  # roll component of the (then normalised) axis: mostly pan/tilt
 LEUVEN_TARGETS = (4, 5, 6)
-LEUVEN_WIDTH = 320
+#: leuven images are resized to this longer side (their width).
+LEUVEN_SIZE = 320
 CORNER_NOISE = 16.0  # px, per corner coordinate, uniform in [-16, 16]
 CORNER_SUCCESS = 2.0  # px
 VGG_SUBSET = ("relu3_3", "relu4_3", "relu5_3")
@@ -101,7 +98,9 @@ def webcam_methods(iterations: int) -> dict[str, Method]:
 def leuven_methods(iterations: int) -> dict[str, Method]:
     methods = [
         Method("rgb", "RGB, 5 levels", lambda: ImagePyramid(5, "rgb"), iterations),
-        Method("rgbnorm", "RGB, 5 levels, normalize=True", lambda: ImagePyramid(5, "rgb", normalize=True), iterations),
+        Method(
+            "rgbnorm", "RGB, 5 levels, normalize='std'", lambda: ImagePyramid(5, "rgb", normalize="std"), iterations
+        ),
         Method("sift", "dense SIFT, 5 levels", lambda: DenseSIFTPyramid(), iterations),
         Method(
             "vgg345std",
@@ -114,41 +113,7 @@ def leuven_methods(iterations: int) -> dict[str, Method]:
     return {m.key: m for m in methods}
 
 
-# -- report ----------------------------------------------------------------------------------------------------------
-class Report:
-    def __init__(self) -> None:
-        self.markdown: list[str] = []
-
-    def line(self, text: str = "") -> None:
-        tqdm.write(text)
-        self.markdown.append(text)
-
-    def table(self, title: str, headers: list[str], rows: list[list[object]]) -> None:
-        cells = [[_cell(v) for v in row] for row in rows]
-        widths = [max(len(h), *(len(r[i]) for r in cells)) if cells else len(h) for i, h in enumerate(headers)]
-        tqdm.write(f"\n{title}")
-        tqdm.write("  ".join(h.ljust(w) for h, w in zip(headers, widths, strict=True)))
-        for row in cells:
-            tqdm.write("  ".join(c.ljust(w) for c, w in zip(row, widths, strict=True)))
-        self.markdown += [f"\n### {title}\n", "| " + " | ".join(headers) + " |"]
-        self.markdown.append("| " + " | ".join("---" if i == 0 else "---:" for i in range(len(headers))) + " |")
-        self.markdown += ["| " + " | ".join(row) + " |" for row in cells]
-        self.markdown.append("")
-
-
-def _cell(value: object) -> str:
-    if isinstance(value, float):
-        if math.isnan(value):
-            return "-"
-        return f"{value:.4f}" if abs(value) < 0.1 else f"{value:.2f}"
-    return str(value)
-
-
 # -- data --------------------------------------------------------------------------------------------------------------
-def resize(image: Tensor, height: int, width: int) -> Tensor:
-    return F.interpolate(image, size=(height, width), mode="bilinear", antialias=True, align_corners=False)
-
-
 def choose_pairs(scene: Path, which: list[str]) -> list[tuple[str, str, str, float, float]]:
     """(kind, template file, reference file, template brightness, reference brightness)."""
     files = sorted(scene.glob("*.png"))
@@ -194,7 +159,7 @@ def webcam(args: argparse.Namespace, report: Report, rows: list[dict], bar: tqdm
     jobs = []
     for scene in SCENES:
         for kind, f1, f2, b1, b2 in choose_pairs(DATA_ROOT / "webcam" / scene, args.pairs):
-            report.line(f"- {scene} {kind}: template `{f1}` (mean {b1:.3f}), reference `{f2}` (mean {b2:.3f})")
+            report.note(f"{scene} {kind}: template `{f1}` (mean {b1:.3f}), reference `{f2}` (mean {b2:.3f})")
             jobs.append((scene, kind, f1, f2, False))
     if args.swap:
         scene, kind, f1, f2, _ = next(j for j in jobs if j[0] == args.swap)
@@ -202,8 +167,8 @@ def webcam(args: argparse.Namespace, report: Report, rows: list[dict], bar: tqdm
     cache: dict[str, object] = {}
     for scene, kind, f1, f2, swapped in jobs:
         folder = DATA_ROOT / "webcam" / scene
-        template = resize(load_image(folder / f1), SIZE, SIZE)
-        reference = resize(load_image(folder / f2), SIZE, SIZE)
+        template = resize_images(load_image(folder / f1), (SIZE, SIZE))
+        reference = resize_images(load_image(folder / f2), (SIZE, SIZE))
         keys = args.swap_methods if swapped else args.methods
         for key in keys:
             method = methods[key]
@@ -237,12 +202,11 @@ def webcam(args: argparse.Namespace, report: Report, rows: list[dict], bar: tqdm
 def leuven_pair(target: int) -> tuple[Tensor, Tensor, Tensor]:
     folder = DATA_ROOT / "oxford" / "leuven"
     image1, image_n = load_image(folder / "img1.ppm"), load_image(folder / f"img{target}.ppm")
-    height, width = image1.shape[-2:]
-    small_w, small_h = LEUVEN_WIDTH, round(height * LEUVEN_WIDTH / width)
-    sx, sy = width / small_w, height / small_h
-    scale = torch.tensor([[sx, 0, (sx - 1) / 2], [0, sy, (sy - 1) / 2], [0, 0, 1]], dtype=torch.float64)
-    truth = torch.linalg.inv(scale) @ load_matrix(folder / f"H1to{target}p") @ scale
-    return resize(image1, small_h, small_w), resize(image_n, small_h, small_w), truth / truth[2, 2]
+    size = fit_size(*image1.shape[-2:], LEUVEN_SIZE)
+    like = torch.zeros((), dtype=torch.float64)
+    original_from_resized = input_from_level(*resize_geometry(tuple(image1.shape[-2:]), size), like)
+    truth = torch.linalg.inv(original_from_resized) @ load_matrix(folder / f"H1to{target}p") @ original_from_resized
+    return resize_images(image1, size), resize_images(image_n, size), truth / truth[2, 2]
 
 
 def homography_starts(truth: Tensor, height: int, width: int, count: int, seed: int) -> Tensor:
@@ -388,19 +352,16 @@ def main(argv: list[str] | None = None) -> int:
         print(f"skipped: the data folder {DATA_ROOT.resolve()} (webcam/, oxford/leuven/) is absent")
         return 0
     torch.set_num_threads(args.threads)
-    report = Report()
-    report.line(
-        f"- torch {torch.__version__}, kornia {kornia.__version__}, python {platform.python_version()}, "
-        f"cpu, torch threads {args.threads}, load average at start {' / '.join(f'{x:.2f}' for x in os.getloadavg())}"
-    )
-    report.line(
-        f"- webcam: {SIZE}x{SIZE}, rotation warp, K from a {FOV_DEGREES:g} degree horizontal field of view, "
+    meta = environment()
+    report = Report(write=tqdm.write, cell=format_fine)
+    report.note(
+        f"torch {meta['torch']}, kornia {meta['kornia']}, python {meta['python']}, cpu, torch threads "
+        f"{args.threads}, load average at start {' / '.join(f'{x:.2f}' for x in meta['load_average_at_start'])}",
+        f"webcam: {SIZE}x{SIZE}, rotation warp, K from a {FOV_DEGREES:g} degree horizontal field of view, "
         f"{args.starts} starts per magnitude {MAGNITUDES} rad (seed {args.seed}), success < {ROT_SUCCESS} rad, "
-        f"up to {args.iterations} iterations per level"
-    )
-    report.line(
-        f"- leuven: {LEUVEN_WIDTH} px wide, homography, {args.leuven_starts} starts per pair (corners of the ground "
-        f"truth moved by up to {CORNER_NOISE:g} px), success < {CORNER_SUCCESS} px"
+        f"up to {args.iterations} iterations per level",
+        f"leuven: {LEUVEN_SIZE} px wide, homography, {args.leuven_starts} starts per pair (corners of the ground "
+        f"truth moved by up to {CORNER_NOISE:g} px), success < {CORNER_SUCCESS} px",
     )
     rows: list[dict] = []
     total = 0
@@ -420,23 +381,12 @@ def main(argv: list[str] | None = None) -> int:
             interrupted = True
     elapsed = time.perf_counter() - start
     print_tables(rows, args, report)
-    report.line(f"\nTotal time {elapsed:.0f} s{' (interrupted: partial results)' if interrupted else ''}.")
-    if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(
-            json.dumps(
-                {
-                    "args": vars(args) | {"json": str(args.json), "markdown": str(args.markdown)},
-                    "seconds": elapsed,
-                    "interrupted": interrupted,
-                    "rows": rows,
-                },
-                indent=1,
-            )
-        )
-    if args.markdown:
-        args.markdown.parent.mkdir(parents=True, exist_ok=True)
-        args.markdown.write_text("\n".join(report.markdown) + "\n")
+    report.line(f"Total time {elapsed:.0f} s{' (interrupted: partial results)' if interrupted else ''}.")
+    for path in (args.json, args.markdown):
+        if path is not None:
+            path.parent.mkdir(parents=True, exist_ok=True)
+    document = {"args": vars(args), "meta": meta, "seconds": elapsed, "interrupted": interrupted, "rows": rows}
+    write_outputs(document, report, args.json, args.markdown)
     return 130 if interrupted else 0
 
 

@@ -34,11 +34,7 @@ error against the frame index. Skipped with a message when ``../shared/data/webc
 from __future__ import annotations
 
 import argparse
-import inspect
-import json
 import math
-import os
-import platform
 import statistics
 import sys
 import time
@@ -46,19 +42,25 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
-from bench_align import Report, synchronize, time_call
+from _common import DATA_ROOT, Report, environment, load_average, synchronize, time_call, write_outputs
 from torch import Tensor, nn
 from tqdm import tqdm
 
 import kornia_lk
 from kornia_lk.io import load_image
-from kornia_lk.mosaic import RotationTracker, pan_tilt_rotation, relight, render_rotation_sequence
-from kornia_lk.mosaic.tracker import CNN_BORDER_CROP, TRACKER_VGG16_LEVELS
+from kornia_lk.mosaic import (
+    CNN_BORDER_CROP,
+    TRACKER_VGG16_LEVELS,
+    RotationTracker,
+    TrackerConfig,
+    pan_tilt_rotation,
+    relight,
+    render_rotation_sequence,
+)
 from kornia_lk.pyramids import ImagePyramid, VGG16Pyramid
 from kornia_lk.solver import Status
 from kornia_lk.warps import intrinsics_from_fov
 
-DATA_ROOT = Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
 #: Scene folder under ``webcam`` -> (default pan in degrees, default source focal length in source pixels).
 SCENES = {"panorama": (50.0, 140.0), "courbevoie": (40.0, 200.0)}
 SIZE, FOV = (224, 224), 60.0
@@ -294,15 +296,16 @@ def save_plot(runs: list[Track], path: Path, title: str) -> None:
 # parts
 # ---------------------------------------------------------------------------------------------------------------------
 def tracker_settings(args: argparse.Namespace) -> str:
-    """The RotationTracker settings in use, from its signature's defaults and the options."""
-    defaults = {p.name: p.default for p in inspect.signature(RotationTracker).parameters.values()}
-    quality = defaults["min_quality"] if args.min_quality is None else args.min_quality
+    """The RotationTracker settings in use: :class:`~kornia_lk.mosaic.TrackerConfig`'s defaults and the options."""
+    config = TrackerConfig()
+    quality = config.min_quality if args.min_quality is None else args.min_quality
+    overlap = config.keyframe_overlap if args.keyframe_overlap is None else args.keyframe_overlap
     return (
-        f"RotationTracker: {defaults['iterations']} iterations per level, keyframe_overlap "
-        f"{defaults['keyframe_overlap']:g}, refresh_ratio {defaults['refresh_ratio']}, keyframe_quality "
-        f"{defaults['keyframe_quality']:g}, min_overlap {defaults['min_overlap']:g}, min_quality {quality:g} "
-        f"(quality_source {defaults['quality_source']!r}, level {defaults['quality_level']}), require_convergence "
-        f"{defaults['require_convergence']}, {defaults['motion_model']} prediction."
+        f"RotationTracker: {config.iterations} iterations per level, keyframe_overlap {overlap:g}, refresh_ratio "
+        f"{config.refresh_ratio}, keyframe_quality {config.keyframe_quality:g}, min_view_overlap "
+        f"{config.min_view_overlap:g}, min_quality {quality:g} (quality_source {config.quality_source!r}, level "
+        f"{config.quality_level}), require_convergence {config.require_convergence}, {config.motion_model} "
+        "prediction."
     )
 
 
@@ -499,16 +502,17 @@ def main(argv: list[str] | None = None) -> int:
     if args.threads is not None:
         torch.set_num_threads(args.threads)
     started = time.perf_counter()
-    load = os.getloadavg()
+    meta = environment(args.device)
+    load = meta["load_average_at_start"]
     report = Report()
     report.heading("kornia_lk mosaic benchmark: rotation tracking")
     report.note(
-        f"kornia_lk {kornia_lk.__version__}, torch {torch.__version__}, python {platform.python_version()}",
-        f"device {args.device}, {os.cpu_count()} CPU cores, torch threads {torch.get_num_threads()}, load average "
-        f"at start {load[0]:.2f} / {load[1]:.2f} / {load[2]:.2f} (1 / 5 / 15 min)",
+        f"kornia_lk {kornia_lk.__version__}, torch {meta['torch']}, python {meta['python']}",
+        f"device {meta['device']}, {meta['cpu_count']} CPU cores, torch threads {meta['torch_threads']}, load "
+        f"average at start {load[0]:.2f} / {load[1]:.2f} / {load[2]:.2f} (1 / 5 / 15 min)",
     )
     sources, names = load_sources(args.scene, args.sources)
-    output: dict = {"settings": {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()}}
+    output: dict = {"settings": {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()}, "meta": meta}
     try:
         with torch.no_grad():
             if args.only in (None, "truth"):
@@ -518,15 +522,10 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("interrupted: the tables printed above are complete; no JSON or Markdown written", file=sys.stderr)
         return 130
-    end_load = os.getloadavg()
+    end_load = load_average()
     output["seconds"] = time.perf_counter() - started
     report.line(f"total {output['seconds']:.0f} s; load average at end {end_load[0]:.2f} / {end_load[1]:.2f}")
-    if args.json is not None:
-        args.json.write_text(json.dumps(output, indent=1))
-        print(f"wrote {args.json}")
-    if args.markdown is not None:
-        report.write_markdown(args.markdown)
-        print(f"wrote {args.markdown}")
+    write_outputs(output, report, args.json, args.markdown)
     return 0
 
 
