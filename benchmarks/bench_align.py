@@ -440,7 +440,7 @@ def print_pairs(
         "accelerators).",
         f"kornia_lk tuned: same with tol={FAST_TOL} and no iterations on the coarsest level (iterations {schedules}, "
         "finest first).",
-        "kornia_lk rgb-normalised: same as default with pyramid=ImagePyramid(normalize=True): every level "
+        "kornia_lk rgb-normalised: same as default with pyramid=ImagePyramid(normalize='std'): every level "
         "standardised per channel,\ninvariant to a global gain and bias of each channel (leuven's exposure change).",
         f"OpenCV ECC: cv2.findTransformECC(gray1, gray2, W, MOTION_HOMOGRAPHY, COUNT|EPS {ECC_ITERATIONS} it / "
         f"eps {ECC_EPS:g}, gaussFiltSize {ECC_GAUSS}) per level of a cv2.pyrDown pyramid (coarsest side >= "
