@@ -181,9 +181,8 @@ def convergence_basin(
     Example:
         >>> from kornia_lk.pyramids import ImagePyramid
         >>> from kornia_lk.warps import Rotation
-        >>> levels = ImagePyramid(2, min_size=8)(torch.rand(1, 3, 32, 32))
-        >>> basin = convergence_basin(levels, levels, Rotation.from_fov(60.0, 32, 32), torch.zeros(3), n=3,
-        ...                           extent=0.01, iterations=20)
+        >>> levels, warp = ImagePyramid(2, min_size=8)(torch.rand(1, 3, 32, 32)), Rotation.from_fov(60.0, 32, 32)
+        >>> basin = convergence_basin(levels, levels, warp, torch.zeros(3), n=3, extent=0.01, iterations=20)
         >>> basin.success.shape, bool(basin.whole_success.all())
         (torch.Size([2, 3, 3]), True)
     """
