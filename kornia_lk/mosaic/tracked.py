@@ -33,7 +33,7 @@ class TrackedFrame:
         quality: the photometric score :func:`~kornia_lk.mosaic.warped_gradient_ncc` of the alignment in
             ``[-1, 1]`` (0 without one).
         map_overlap: largest overlap of the final pose with any keyframe before this frame was added.
-        status: the alignment's :attr:`~kornia_lk.result.AlignmentResult.final_status` (a
+        status: the alignment's ``final_status`` of :class:`~kornia_lk.result.AlignmentResult` (a
             :class:`~kornia_lk.solver.Status`; -1 without alignment).
         attempts: alignments run for this frame (1 unless recovery ran).
         strong: the alignment converged and scored at least ``keyframe_quality`` (a tracked frame that is not
@@ -66,7 +66,7 @@ class Attempts:
         strong: ``(B,)`` bool, accepted, converged and scoring at least ``keyframe_quality``.
         quality: ``(B,)`` :func:`~kornia_lk.mosaic.warped_gradient_ncc` scores (NaN as 0).
         cost: ``(B,)`` final costs.
-        status: ``(B,)`` final statuses (:attr:`~kornia_lk.result.AlignmentResult.final_status`).
+        status: ``(B,)`` final statuses (``final_status`` of :class:`~kornia_lk.result.AlignmentResult`).
     """
 
     indices: list[int]

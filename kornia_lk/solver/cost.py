@@ -36,7 +36,7 @@ class TemplateState:
         valid: ``(B, H * W)`` 1 where every channel was finite, or ``None`` when all were.
         gradient: ``(B, 2, C, H, W)`` derivatives in normalised units (``image_gradient``).
         structure: ``(B, 3, H * W)`` channel sums ``g_x^2``, ``g_x g_y``, ``g_y^2``.
-        gradient_mode: the :attr:`SolverOptions.gradient` it was computed with.
+        gradient_mode: the ``SolverOptions.gradient`` it was computed with.
     """
 
     template: Tensor
