@@ -268,6 +268,21 @@ class TestSchedule:
         assert result.converged.all()
         assert corner_error(result.matrix, truth, height, width).item() < 0.05
 
+    @pytest.mark.parametrize("iterations", [1, 3, 200])
+    def test_heavy_damping_is_not_convergence(self, image, iterations):
+        """A heavily damped step is small anywhere: ``converged`` means the undamped step is below ``tol``, so a
+        strongly damped run far from the optimum is never reported converged, and one that gets there is."""
+        crop = image[..., 40:104, 60:124]
+        truth = torch.tensor([[-3.0, -2.0]])
+        reference = render(crop, kl.Translation().matrix(truth))
+        result = kl.align(crop, reference, warp="translation", pyramid="gray", damping=1e4, iterations=iterations)
+        error = (result.params - truth).norm().item()
+        if iterations < 200:
+            assert not result.converged.any(), f"converged after {iterations} iterations {error:.3f} px away"
+        assert error < 0.05 or not result.converged.any()
+        if iterations == 200:
+            assert result.converged.all() and error < 0.05
+
     def test_channel_subsets(self, image):
         height, width = image.shape[-2:]
         truth = perturbed_corners(torch.eye(3)[None], height, width, pixels=4.0, seed=9)

@@ -209,7 +209,10 @@ class LevelSolver:
         trial = warp.compose_inverse(accepted, delta)
         finite = torch.isfinite(trial).all(dim=1)
         trial = torch.where(finite[:, None], trial, accepted)
-        converged = (corner_displacement(warp, delta, self.half, self.corners) <= opts.tol) & ~degenerate & finite
+        # Convergence means the undamped problem is at a minimum: a heavily damped step is small anywhere.
+        gauss_newton = damped_step(hessian, vector, None, opts.min_eigenvalue)[0] if lm else delta
+        step = corner_displacement(warp, gauss_newton, self.half, self.corners)
+        converged = (step <= opts.tol) & ~degenerate & finite
 
         # A running sample's status is MAX_ITERATIONS (0); the latest reason to stop wins, failures last.
         code = torch.zeros_like(s.status).masked_fill_(converged, int(Status.CONVERGED))
