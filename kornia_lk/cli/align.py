@@ -14,10 +14,10 @@ from kornia_lk import align
 from kornia_lk.cli.common import (
     CliError,
     add_command,
+    add_intrinsics_options,
     check_device,
     check_writable,
     device_option,
-    field_of_view,
     finite_or_none,
     int_at_least,
     intrinsics,
@@ -63,16 +63,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
             "rotation matrix R or an axis-angle 3-vector (radians) instead (default: identity)"
         ),
     )
-    group = parser.add_mutually_exclusive_group()
-    group.add_argument(
-        "--fov",
-        metavar="DEG",
-        type=field_of_view,
-        help="horizontal field of view in degrees, principal point at the image centre (--warp rotation)",
-    )
-    group.add_argument(
-        "--K", metavar="FILE", dest="intrinsics", help="3x3 intrinsics in the input images' pixels (--warp rotation)"
-    )
+    add_intrinsics_options(parser, required=False, applies_to="--warp rotation")
     parser.add_argument("--robust", choices=ROBUST_NAMES, default="l2", help="robust loss for IRLS")
     parser.add_argument(
         "--max-size",

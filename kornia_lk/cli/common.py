@@ -28,6 +28,7 @@ __all__ = [
     "HelpFormatter",
     "Parser",
     "add_command",
+    "add_intrinsics_options",
     "check_device",
     "check_image_output",
     "check_writable",
@@ -193,6 +194,27 @@ def image_size(path: str, what: str) -> tuple[int, int]:
     except (UnidentifiedImageError, OSError) as error:
         raise CliError(f"{what}: cannot read image {path}: {error}") from None
     return height, width
+
+
+def add_intrinsics_options(parser: argparse.ArgumentParser, required: bool, applies_to: str) -> None:
+    """The mutually exclusive ``--fov DEG`` and ``--K FILE`` options read by :func:`intrinsics`.
+
+    Args:
+        parser: the subcommand's parser.
+        required: whether one of them must be given.
+        applies_to: what the intrinsics are for, added to the help text (e.g. ``"--warp rotation"``), or ``""``.
+    """
+    note = f" ({applies_to})" if applies_to else ""
+    group = parser.add_mutually_exclusive_group(required=required)
+    group.add_argument(
+        "--fov",
+        metavar="DEG",
+        type=field_of_view,
+        help=f"horizontal field of view in degrees, square pixels, principal point at the image centre{note}",
+    )
+    group.add_argument(
+        "--K", metavar="FILE", dest="intrinsics", help=f"3x3 intrinsics in the pixels of the input images{note}"
+    )
 
 
 def intrinsics(args: argparse.Namespace, size_in: tuple[int, int], size: tuple[int, int] | None = None) -> Tensor:

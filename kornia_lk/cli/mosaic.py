@@ -21,11 +21,11 @@ from torch import Tensor
 from kornia_lk.cli.common import (
     CliError,
     add_command,
+    add_intrinsics_options,
     check_device,
     check_image_output,
     check_writable,
     device_option,
-    field_of_view,
     finite_or_none,
     fraction,
     image_size,
@@ -66,16 +66,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         ),
     )
     parser.add_argument("frames", metavar="FRAMES", nargs="+", help="image files of one sequence, all of one size")
-    group = parser.add_mutually_exclusive_group(required=True)
-    group.add_argument(
-        "--fov",
-        metavar="DEG",
-        type=field_of_view,
-        help="horizontal field of view in degrees, square pixels, principal point at the image centre",
-    )
-    group.add_argument(
-        "--K", metavar="FILE", dest="intrinsics", help="3x3 intrinsics in the pixels of the input frames"
-    )
+    add_intrinsics_options(parser, required=True, applies_to="")
     add_feature_options(
         parser,
         "features to track: rgb or gray (Gaussian pyramids), vgg16 (VGG-16 ReLU outputs), sift (dense SIFT)",

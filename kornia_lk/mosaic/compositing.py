@@ -8,13 +8,15 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from kornia_lk.mosaic.projection import (
+from kornia_lk.mosaic.checks import (
     Extent,
     check_extent,
     check_image_batch,
     check_intrinsics,
     check_rotations,
     check_size,
+)
+from kornia_lk.mosaic.projection import (
     equirectangular_rays,
     footprint_extent,
     panorama_size,
