@@ -8,6 +8,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 from helpers import bundled_image
+from kornia.geometry.liegroup import So3
 
 from kornia_lk.mosaic import (
     CNN_BORDER_CROP,
@@ -642,6 +643,64 @@ class TestRotationTracker:
         tracker.track(torch.rand(1, 3, *SIZE))
         with pytest.raises(ValueError, match="frame must be"):
             tracker.track(torch.rand(1, 3, 64, 64))
+
+    @pytest.mark.parametrize(
+        ("guess", "rule"),
+        [
+            (2 * torch.eye(3), r"rotation must be a rotation matrix \(R\^T R = I within 0.001, det \+1\), got .* 3"),
+            (torch.diag(torch.tensor([1.0, 1.0, -1.0])), r"rotation must be a rotation matrix \(det \+1\), got a refl"),
+            (torch.tensor([[1.0, 0.1, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]), "rotation must be a rotation matrix"),
+            (torch.zeros(3, 3), "rotation must be a rotation matrix"),
+            (torch.full((3, 3), float("nan")), "rotation must be finite"),
+            (torch.tensor([0.0, float("inf"), 0.0]), "rotation must be finite"),
+            (torch.zeros(4), r"rotation must be a \(3, 3\) rotation matrix or a \(3,\) axis-angle .* shape \(4,\)"),
+            (torch.zeros(2, 3, 3), r"got shape \(2, 3, 3\)"),
+            (torch.eye(3, dtype=torch.long), "rotation must be a floating-point tensor"),
+            ([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]], "rotation must be a .* got list"),
+        ],
+    )
+    def test_refuses_a_pose_guess_that_is_not_a_rotation(self, camera, sweep, guess, rule):
+        frames, _ = sweep
+        tracker = RotationTracker(K=camera["K"])
+        with pytest.raises(ValueError, match=rule):
+            tracker.track(frames[0], rotation=guess)  # the first frame too: it would be keyframe 0's pose
+        tracker.track(frames[0])
+        with pytest.raises(ValueError, match=rule):
+            tracker.track(frames[1], rotation=guess)
+        assert len(tracker.history) == 1 and len(tracker.keyframes) == 1  # a refused call changes nothing
+
+    def test_pose_guess_as_axis_angle_or_nearly_orthonormal(self, camera, sweep):
+        """An axis-angle guess is the same guess as its matrix; a matrix rounded to 4 decimals is accepted and used
+        as its nearest rotation."""
+        frames, rotations = sweep
+        truth = relative_truth(rotations)
+        start = pan_tilt_rotation(torch.tensor(0.3), torch.tensor(-0.1))[0]
+        axis_angle = So3.from_matrix(start[None]).log()[0]
+        from_matrix = RotationTracker(K=camera["K"]).track(frames[0], rotation=start)
+        from_vector = RotationTracker(K=camera["K"]).track(frames[0], rotation=axis_angle)
+        torch.testing.assert_close(from_vector.rotation, from_matrix.rotation, atol=1e-6, rtol=0)
+        rounded = torch.round(start * 1e4) / 1e4
+        tracker = RotationTracker(K=camera["K"])
+        first = tracker.track(frames[0], rotation=rounded)
+        torch.testing.assert_close(first.rotation.T @ first.rotation, torch.eye(3), atol=1e-6, rtol=0)
+        assert float(angle_degrees(first.rotation, start)) < 0.01
+        second = tracker.track(frames[1], rotation=(start @ truth[1]).double())  # any floating dtype
+        assert second.tracked and float(angle_degrees(second.rotation, start @ truth[1])) < 0.1
+
+    @pytest.mark.parametrize("scale", [255.0, 1.5])
+    def test_refuses_frames_outside_0_1(self, camera, sweep, scale):
+        frames, _ = sweep
+        tracker = RotationTracker(K=camera["K"])
+        with pytest.raises(ValueError, match=r"frame values must lie in \[0, 1\].*divide 8-bit \(0-255\) values"):
+            tracker.track(frames[0] * scale)
+        assert tracker.history == []
+        with pytest.raises(ValueError, match=r"frame values must lie in \[0, 1\]"):
+            tracker.track(frames[0] - 0.5)
+        tracker.track(frames[0])
+        with pytest.raises(ValueError, match="frame values"):
+            tracker.track(frames[1] * scale)
+        assert len(tracker.history) == 1
+        assert not tracker.track(torch.full((1, 3, *SIZE), float("nan"))).tracked  # not finite: lost, not refused
 
 
 class TestTrackerConfig:

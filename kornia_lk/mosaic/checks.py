@@ -1,7 +1,9 @@
-"""Boundary checks of the mosaic stages: rotations, intrinsics, sizes, panorama extents and image batches.
+"""Boundary checks of the mosaic stages: rotations, pose guesses, intrinsics, sizes, panorama extents and image
+batches.
 
-Images follow the rule of every image input, :func:`kornia_lk.checks.check_images`; :func:`check_image_batch`
-adds only what the mosaic needs besides.
+Images follow the rules of every image input, :func:`kornia_lk.checks.check_images` (and
+:func:`kornia_lk.checks.check_unit_range` for the tracker's frames); :func:`check_image_batch` adds only what the
+mosaic needs besides.
 """
 
 from __future__ import annotations
@@ -9,14 +11,29 @@ from __future__ import annotations
 import math
 
 import torch
+from kornia.geometry.liegroup import So3
 from torch import Tensor
 
-from kornia_lk.checks import check_images
+from kornia_lk.checks import check_images, check_unit_range
 
-__all__ = ["Extent", "check_extent", "check_image_batch", "check_intrinsics", "check_rotations", "check_size"]
+__all__ = [
+    "ROTATION_TOLERANCE",
+    "Extent",
+    "check_extent",
+    "check_frame_values",
+    "check_image_batch",
+    "check_intrinsics",
+    "check_pose_guess",
+    "check_rotations",
+    "check_size",
+]
 
 #: A panorama's ``(lon_min, lon_max, lat_min, lat_max)`` in radians.
 Extent = tuple[float, float, float, float]
+
+#: Largest entry of ``|R^T R - I|`` of a pose guess taken as a rotation matrix (a guess stored with 4 decimals is
+#: about 1e-4 off, a scaled or sheared matrix such as ``2 * I`` far more).
+ROTATION_TOLERANCE = 1e-3
 
 
 def check_rotations(rotations: Tensor, name: str, batch: int | None = None) -> Tensor:
@@ -34,6 +51,61 @@ def check_rotations(rotations: Tensor, name: str, batch: int | None = None) -> T
     if not torch.isfinite(rotations).all():
         raise ValueError(f"{name} must be finite")
     return rotations
+
+
+def check_pose_guess(rotation: Tensor, name: str = "rotation") -> Tensor:
+    """One world-from-camera rotation given as a guess: a ``(3, 3)`` (or ``(1, 3, 3)``) rotation matrix, orthonormal
+    within :data:`ROTATION_TOLERANCE` (largest entry of ``|R^T R - I|``) with determinant +1, or a ``(3,)`` (or
+    ``(1, 3)``) axis-angle vector in radians; finite and floating either way. Returns the ``(3, 3)`` rotation matrix
+    (a matrix off by more than rounding is replaced by its nearest rotation); errors name ``name`` and the rule.
+
+    Example:
+        >>> check_pose_guess(torch.tensor([0.0, 0.1, 0.0])).shape
+        torch.Size([3, 3])
+        >>> check_pose_guess(2 * torch.eye(3))
+        Traceback (most recent call last):
+        ...
+        ValueError: rotation must be a rotation matrix (R^T R = I within 0.001, det +1), got |R^T R - I| up to 3
+    """
+    rule = "a (3, 3) rotation matrix or a (3,) axis-angle vector (radians)"
+    if not isinstance(rotation, Tensor):
+        raise ValueError(f"{name} must be {rule}, got {type(rotation).__name__}")
+    if not rotation.is_floating_point():
+        raise ValueError(f"{name} must be a floating-point tensor ({rule}), got {rotation.dtype}")
+    shape = tuple(rotation.shape)
+    if shape in ((3,), (1, 3)):
+        if not bool(torch.isfinite(rotation).all()):
+            raise ValueError(f"{name} must be finite, got the axis-angle vector {rotation.tolist()}")
+        return So3.exp(rotation.reshape(1, 3)).matrix()[0]
+    if shape not in ((3, 3), (1, 3, 3)):
+        raise ValueError(f"{name} must be {rule}, got shape {shape}")
+    matrix = rotation.reshape(3, 3)
+    if not bool(torch.isfinite(matrix).all()):
+        raise ValueError(f"{name} must be finite, got {matrix.tolist()}")
+    precise = matrix.double()
+    deviation = float((precise.T @ precise - torch.eye(3, dtype=torch.float64)).abs().max())
+    if deviation > ROTATION_TOLERANCE:
+        raise ValueError(
+            f"{name} must be a rotation matrix (R^T R = I within {ROTATION_TOLERANCE:g}, det +1), got |R^T R - I| "
+            f"up to {deviation:.3g}"
+        )
+    if float(torch.linalg.det(precise)) < 0.0:
+        raise ValueError(f"{name} must be a rotation matrix (det +1), got a reflection (det -1)")
+    if deviation > 16 * torch.finfo(matrix.dtype).eps:  # off by more than rounding: the nearest rotation
+        u, _, vh = torch.linalg.svd(precise)
+        matrix = (u @ vh).to(matrix.dtype)
+    return matrix
+
+
+def check_frame_values(frame: Tensor, name: str = "frame") -> None:
+    """Finite values of a float frame lie in ``[0, 1]`` (:func:`kornia_lk.checks.check_unit_range`): a 0-255 frame
+    is refused rather than tracked as an over-exposed one; non-finite values are left to the caller."""
+    try:
+        check_unit_range(frame, name)
+    except ValueError as error:
+        if float(torch.nan_to_num(frame, nan=0.0, posinf=0.0, neginf=0.0).amax()) > 1.0:
+            raise ValueError(f"{error}: divide 8-bit (0-255) values by 255") from None
+        raise
 
 
 def check_intrinsics(K: Tensor, name: str = "K", batch: int | None = None) -> Tensor:

@@ -17,10 +17,10 @@ from torch import Tensor, nn
 from tqdm.auto import tqdm
 
 from kornia_lk.lk import LucasKanade
+from kornia_lk.mosaic.checks import check_frame_values, check_image_batch, check_intrinsics, check_pose_guess
 from kornia_lk.mosaic.config import TrackerConfig
 from kornia_lk.mosaic.keyframes import Keyframe, KeyframeMap
 from kornia_lk.mosaic.prediction import PosePredictor
-from kornia_lk.mosaic.projection import check_image_batch, check_intrinsics, check_rotations
 from kornia_lk.mosaic.quality import QualityLevel, warped_gradient_ncc
 from kornia_lk.mosaic.recovery import RecoveryPlanner, keyframe_order
 from kornia_lk.mosaic.tracked import Attempts, TrackedFrame
@@ -211,7 +211,8 @@ class RotationTracker:
             self.pyramid.to(self.device)
 
     def _check_frame(self, frame: Tensor) -> Tensor:
-        """The boundary check of a frame: ``(1, 3, H, W)`` or ``(3, H, W)``, at least 8x8, the first frame's size."""
+        """The boundary check of a frame: ``(1, 3, H, W)`` or ``(3, H, W)`` floats, finite values in [0, 1], at
+        least 8x8, the first frame's size."""
         if isinstance(frame, Tensor) and frame.ndim == 3:
             frame = frame[None]
         check_image_batch(frame, "frame", channels=3)
@@ -219,6 +220,7 @@ class RotationTracker:
             raise ValueError(f"frame must be a (1, 3, H, W) or (3, H, W) RGB tensor, got {tuple(frame.shape)}")
         if min(frame.shape[-2:]) < 8:
             raise ValueError(f"frame must be at least 8x8 pixels, got {tuple(frame.shape[-2:])}")
+        check_frame_values(frame, "frame")
         if self.size is None:
             self._setup(frame)
         elif tuple(frame.shape[-2:]) != self.size:
@@ -236,15 +238,21 @@ class RotationTracker:
         """Track one frame.
 
         Args:
-            frame: ``(1, 3, H, W)`` or ``(3, H, W)`` RGB image, values in [0, 1], the size of the first frame.
-            rotation: optional ``(3, 3)`` guess of the frame's world-from-camera rotation (e.g. from an IMU or a
-                coarse global search), used instead of the motion model's prediction; recovery still tries the
+            frame: ``(1, 3, H, W)`` or ``(3, H, W)`` floating RGB image, finite values in [0, 1] (a 0-255 image is
+                refused; a frame that is not finite is reported lost), the size of the first frame.
+            rotation: optional guess of the frame's world-from-camera rotation (e.g. from an IMU or a coarse global
+                search): a ``(3, 3)`` rotation matrix (orthonormal within
+                :data:`~kornia_lk.mosaic.checks.ROTATION_TOLERANCE`, determinant +1) or a ``(3,)`` axis-angle
+                vector in radians. It is used instead of the motion model's prediction; recovery still tries the
                 keyframes' own poses. For the frame that starts the map it is that keyframe's pose.
 
         Returns:
             :class:`TrackedFrame`; it is also appended to :attr:`history`.
+
+        Raises:
+            ValueError: ``frame`` or ``rotation`` breaks the rules above (the message names which, and the rule).
         """
-        guess = None if rotation is None else check_rotations(rotation, "rotation", batch=1)[0]
+        guess = None if rotation is None else check_pose_guess(rotation, "rotation")
         frame = self._check_frame(frame)
         if guess is not None:
             guess = guess.to(self.device, self.dtype)
