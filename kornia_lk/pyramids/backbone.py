@@ -6,6 +6,7 @@ package (e.g. when this folder is on ``sys.path``, as it is when a file in it is
 
 from __future__ import annotations
 
+import contextlib
 from collections.abc import Callable, Mapping, Sequence
 
 import torch
@@ -13,6 +14,7 @@ from torch import Tensor, nn
 from torchvision.models.feature_extraction import create_feature_extractor
 
 from kornia_lk.pyramids.base import PyramidLevel
+from kornia_lk.pyramids.precision import DEFAULT_PRECISION, check_precision, low_precision, to_contiguous
 
 __all__ = ["IMAGENET_MEAN", "IMAGENET_STD", "TorchvisionPyramid", "imagenet_normalize"]
 
@@ -64,11 +66,17 @@ class TorchvisionPyramid(nn.Module):
         geometry: optional ``{level_name: (stride, offset)}`` overrides, each a number or an ``(x, y)`` pair in
             input pixels; levels not named keep the probed stride and the ``(stride - 1) / 2`` offset.
         probe_size: ``(height, width)`` of the probe image.
+        precision: ``"fp32"`` runs the model as it is; ``"bf16"`` runs it under
+            ``torch.autocast(device, torch.bfloat16)`` with a ``channels_last`` input (the model's own parameters
+            are left as they are). Either way the levels come back in the input's dtype, contiguous. bf16 applies to
+            float32 images and a float32 model on a device with bfloat16 convolutions; float64 runs in float64, and
+            elsewhere fp32 is used with a warning (:mod:`kornia_lk.pyramids.precision`). The probe pass that
+            measures the strides always runs in fp32.
 
     Shape:
         - Input: ``(B, 3, H, W)`` RGB images in ``[0, 1]`` (a ``(B, 1, H, W)`` gray batch is repeated to 3 channels).
         - Output: list of :class:`PyramidLevel`, finest first (sorted by stride, ties in the given order),
-          features ``(B, C_l, H_l, W_l)`` as the model computes them.
+          features ``(B, C_l, H_l, W_l)`` as the model computes them (converted to the input's dtype with bf16).
 
     Example:
         >>> from torchvision.models import resnet18
@@ -108,8 +116,10 @@ class TorchvisionPyramid(nn.Module):
         input_transform: Callable[[Tensor], Tensor] | None = None,
         geometry: Mapping[str, tuple[float | Sequence[float], float | Sequence[float]]] | None = None,
         probe_size: tuple[int, int] = (256, 256),
+        precision: str = DEFAULT_PRECISION,
     ) -> None:
         super().__init__()
+        self.precision = check_precision(precision)
         if not isinstance(model, nn.Module):
             raise ValueError(f"model must be an nn.Module, got {type(model).__name__}")
         nodes = _check_return_nodes(return_nodes)
@@ -180,12 +190,23 @@ class TorchvisionPyramid(nn.Module):
         if images.shape[1] == 1:
             images = images.expand(-1, 3, -1, -1)
         geometry = self.level_geometry()
-        outputs = self.extractor(self.input_transform(images))
+        low = low_precision(self.precision, images, next(self.extractor.parameters(), None))
+        x = self.input_transform(images)
+        if low:
+            x = x.contiguous(memory_format=torch.channels_last)
+        with torch.autocast(images.device.type, dtype=torch.bfloat16) if low else contextlib.nullcontext():
+            outputs = self.extractor(x)
         order = sorted(range(len(self.names)), key=lambda i: (_stride_area(geometry[self.names[i]][0]), i))
-        return [PyramidLevel(outputs[self.names[i]], *geometry[self.names[i]], name=self.names[i]) for i in order]
+        levels = []
+        for i in order:
+            features = outputs[self.names[i]]
+            if low:
+                features = to_contiguous(features, images.dtype)
+            levels.append(PyramidLevel(features, *geometry[self.names[i]], name=self.names[i]))
+        return levels
 
     def extra_repr(self) -> str:
-        return f"levels={self.names}, probe_size={self.probe_size}"
+        return f"levels={self.names}, probe_size={self.probe_size}, precision={self.precision!r}"
 
 
 def _stride_area(stride: tuple[float, float]) -> float:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -10,6 +11,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from kornia_lk.pyramids.base import PyramidLevel, compose_geometry
+from kornia_lk.pyramids.precision import DEFAULT_PRECISION, check_precision, low_precision, to_contiguous
 from kornia_lk.weights import (
     VGG16_CONV_INDICES,
     VGG16_LAYER_NAMES,
@@ -66,6 +68,12 @@ class VGG16Pyramid(nn.Module):
             ``(104.00699, 116.66877, 122.67892)`` in BGR order) or ``"imagenet"`` (torchvision's mean and
             standard deviation); ``None`` picks the one the weights were trained with (``"caffe"`` for ``"hed"``,
             ``"imagenet"`` otherwise).
+        precision: ``"fp32"`` runs the network in the input's dtype; ``"bf16"`` runs the convolutions in bfloat16
+            under :func:`torch.autocast` with ``channels_last`` activations (on this project's AMX CPU about 3-4x
+            faster, features within about 1% of fp32; figures in ``docs/lighting.md``). Either way the levels come
+            back in the input's dtype, contiguous. bf16 applies to float32 images on a device with bfloat16
+            convolutions; float64 images run in float64, and elsewhere fp32 is used with a warning (the rules:
+            :mod:`kornia_lk.pyramids.precision`).
 
     Shape:
         - Input: ``(B, 3, H, W)`` RGB images in [0, 1], sides at least ``2 ** (block - 1)`` for the deepest block.
@@ -87,9 +95,11 @@ class VGG16Pyramid(nn.Module):
         normalize: str | None = None,
         std_floor: float = 0.1,
         preprocessing: str | None = None,
+        precision: str = DEFAULT_PRECISION,
     ) -> None:
         super().__init__()
         self.levels = _parse_levels(levels)
+        self.precision = check_precision(precision)
         if normalize not in ("std", None):
             raise ValueError(f"normalize must be 'std' or None, got {normalize!r}")
         if not std_floor >= 0.0:
@@ -157,23 +167,33 @@ class VGG16Pyramid(nn.Module):
             )
         wanted = set(self.levels)
         x = self.preprocess(images)
+        low = low_precision(self.precision, images, next(iter(self.convs.values())).weight)
+        if low:
+            x = x.contiguous(memory_format=torch.channels_last)
         geometry = ((1.0, 1.0), (0.0, 0.0))
+        outputs = []
+        with torch.autocast(images.device.type, dtype=torch.bfloat16) if low else contextlib.nullcontext():
+            for index, (name, conv) in enumerate(self.convs.items()):
+                if index > 0 and name.endswith("_1"):
+                    x = F.max_pool2d(x, kernel_size=2, stride=2)
+                    geometry = compose_geometry(geometry, _POOL)
+                x = F.relu(conv(x))
+                if index in wanted:
+                    outputs.append((index, geometry, x))
         levels = []
-        for index, (name, conv) in enumerate(self.convs.items()):
-            if index > 0 and name.endswith("_1"):
-                x = F.max_pool2d(x, kernel_size=2, stride=2)
-                geometry = compose_geometry(geometry, _POOL)
-            x = F.relu(conv(x))
-            if index in wanted:
-                features = _normalise_std(x, self.std_floor) if self.normalize == "std" else x
-                levels.append(PyramidLevel(features, *geometry, name=VGG16_LEVEL_NAMES[index]))
+        for index, geometry, features in outputs:
+            if low:
+                features = to_contiguous(features, images.dtype)
+            if self.normalize == "std":
+                features = _normalise_std(features, self.std_floor)
+            levels.append(PyramidLevel(features, *geometry, name=VGG16_LEVEL_NAMES[index]))
         return levels
 
     def extra_repr(self) -> str:
         names = [VGG16_LEVEL_NAMES[index] for index in self.levels]
         return (
             f"levels={names}, weights={self.weights_name!r}, normalize={self.normalize!r}, "
-            f"std_floor={self.std_floor}, preprocessing={self.preprocessing!r}"
+            f"std_floor={self.std_floor}, preprocessing={self.preprocessing!r}, precision={self.precision!r}"
         )
 
 

@@ -1,0 +1,107 @@
+"""Feature precision of the CNN pyramids: bfloat16 convolutions under autocast, features handed over in the input dtype.
+
+``precision="bf16"`` runs a CNN pyramid's network under :func:`torch.autocast` with ``torch.bfloat16`` and
+``channels_last`` activations, where the device has bfloat16 convolutions; its levels are then converted back to
+the input's dtype as contiguous ``(B, C, H, W)`` maps, so that the solver sees the same kind of tensor as with
+``precision="fp32"``. The rules (one place, used by :class:`~kornia_lk.pyramids.VGG16Pyramid` and
+:class:`~kornia_lk.pyramids.TorchvisionPyramid`):
+
+- **Which inputs.** bf16 applies to float32 images with a float32 network. float64 images run in float64 (as with
+  ``"fp32"``, bit for bit: a float64 caller asks for precision, e.g. ``gradcheck``, and autocast itself leaves
+  float64 alone); float16 / bfloat16 images run as they are.
+- **Which devices.** CPU: where oneDNN has bfloat16 convolutions (``torch.backends.mkldnn.is_available()``,
+  ``torch.backends.mkldnn.enabled`` and ``torch.ops.mkldnn._is_mkldnn_bf16_supported()``: AVX-512, fast with
+  AVX512-BF16 or AMX, or Arm BF16). CUDA: ``torch.cuda.is_bf16_supported()`` (Ampere and later). Elsewhere the
+  pyramid computes in fp32 and says so once with a :class:`UserWarning`: never a silent change of the numbers.
+- **What comes out.** Level features in the input's dtype, contiguous NCHW, whatever the precision.
+
+Gradients flow through autocast as usual (the convolutions' backward runs in bfloat16, the parameters' gradients
+come back in float32), so a trainable pyramid can use ``"bf16"`` too.
+"""
+
+from __future__ import annotations
+
+import warnings
+
+import torch
+from torch import Tensor
+
+__all__ = [
+    "DEFAULT_PRECISION",
+    "PRECISIONS",
+    "bf16_unsupported_reason",
+    "check_precision",
+    "low_precision",
+    "to_contiguous",
+]
+
+#: Values of ``precision=`` (and of the command line's ``--precision``).
+PRECISIONS = ("fp32", "bf16")
+
+#: The CNN pyramids' default precision (chosen by the alignment accuracy measured in ``docs/lighting.md``).
+DEFAULT_PRECISION = "fp32"
+
+#: Elements of one block of :func:`to_contiguous`'s channels-last -> NCHW copy (fits the CPU's L2 cache).
+_BLOCK_ELEMENTS = 1 << 17
+
+
+def check_precision(precision: object) -> str:
+    """``precision`` if it is one of :data:`PRECISIONS`, else a ``ValueError`` naming ``precision``."""
+    if not isinstance(precision, str) or precision not in PRECISIONS:
+        raise ValueError(f"precision must be one of {', '.join(map(repr, PRECISIONS))}, got {precision!r}")
+    return precision
+
+
+def bf16_unsupported_reason(device: torch.device) -> str | None:
+    """Why ``device`` has no bfloat16 convolutions (the rule of this module), or ``None`` where it has them."""
+    if device.type == "cpu":
+        mkldnn = torch.backends.mkldnn
+        if not (mkldnn.is_available() and mkldnn.enabled):
+            return "oneDNN (torch.backends.mkldnn) is not available or not enabled"
+        try:
+            supported = bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+        except (AttributeError, RuntimeError):
+            supported = False
+        return None if supported else "this CPU has no oneDNN bfloat16 convolutions (AVX-512 or Arm BF16 needed)"
+    if device.type == "cuda":
+        return None if torch.cuda.is_bf16_supported() else "this CUDA device has no bfloat16 support"
+    return f"bfloat16 autocast is not supported here on {device.type} devices"
+
+
+def low_precision(precision: str, images: Tensor, weight: Tensor | None) -> bool:
+    """Whether a pyramid of ``precision`` runs its network in bfloat16 on ``images`` (see the module's rules).
+
+    Args:
+        precision: ``"fp32"`` or ``"bf16"``.
+        images: the pyramid's input.
+        weight: a parameter of the network (its dtype decides with the images'), or ``None``.
+    """
+    if precision != "bf16" or images.dtype != torch.float32:
+        return False
+    if weight is not None and weight.dtype != torch.float32:
+        return False
+    reason = bf16_unsupported_reason(images.device)
+    if reason is not None:
+        warnings.warn(f"precision='bf16': {reason}; the features are computed in fp32", UserWarning, stacklevel=2)
+        return False
+    return True
+
+
+def to_contiguous(features: Tensor, dtype: torch.dtype) -> Tensor:
+    """``features`` as a contiguous ``(B, C, H, W)`` tensor of ``dtype`` (values converted exactly, or rounded once).
+
+    A channels-last CPU tensor is copied a block of rows at a time: the one-piece ``.to(memory_format=...)``
+    scatters every read over all ``C`` output planes and runs 3-6x slower on 64-channel 224x224 maps. The copy is
+    the same either way; where autograd records it (a graph is being built) the one-piece copy is used.
+    """
+    if features.is_contiguous():
+        return features.to(dtype)
+    if features.device.type != "cpu" or features.ndim != 4 or (torch.is_grad_enabled() and features.requires_grad):
+        return features.to(dtype, memory_format=torch.contiguous_format)
+    batch, channels, height, width = features.shape
+    out = torch.empty(features.shape, dtype=dtype, device=features.device)
+    rows = max(1, _BLOCK_ELEMENTS // max(channels * width, 1))
+    for b in range(batch):
+        for top in range(0, height, rows):
+            out[b, :, top : top + rows].copy_(features[b, :, top : top + rows])
+    return out
