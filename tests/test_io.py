@@ -5,6 +5,8 @@ from __future__ import annotations
 import json
 import os
 import stat
+import struct
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -190,3 +192,169 @@ class TestMatrices:
         (tmp_path / "bad.png").write_text("not an image")
         with pytest.raises(ValueError, match="cannot read image"):
             load_image(tmp_path / "bad.png")
+
+
+# -- reading: bit depths, float images, decompression bombs ---------------------------------------------------------
+def _png(path: Path, width: int, height: int, depth: int, colour: int, rows: bytes) -> Path:
+    """A PNG written chunk by chunk (Pillow cannot write 16-bit colour): ``colour`` 0 gray, 2 RGB, 4 gray+alpha,
+    6 RGBA; ``rows`` the filtered scanlines (each prefixed by filter byte 0), compressed here."""
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
+
+    header = struct.pack(">IIBBBBB", width, height, depth, colour, 0, 0, 0)
+    path.write_bytes(
+        b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", header) + chunk(b"IDAT", zlib.compress(rows)) + chunk(b"IEND", b"")
+    )
+    return path
+
+
+def png16(path: Path, values: np.ndarray) -> Path:
+    """A 16-bit PNG of ``uint16`` values ``(H, W)`` (gray) or ``(H, W, C)`` with ``C`` 2, 3 or 4."""
+    channels = 1 if values.ndim == 2 else values.shape[2]
+    rows = b"".join(b"\x00" + row.astype(">u2").tobytes() for row in values)
+    return _png(path, values.shape[1], values.shape[0], 16, {1: 0, 2: 4, 3: 2, 4: 6}[channels], rows)
+
+
+#: 16-bit values covering the range, both ends included.
+GRAY16 = np.array([[0, 1, 257, 4097], [30000, 50000, 65534, 65535]], dtype=np.uint16)
+
+
+class TestLoadImageBitDepths:
+    @pytest.mark.parametrize("suffix", [".png", ".tif"])
+    def test_16_bit_gray_exactly(self, tmp_path: Path, suffix: str) -> None:
+        path = tmp_path / f"gray16{suffix}"
+        Image.fromarray(GRAY16).save(path)
+        expected = torch.from_numpy(GRAY16.astype(np.float32) / 65535.0)
+        gray = load_image(path, gray=True)
+        assert gray.shape == (1, 1, 2, 4) and gray.dtype == torch.float32
+        torch.testing.assert_close(gray[0, 0], expected, rtol=0, atol=0)
+        rgb = load_image(path)
+        assert rgb.shape == (1, 3, 2, 4)
+        torch.testing.assert_close(rgb[0], expected.expand(3, -1, -1), rtol=0, atol=0)
+
+    def test_16_bit_gray_png_is_not_white(self, tmp_path: Path) -> None:
+        # Pillow's own convert("RGB") clips 16-bit gray to 255: the whole image read as white.
+        path = png16(tmp_path / "dark.png", np.full((8, 8), 1000, dtype=np.uint16))
+        assert float(load_image(path).max()) == pytest.approx(1000 / 65535)
+
+    @pytest.mark.parametrize("channels", [3, 4])
+    def test_16_bit_colour_at_8_bit_precision(self, tmp_path: Path, channels: int) -> None:
+        rng = np.random.default_rng(0)
+        values = rng.integers(0, 65536, size=(5, 7, channels), dtype=np.uint16)
+        values[0, 0, :3] = (0, 65535, 32768)
+        image = load_image(png16(tmp_path / "colour16.png", values))
+        expected = torch.from_numpy(values[..., :3].astype(np.float32) / 65535.0).permute(2, 0, 1)
+        assert image.shape == (1, 3, 5, 7)
+        assert float((image[0] - expected).abs().max()) <= 1.0 / 255.0  # alpha ignored, 8 bits of each channel
+        assert image[0, :, 0, 0].tolist()[:2] == [0.0, 1.0]
+
+    def test_16_bit_gray_alpha(self, tmp_path: Path) -> None:
+        values = np.stack([GRAY16, np.full_like(GRAY16, 20000)], axis=-1)
+        image = load_image(png16(tmp_path / "la16.png", values), gray=True)
+        assert float((image[0, 0] - torch.from_numpy(GRAY16 / 65535.0).float()).abs().max()) <= 1.0 / 255.0
+
+    def test_8_bit_unchanged(self, tmp_path: Path) -> None:
+        rng = np.random.default_rng(1)
+        rgb = rng.integers(0, 256, size=(6, 9, 3), dtype=np.uint8)
+        Image.fromarray(rgb).save(tmp_path / "rgb.png")
+        Image.fromarray(rgb).convert("P").save(tmp_path / "palette.png")
+        for name in ("rgb.png", "palette.png"):
+            with Image.open(tmp_path / name) as reference:
+                expected = np.asarray(reference.convert("RGB"), dtype=np.float32) / 255.0
+                expected_gray = np.asarray(reference.convert("L"), dtype=np.float32) / 255.0
+            assert torch.equal(load_image(tmp_path / name)[0], torch.from_numpy(expected).permute(2, 0, 1))
+            assert torch.equal(load_image(tmp_path / name, gray=True)[0, 0], torch.from_numpy(expected_gray))
+
+    def test_float_tiff_in_range(self, tmp_path: Path) -> None:
+        values = np.array([[0.0, 0.25], [0.5, 1.0]], dtype=np.float32)
+        Image.fromarray(values).save(tmp_path / "float.tif")
+        torch.testing.assert_close(load_image(tmp_path / "float.tif", gray=True)[0, 0], torch.from_numpy(values))
+        Image.fromarray(values + np.float32(5e-4)).save(tmp_path / "rounded.tif")
+        assert float(load_image(tmp_path / "rounded.tif").max()) == 1.0  # within the tolerance: clipped
+
+    @pytest.mark.parametrize(("value", "words"), [(3.0, "[0, 1]"), (-0.5, "[0, 1]"), (np.nan, "non-finite")])
+    def test_float_tiff_out_of_range_is_refused(self, tmp_path: Path, value: float, words: str) -> None:
+        values = np.array([[0.0, value]], dtype=np.float32)
+        Image.fromarray(values).save(tmp_path / "float.tif")
+        with pytest.raises(ValueError, match="float") as error:
+            load_image(tmp_path / "float.tif")
+        assert words in str(error.value) and "float.tif" in str(error.value)
+
+    def test_32_bit_integer_is_refused_with_the_accepted_depths(self, tmp_path: Path) -> None:
+        Image.fromarray(np.array([[0, 70000]], dtype=np.int32)).save(tmp_path / "int32.tif")
+        with pytest.raises(ValueError, match="unsupported pixel format") as error:
+            load_image(tmp_path / "int32.tif")
+        assert "16-bit" in str(error.value) and "int32.tif" in str(error.value)
+
+    @pytest.mark.parametrize("side", [10_000, 20_000])  # Pillow warns above its limit, raises above twice that
+    def test_decompression_bomb_header(self, tmp_path: Path, side: int) -> None:
+        path = _png(tmp_path / "bomb.png", side, side, 8, 0, b"")
+        for read in (load_image, kio.image_size):
+            with pytest.raises(ValueError, match="decompression-bomb") as error:
+                read(path)
+            assert "bomb.png" in str(error.value)
+
+    def test_image_size_from_the_header(self, tmp_path: Path) -> None:
+        Image.fromarray(GRAY16).save(tmp_path / "gray16.png")
+        assert kio.image_size(tmp_path / "gray16.png") == (2, 4)
+        with pytest.raises(FileNotFoundError):
+            kio.image_size(tmp_path / "missing.png")
+
+    def test_a_folder_and_a_truncated_file(self, tmp_path: Path) -> None:
+        with pytest.raises(ValueError, match="not a file"):
+            load_image(tmp_path)
+        Image.fromarray(GRAY16).save(tmp_path / "gray16.png")
+        (tmp_path / "cut.png").write_bytes((tmp_path / "gray16.png").read_bytes()[:50])
+        with pytest.raises(ValueError, match="cannot read image"):
+            load_image(tmp_path / "cut.png")
+
+
+# -- checking outputs, links ----------------------------------------------------------------------------------------
+class TestCheckWritable:
+    def test_a_writable_file_leaves_nothing(self, tmp_path: Path) -> None:
+        (tmp_path / "old.json").write_text("old")
+        kio.check_writable(tmp_path / "new.json")
+        kio.check_writable(tmp_path / "old.json")
+        assert [p.name for p in tmp_path.iterdir()] == ["old.json"] and (tmp_path / "old.json").read_text() == "old"
+
+    def test_refusals(self, tmp_path: Path) -> None:
+        with pytest.raises(IsADirectoryError):
+            kio.check_writable(tmp_path)
+        with pytest.raises(FileNotFoundError, match="does not exist"):
+            kio.check_writable(tmp_path / "missing" / "out.json")
+
+    def test_unwritable_folder(self, tmp_path: Path, monkeypatch) -> None:
+        folder = tmp_path / "locked"
+        folder.mkdir()
+        folder.chmod(0o500)
+        try:
+            if os.access(folder, os.W_OK):  # root writes anywhere: make the file system say no instead
+                real = kio.tempfile.mkstemp
+
+                def refuse(*args, dir=None, **kwargs):
+                    if Path(dir) == folder:
+                        raise PermissionError(13, "Permission denied")
+                    return real(*args, dir=dir, **kwargs)
+
+                monkeypatch.setattr(kio.tempfile, "mkstemp", refuse)
+            with pytest.raises(PermissionError, match="locked"):
+                kio.check_writable(folder / "out.json")
+        finally:
+            folder.chmod(0o700)
+
+    @pytest.mark.skipif(not hasattr(os, "mkfifo"), reason="no named pipes here")
+    def test_a_pipe_is_not_replaced(self, tmp_path: Path) -> None:
+        os.mkfifo(tmp_path / "pipe")
+        for call in (lambda: kio.check_writable(tmp_path / "pipe"), lambda: write_atomic(tmp_path / "pipe", "x")):
+            with pytest.raises(OSError, match="not a regular file"):
+                call()
+        assert stat.S_ISFIFO(os.stat(tmp_path / "pipe").st_mode)
+
+    def test_write_through_a_symbolic_link(self, tmp_path: Path) -> None:
+        target = tmp_path / "target.json"
+        target.write_text("old")
+        (tmp_path / "link.json").symlink_to(target)
+        write_json_atomic(tmp_path / "link.json", {"a": 1})
+        assert (tmp_path / "link.json").is_symlink() and json.loads(target.read_text()) == {"a": 1}
+        assert sorted(p.name for p in tmp_path.iterdir()) == ["link.json", "target.json"]
