@@ -14,6 +14,7 @@ from kornia_lk.warps import (
     Homography,
     Rotation,
     Translation,
+    check_intrinsics,
     intrinsics_from_fov,
     make_warp,
     scale_intrinsics,
@@ -192,6 +193,55 @@ class TestBadInput:
     def test_scale_intrinsics_rejects_bad_input(self, K, size_from, size_to):
         with pytest.raises(ValueError, match=r"K must|size_from"):
             scale_intrinsics(K, size_from, size_to)
+
+    @pytest.mark.parametrize(
+        ("change", "words"),
+        [
+            ({(0, 0): -300.0}, "positive focal lengths"),
+            ({(1, 1): 0.0}, "positive focal lengths"),
+            ({(0, 0): -300.0, (1, 1): -300.0, (2, 2): -1.0}, "positive focal lengths"),
+            ({(2, 0): 0.01}, "last row 0 0 1"),
+            ({(2, 2): 2.0}, "last row 0 0 1"),
+            ({(0, 2): float("nan")}, "finite"),
+            ({(0, 0): float("inf")}, "finite"),
+        ],
+    )
+    def test_rotation_refuses_what_the_command_line_refuses(self, change, words):
+        K = intrinsics_from_fov(60.0, 30, 40, dtype=torch.float64)
+        for (row, column), value in change.items():
+            K[row, column] = value
+        with pytest.raises(ValueError, match=words):
+            Rotation(K)
+        batched = intrinsics_from_fov(60.0, 30, 40, dtype=torch.float64).expand(3, 3, 3).clone()
+        batched[1] = K
+        with pytest.raises(ValueError, match=words):
+            Rotation(batched)
+        with pytest.raises(ValueError, match=words):
+            check_intrinsics(K, "K")
+
+    @pytest.mark.parametrize(
+        ("fov", "size", "error", "words"),
+        [
+            (float("nan"), (10, 10), ValueError, "fov_degrees"),
+            (float("inf"), (10, 10), ValueError, "fov_degrees"),
+            (-30.0, (10, 10), ValueError, "fov_degrees"),
+            (True, (10, 10), TypeError, "fov_degrees"),
+            ("60", (10, 10), TypeError, "fov_degrees"),
+            (60.0, (0, 10), ValueError, "height"),
+            (60.0, (10, -4), ValueError, "width"),
+            (60.0, (10, 10.5), ValueError, "width"),
+        ],
+    )
+    def test_fov_and_size_rules(self, fov, size, error, words):
+        with pytest.raises(error, match=words):
+            intrinsics_from_fov(fov, *size)
+        if error is ValueError and "fov" in words:
+            with pytest.raises(ValueError, match=words):
+                Rotation.from_fov(fov, 10, 10)
+
+    def test_scale_intrinsics_sizes_are_ints(self):
+        with pytest.raises(ValueError, match="size_to"):
+            scale_intrinsics(torch.eye(3), (10, 10), (5.5, 5))
 
 
 class TestScaleIntrinsics:

@@ -7,7 +7,7 @@ from torch import Tensor
 from kornia_lk.warps.affine import Affine
 from kornia_lk.warps.base import Warp
 from kornia_lk.warps.homography import Homography
-from kornia_lk.warps.rotation import Rotation, intrinsics_from_fov, scale_intrinsics
+from kornia_lk.warps.rotation import Rotation, check_intrinsics, intrinsics_from_fov, scale_intrinsics
 from kornia_lk.warps.translation import Translation
 
 __all__ = [
@@ -17,6 +17,7 @@ __all__ = [
     "Rotation",
     "Translation",
     "Warp",
+    "check_intrinsics",
     "intrinsics_from_fov",
     "make_warp",
     "scale_intrinsics",

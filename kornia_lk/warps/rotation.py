@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from numbers import Integral, Real
 
 import torch
 from kornia.geometry.liegroup import So3
@@ -10,7 +11,7 @@ from torch import Tensor
 
 from kornia_lk.warps.base import Warp
 
-__all__ = ["Rotation", "intrinsics_from_fov", "scale_intrinsics"]
+__all__ = ["Rotation", "check_intrinsics", "intrinsics_from_fov", "scale_intrinsics"]
 
 
 def intrinsics_from_fov(
@@ -20,8 +21,19 @@ def intrinsics_from_fov(
 
     The centre is ``((width - 1) / 2, (height - 1) / 2)`` in kornia-lk's pixel-centre convention.
 
+    Args:
+        fov_degrees: horizontal field of view in degrees, in ``(0, 180)``.
+        height: image height in pixels (a positive int).
+        width: image width in pixels (a positive int).
+        device: device of ``K``.
+        dtype: dtype of ``K``.
+
     Returns:
         ``(3, 3)`` matrix ``K``.
+
+    Raises:
+        ValueError: ``fov_degrees`` is not in ``(0, 180)`` (NaN and inf included), or a side is not a positive int.
+        TypeError: ``fov_degrees`` is not a number.
 
     Example:
         >>> intrinsics_from_fov(90.0, 3, 5)
@@ -29,9 +41,15 @@ def intrinsics_from_fov(
                 [0.0000, 2.5000, 1.0000],
                 [0.0000, 0.0000, 1.0000]])
     """
-    if not 0.0 < fov_degrees < 180.0:
-        raise ValueError(f"fov_degrees must be in (0, 180), got {fov_degrees}")
-    focal = 0.5 * width / math.tan(math.radians(fov_degrees) / 2.0)
+    if isinstance(fov_degrees, bool) or not isinstance(fov_degrees, (Real, Tensor)):
+        raise TypeError(f"fov_degrees (horizontal field of view) must be a number, got {type(fov_degrees).__name__}")
+    fov = float(fov_degrees)
+    if not 0.0 < fov < 180.0:  # NaN fails too
+        raise ValueError(f"fov_degrees (horizontal field of view) must be a finite number in (0, 180), got {fov:g}")
+    for name, side in (("height", height), ("width", width)):
+        if isinstance(side, bool) or not isinstance(side, Integral) or side < 1:
+            raise ValueError(f"{name} must be a positive int (pixels), got {side!r}")
+    focal = 0.5 * width / math.tan(math.radians(fov) / 2.0)
     return torch.tensor(
         [[focal, 0.0, (width - 1) / 2.0], [0.0, focal, (height - 1) / 2.0], [0.0, 0.0, 1.0]], device=device, dtype=dtype
     )
@@ -59,11 +77,56 @@ def scale_intrinsics(K: Tensor, size_from: tuple[int, int], size_to: tuple[int, 
         shape = tuple(K.shape) if isinstance(K, Tensor) else type(K).__name__
         raise ValueError(f"K must be a (3, 3) or (B, 3, 3) intrinsics tensor, got {shape}")
     for name, size in (("size_from", size_from), ("size_to", size_to)):
-        if len(size) != 2 or not all(side > 0 for side in size):
-            raise ValueError(f"{name} must be a (height, width) pair of positive sizes, got {size!r}")
+        if (
+            not isinstance(size, (tuple, list))
+            or len(size) != 2
+            or not all(isinstance(side, Integral) and not isinstance(side, bool) and side > 0 for side in size)
+        ):
+            raise ValueError(f"{name} must be a (height, width) pair of positive ints, got {size!r}")
     sy, sx = size_to[0] / size_from[0], size_to[1] / size_from[1]
     affine = K.new_tensor([[sx, 0.0, (sx - 1.0) / 2.0], [0.0, sy, (sy - 1.0) / 2.0], [0.0, 0.0, 1.0]])
     return affine @ K
+
+
+def check_intrinsics(K: Tensor, name: str = "K") -> None:
+    """Pinhole intrinsics ``(3, 3)`` or ``(B, 3, 3)`` (float): finite, positive focal lengths ``K[0, 0]`` and
+    ``K[1, 1]``, last row ``0 0 1``, invertible; a ``ValueError`` naming ``name`` and the rule otherwise.
+
+    The rules are tested together and read back once (one device sync).
+
+    Example:
+        >>> check_intrinsics(torch.tensor([[-100.0, 0.0, 50.0], [0.0, 100.0, 40.0], [0.0, 0.0, 1.0]]))
+        Traceback (most recent call last):
+        ...
+        ValueError: K must have positive focal lengths K[0, 0] and K[1, 1], got -100 and 100
+    """
+    matrices = K.reshape(-1, 3, 3)
+    last = matrices[:, 2]
+    flags = torch.stack(
+        [
+            torch.isfinite(matrices).all(),
+            ((last[:, :2].abs() <= 1e-6).all(dim=1) & ((last[:, 2] - 1.0).abs() <= 1e-6)).all(),
+            ((matrices[:, 0, 0] > 0) & (matrices[:, 1, 1] > 0)).all(),
+            (torch.det(matrices).abs() >= 1e-12).all(),
+        ]
+    ).tolist()
+    if not flags[0]:
+        raise ValueError(f"{name} must be finite")
+    index = 0 if matrices.shape[0] == 1 else None
+    if not flags[2]:
+        bad = int(((matrices[:, 0, 0] <= 0) | (matrices[:, 1, 1] <= 0)).nonzero()[0])
+        where = "" if index == 0 else f" (sample {bad})"
+        raise ValueError(
+            f"{name} must have positive focal lengths K[0, 0] and K[1, 1]{where}, got "
+            f"{float(matrices[bad, 0, 0]):g} and {float(matrices[bad, 1, 1]):g}"
+        )
+    if not flags[1]:
+        rows = matrices[:, 2].tolist()
+        raise ValueError(
+            f"{name} must have the last row 0 0 1 (pixel intrinsics), got {rows[0] if index == 0 else rows}"
+        )
+    if not flags[3]:
+        raise ValueError(f"{name} must be invertible")
 
 
 def _project_to_rotation(matrix: Tensor) -> Tensor:
@@ -81,7 +144,8 @@ class Rotation(Warp):
     ``R`` maps rays of the template camera to rays of the reference camera (``r_ref = R r_tpl``); ``w`` is its
     axis-angle vector in radians. ``K`` is ``(3, 3)`` or ``(B, 3, 3)``, in pixels of the images being aligned.
     :meth:`error` returns the rotation angle (radians) between the estimate and a target given as axis-angle
-    ``(B, 3)`` or as rotation matrices ``R`` ``(B, 3, 3)`` (3-D; not pixel matrices).
+    ``(B, 3)`` or as rotation matrices ``R`` ``(B, 3, 3)`` (3-D; not pixel matrices). ``K`` must pass
+    :func:`check_intrinsics` (finite, last row ``0 0 1``, positive focal lengths, invertible).
 
     Example:
         >>> w = Rotation(intrinsics_from_fov(60.0, 224, 224))
@@ -97,8 +161,7 @@ class Rotation(Warp):
             raise ValueError(f"K must be a (3, 3) or (B, 3, 3) intrinsics tensor, got {shape}")
         if not K.is_floating_point():
             raise ValueError(f"K must be a floating-point tensor, got {K.dtype}")
-        if not torch.isfinite(K).all() or (torch.det(K.reshape(-1, 3, 3)).abs() < 1e-12).any():
-            raise ValueError("K must be finite and invertible")
+        check_intrinsics(K)
         self.K = K
 
     @classmethod
