@@ -230,6 +230,56 @@ class TestImagePyramidOptions:
             ImagePyramid(normalize=True)
 
 
+# -- boundaries -----------------------------------------------------------------------------------------------------
+class TestBoundaries:
+    """Bad settings and inputs give a ValueError (or TypeError) naming the argument, not an error inside torch."""
+
+    @pytest.mark.parametrize(
+        ("make", "error", "words"),
+        [
+            (lambda: ImagePyramid(min_size=0), ValueError, "min_size"),
+            (lambda: ImagePyramid(min_size=-4), ValueError, "min_size"),
+            (lambda: ImagePyramid(min_size=2.5), TypeError, "min_size"),
+            (lambda: ImagePyramid(num_levels=2.0), TypeError, "num_levels"),
+            (lambda: ImagePyramid(num_levels=True), TypeError, "num_levels"),
+            (lambda: DenseSIFTPyramid(min_size=0), ValueError, "min_size"),
+            (lambda: DenseSIFTPyramid(num_levels=True), TypeError, "num_levels"),
+            (lambda: CroppedPyramid(ImagePyramid(), 2.5), TypeError, "margin"),
+            (lambda: CroppedPyramid(ImagePyramid(), 2, min_size=0), ValueError, "min_size"),
+            (lambda: CroppedPyramid("rgb", 2), ValueError, "pyramid"),
+            (lambda: PyramidLevel(torch.zeros(1, 1, 4, 4), stride=0.0), ValueError, "stride"),
+            (lambda: PyramidLevel(torch.zeros(1, 1, 4, 4), stride=float("nan")), ValueError, "stride"),
+            (lambda: PyramidLevel(torch.zeros(1, 1, 4, 4), offset=float("inf")), ValueError, "offset"),
+            (lambda: PyramidLevel(np.zeros((1, 1, 4, 4))), ValueError, "features"),
+            (lambda: PyramidLevel(torch.zeros(1, 1, 40, 40)).cropped(1.5), TypeError, "margin"),
+        ],
+    )
+    def test_settings(self, make, error, words) -> None:
+        with pytest.raises(error, match=words):
+            make()
+
+    @pytest.mark.parametrize(
+        "pyramid", [ImagePyramid(2, min_size=4), DenseSIFTPyramid(2, min_size=4), ResizedPyramid(ImagePyramid(2), 16)]
+    )
+    @pytest.mark.parametrize(
+        ("images", "words"),
+        [
+            (torch.zeros(0, 3, 32, 32), "at least one image"),
+            (torch.zeros(1, 0, 32, 32), r"at least one image|channels|\(B, 3, H, W\)"),
+            (torch.zeros(1, 3, 32, 32, dtype=torch.uint8), "floating-point"),
+            (torch.zeros(3, 32, 32), r"\(B, "),
+        ],
+    )
+    def test_images(self, pyramid, images, words) -> None:
+        with pytest.raises(ValueError, match=words):
+            pyramid(images)
+
+    @pytest.mark.parametrize("size", [(0, 8), (8, 8.5), (8,), "8x8", None])
+    def test_resize_size(self, size) -> None:
+        with pytest.raises(ValueError, match="size"):
+            resize_images(torch.rand(1, 3, 16, 16), size)
+
+
 # -- dtype and device -----------------------------------------------------------------------------------------------
 def _image_pyramid() -> ImagePyramid:
     return ImagePyramid(3, min_size=4)

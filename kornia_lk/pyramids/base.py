@@ -2,14 +2,52 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from numbers import Integral
 
 from torch import Tensor
 
 from kornia_lk.geometry import input_from_level
 
-__all__ = ["PyramidLevel", "as_levels", "compose_geometry"]
+__all__ = ["PyramidLevel", "as_levels", "check_count", "check_images", "compose_geometry"]
+
+
+def check_count(value: object, name: str, minimum: int) -> int:
+    """An int (not a bool, not a float) ``>= minimum``: the pyramids' integer settings; ``TypeError`` or
+    ``ValueError`` naming ``name`` otherwise.
+
+    Example:
+        >>> check_count(0, "min_size", 1)
+        Traceback (most recent call last):
+        ...
+        ValueError: min_size must be an int >= 1, got 0
+    """
+    if isinstance(value, bool) or not isinstance(value, Integral):
+        raise TypeError(f"{name} must be an int >= {minimum}, got {value!r} ({type(value).__name__})")
+    if value < minimum:
+        raise ValueError(f"{name} must be an int >= {minimum}, got {value}")
+    return int(value)
+
+
+def check_images(
+    images: object, name: str = "images", channels: Sequence[int] | None = None, floating: bool = True
+) -> None:
+    """A pyramid's input: a ``(B, C, H, W)`` tensor with ``B, C, H, W >= 1``, floating-point unless ``floating`` is
+    off (``C`` one of ``channels`` where given); a ``ValueError`` naming ``name`` otherwise. Shapes and dtype only:
+    no device sync."""
+    if not isinstance(images, Tensor):
+        raise ValueError(f"{name} must be a (B, C, H, W) tensor, got {type(images).__name__}")
+    if images.ndim != 4:
+        raise ValueError(f"{name} must be a (B, C, H, W) tensor, got shape {tuple(images.shape)}")
+    if floating and not images.is_floating_point():
+        raise ValueError(f"{name} must be a floating-point tensor (values in [0, 1]), got {images.dtype}")
+    if min(images.shape) < 1:
+        raise ValueError(f"{name} must have at least one image, channel and pixel, got shape {tuple(images.shape)}")
+    if channels is not None and images.shape[1] not in channels:
+        expected = " or ".join(str(c) for c in channels)
+        raise ValueError(f"{name} must have {expected} channels, got shape {tuple(images.shape)}")
 
 
 @dataclass
@@ -33,12 +71,18 @@ class PyramidLevel:
     name: str = ""
 
     def __post_init__(self) -> None:
+        if not isinstance(self.features, Tensor):
+            raise ValueError(f"features must be a (B, C, H, W) tensor, got {type(self.features).__name__}")
         if isinstance(self.stride, (int, float)):
             self.stride = (float(self.stride), float(self.stride))
         if isinstance(self.offset, (int, float)):
             self.offset = (float(self.offset), float(self.offset))
         self.stride = (float(self.stride[0]), float(self.stride[1]))
         self.offset = (float(self.offset[0]), float(self.offset[1]))
+        if not all(math.isfinite(s) and s > 0 for s in self.stride):
+            raise ValueError(f"stride must be finite and > 0 (input pixels per level pixel), got {self.stride}")
+        if not all(math.isfinite(o) for o in self.offset):
+            raise ValueError(f"offset must be finite, got {self.offset}")
 
     def input_from_level(self) -> Tensor:
         """``(3, 3)`` matrix mapping level pixels to input pixels, dtype/device of the features."""
@@ -61,8 +105,8 @@ class PyramidLevel:
             >>> tuple(level.features.shape), level.offset
             ((1, 8, 16, 26), (9.5, 9.5))
         """
-        if margin < 0:
-            raise ValueError(f"margin must be >= 0, got {margin}")
+        margin = check_count(margin, "margin", 0)
+        min_size = check_count(min_size, "min_size", 1)
         height, width = self.features.shape[-2:]
         if margin == 0 or min(height, width) < max(min_size, 2 * margin + 1):
             return self

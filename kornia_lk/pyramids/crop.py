@@ -6,7 +6,7 @@ from collections.abc import Callable
 
 from torch import Tensor, nn
 
-from kornia_lk.pyramids.base import PyramidLevel, as_levels
+from kornia_lk.pyramids.base import PyramidLevel, as_levels, check_count
 
 __all__ = ["CroppedPyramid"]
 
@@ -22,8 +22,8 @@ class CroppedPyramid(nn.Module):
 
     Args:
         pyramid: any pyramid module or callable mapping ``(B, C, H, W)`` images to levels.
-        margin: level pixels removed on every side (>= 0).
-        min_size: levels with a smaller side below this are kept whole.
+        margin: level pixels removed on every side, an int >= 0.
+        min_size: levels with a smaller side below this are kept whole, an int >= 1.
 
     Example:
         >>> from kornia_lk.pyramids import ImagePyramid
@@ -34,13 +34,11 @@ class CroppedPyramid(nn.Module):
 
     def __init__(self, pyramid: nn.Module | Callable, margin: int, min_size: int = 16) -> None:
         super().__init__()
-        if margin < 0:
-            raise ValueError(f"margin must be >= 0, got {margin}")
-        if min_size < 1:
-            raise ValueError(f"min_size must be >= 1, got {min_size}")
+        if not callable(pyramid):
+            raise ValueError(f"pyramid must be a module or callable returning levels, got {type(pyramid).__name__}")
         self.pyramid = pyramid
-        self.margin = margin
-        self.min_size = min_size
+        self.margin = check_count(margin, "margin", 0)
+        self.min_size = check_count(min_size, "min_size", 1)
 
     def forward(self, images: Tensor) -> list[PyramidLevel]:
         """The wrapped pyramid's levels of ``images`` ``(B, C, H, W)``, cropped."""

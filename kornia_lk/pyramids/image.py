@@ -6,7 +6,7 @@ from kornia.color import rgb_to_grayscale
 from kornia.geometry.transform import pyrdown
 from torch import Tensor, nn
 
-from kornia_lk.pyramids.base import PyramidLevel, compose_geometry
+from kornia_lk.pyramids.base import PyramidLevel, check_count, check_images, compose_geometry
 
 __all__ = ["ImagePyramid"]
 
@@ -19,13 +19,18 @@ class ImagePyramid(nn.Module):
     would drop below ``min_size``.
 
     Args:
-        num_levels: number of levels, at least 1 (the paper's baseline uses 5).
+        num_levels: number of levels, an int >= 1 (the paper's baseline uses 5).
         mode: ``"rgb"`` keeps the channels, ``"gray"`` converts 3-channel images to one luminance channel.
-        min_size: smallest side a level may have.
+        min_size: smallest side a level may have, an int >= 1 (the input image itself is always level 0).
         normalize: ``"std"`` standardises every level of every image per channel (zero mean, unit standard
             deviation over the image), which makes the alignment invariant to a global gain and bias of each
             channel, e.g. an exposure change (measurements in ``docs/lighting.md``); ``None`` (default) keeps the
             intensities.
+
+    Raises:
+        TypeError: ``num_levels`` or ``min_size`` is not an int (a float, a bool).
+        ValueError: ``num_levels < 1``, ``min_size < 1``, an unknown ``mode`` or ``normalize``; in ``forward``,
+            images that are not a floating-point ``(B, C, H, W)`` tensor with every dimension ``>= 1``.
 
     Shape:
         - Input: ``(B, C, H, W)``, ``C = 3`` for ``"gray"`` conversion (1-channel input is used as is).
@@ -43,8 +48,8 @@ class ImagePyramid(nn.Module):
         self, num_levels: int = 5, mode: str = "rgb", min_size: int = 20, normalize: str | None = None
     ) -> None:
         super().__init__()
-        if num_levels < 1:
-            raise ValueError(f"num_levels must be >= 1, got {num_levels}")
+        num_levels = check_count(num_levels, "num_levels", 1)
+        min_size = check_count(min_size, "min_size", 1)
         if mode not in ("rgb", "gray"):
             raise ValueError(f"mode must be 'rgb' or 'gray', got {mode!r}")
         if normalize not in ("std", None):
@@ -56,8 +61,7 @@ class ImagePyramid(nn.Module):
         self.normalize = normalize
 
     def forward(self, images: Tensor) -> list[PyramidLevel]:
-        if images.ndim != 4:
-            raise ValueError(f"images must be (B, C, H, W), got {tuple(images.shape)}")
+        check_images(images)
         x = images
         if self.mode == "gray" and x.shape[1] == 3:
             x = rgb_to_grayscale(x)

@@ -9,7 +9,7 @@ from collections.abc import Callable, Sequence
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from kornia_lk.pyramids.base import PyramidLevel, as_levels, compose_geometry
+from kornia_lk.pyramids.base import PyramidLevel, as_levels, check_images, compose_geometry
 
 __all__ = ["MaxSize", "ResizedPyramid", "fit_size", "resize_geometry", "resize_images"]
 
@@ -96,9 +96,14 @@ def resize_images(images: Tensor, size: tuple[int, int]) -> Tensor:
         >>> resize_images(images, (40, 60)) is images
         True
     """
-    if not isinstance(images, Tensor) or images.ndim != 4:
-        shape = tuple(images.shape) if isinstance(images, Tensor) else type(images).__name__
-        raise ValueError(f"images must be a (B, C, H, W) tensor, got {shape}")
+    check_images(images, floating=False)
+    if (
+        not isinstance(size, Sequence)
+        or isinstance(size, str)
+        or len(size) != 2
+        or not all(_is_int(side) and side >= 1 for side in size)
+    ):
+        raise ValueError(f"size must be a (height, width) pair of positive ints, got {size!r}")
     size = (int(size[0]), int(size[1]))
     if tuple(images.shape[-2:]) == size:
         return images
@@ -157,9 +162,7 @@ class ResizedPyramid(nn.Module):
 
     def forward(self, images: Tensor) -> list[PyramidLevel]:
         """The wrapped pyramid's levels of ``images`` ``(B, C, H, W)`` resized, geometry in ``images``' pixels."""
-        if not isinstance(images, Tensor) or images.ndim != 4:
-            shape = tuple(images.shape) if isinstance(images, Tensor) else type(images).__name__
-            raise ValueError(f"images must be a (B, C, H, W) tensor, got {shape}")
+        check_images(images)
         size_in = (images.shape[-2], images.shape[-1])
         size = fit_size(*size_in, self.max_size)
         outer = resize_geometry(size_in, size)

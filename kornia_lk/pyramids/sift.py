@@ -5,7 +5,7 @@ from __future__ import annotations
 from kornia.feature import DenseSIFTDescriptor
 from torch import Tensor, nn
 
-from kornia_lk.pyramids.base import PyramidLevel, compose_geometry
+from kornia_lk.pyramids.base import PyramidLevel, check_count, check_images, compose_geometry
 from kornia_lk.pyramids.image import ImagePyramid
 
 __all__ = ["DenseSIFTPyramid", "dense_sift_geometry"]
@@ -106,8 +106,7 @@ class DenseSIFTPyramid(nn.Module):
             ("min_size", min_size, 1),
             ("padding", padding, 0),
         ):
-            if not isinstance(value, int) or value < lowest:
-                raise ValueError(f"{name} must be an int >= {lowest}, got {value!r}")
+            check_count(value, name, lowest)
         self.num_levels = num_levels
         self.min_size = min_size
         even = 1 if spatial_bin_size % 2 == 0 else 0
@@ -133,6 +132,7 @@ class DenseSIFTPyramid(nn.Module):
         if not isinstance(images, Tensor) or images.ndim != 4 or images.shape[1] not in (1, 3):
             shape = tuple(images.shape) if isinstance(images, Tensor) else type(images).__name__
             raise ValueError(f"images must be (B, 3, H, W) or (B, 1, H, W), got {shape}")
+        check_images(images)
         if min(images.shape[-2:]) < self.footprint + 1:
             raise ValueError(
                 f"images must be at least {self.footprint + 1} pixels on each side for this descriptor, got "
