@@ -338,3 +338,148 @@ class TestBasinStudy:
             basin_study(frames, {}, Rotation.from_fov(60.0, 32, 32), torch.zeros(3), tmp_path)
         with pytest.raises(ValueError, match="unknown"):
             basin_study(frames, {}, Rotation.from_fov(60.0, 32, 32), torch.zeros(3), tmp_path, pairs=[("a", "c")])
+
+
+class TestBadSettings:
+    """Non-finite grids, truths and thresholds, float counts: refused with the argument named, before any work."""
+
+    @pytest.mark.parametrize(
+        ("options", "error", "words"),
+        [
+            ({"extent": float("nan")}, ValueError, "extent"),
+            ({"extent": float("inf")}, ValueError, "extent"),
+            ({"extent": (0.1, float("nan"))}, ValueError, "extent"),
+            ({"extent": -0.1}, ValueError, "extent"),
+            ({"extent": "0.1"}, TypeError, "extent"),
+            ({"n": 2.5}, TypeError, "n must"),
+            ({"n": 0}, ValueError, "n must"),
+            ({"n": True}, TypeError, "n must"),
+            ({"values": torch.tensor([0.0, float("nan")])}, ValueError, "values"),
+            ({"values": torch.tensor([0.0, float("inf")])}, ValueError, "values"),
+            ({"axes": (1.5, 0)}, ValueError, "axes"),
+            ({"chunk_size": 0}, ValueError, "chunk_size"),
+            ({"center": torch.tensor([0.0, float("nan"), 0.0])}, ValueError, "center"),
+            ({"options": {"tol": 0.1}}, TypeError, "options"),
+        ],
+    )
+    def test_cost_landscape(self, identical, options, error, words):
+        levels, warp = identical
+        with pytest.raises(error, match=words):
+            cost_landscape(levels, levels, warp, **{"n": 3, **options})
+
+    def test_nan_extent_no_longer_gives_zero_costs(self, identical):
+        levels, warp = identical
+        with pytest.raises(ValueError, match="extent must be a finite number >= 0, got nan"):
+            cost_landscape(levels, levels, warp, extent=float("nan"), n=3)
+
+    @pytest.mark.parametrize(
+        ("options", "error", "words"),
+        [
+            ({"truth": torch.tensor([float("nan"), 0.0, 0.0])}, ValueError, "truth"),
+            ({"truth": torch.tensor([0.0, float("inf"), 0.0])}, ValueError, "truth"),
+            ({"threshold": -0.1}, ValueError, "threshold"),
+            ({"threshold": float("nan")}, ValueError, "threshold"),
+            ({"threshold": 0.0}, ValueError, "threshold"),
+            ({"iterations": 2.5}, TypeError, "iterations"),
+            ({"iterations": True}, TypeError, "iterations"),
+            ({"iterations": 0}, ValueError, "iterations"),
+            ({"stall": float("nan")}, ValueError, "stall"),
+            ({"stall": float("inf")}, ValueError, "stall"),
+            ({"stall_window": 2.0}, TypeError, "stall_window"),
+            ({"chunk_size": 1.5}, TypeError, "chunk_size"),
+            ({"levels": [0.5]}, ValueError, "levels"),
+            ({"levels": [7]}, ValueError, "levels"),
+            ({"image_size": (0, 64)}, ValueError, "image_size"),
+            ({"extent": float("nan")}, ValueError, "extent"),
+        ],
+    )
+    def test_convergence_basin(self, identical, options, error, words):
+        levels, warp = identical
+        options = {"truth": torch.zeros(3), "n": 3, "iterations": 5, **options}
+        with pytest.raises(error, match=words):
+            convergence_basin(levels, levels, warp, **options)
+
+    def test_levels_and_warp_types(self, identical):
+        levels, warp = identical
+        with pytest.raises(TypeError, match="warp"):
+            convergence_basin(levels, levels, "rotation", torch.zeros(3), n=3)
+        with pytest.raises(TypeError, match="template_levels"):
+            cost_landscape([level.features for level in levels], levels, warp, n=3)
+        basin = convergence_basin(levels, levels, warp, torch.zeros(3), n=3, iterations=5, levels=torch.tensor([1]))
+        assert basin.levels == [1]
+
+    def test_basin_study_checks_before_any_work(self, crop, tmp_path, monkeypatch):
+        import kornia_lk.evaluation.study as study
+
+        calls = []
+        monkeypatch.setattr(study, "convergence_basin", lambda *args, **kwargs: calls.append(1))
+        frames = {"a": crop[..., :32, :32], "b": crop[..., :32, :32]}
+
+        def pyramid(images):
+            calls.append("features")
+            return ImagePyramid(2, min_size=8)(images)
+
+        warp = Rotation.from_fov(60.0, 32, 32)
+        with pytest.raises(ValueError, match="threshold"):
+            basin_study(frames, {"rgb": pyramid}, warp, torch.zeros(3), tmp_path / "a", threshold=float("nan"))
+        with pytest.raises(ValueError, match="extent"):
+            basin_study(frames, {"rgb": pyramid}, warp, torch.zeros(3), tmp_path / "b", extent=float("nan"))
+        with pytest.raises(ValueError, match=r"frames\['a'\].*\[0, 1\]"):
+            basin_study({**frames, "a": frames["a"] * 255}, {"rgb": pyramid}, warp, torch.zeros(3), tmp_path / "c")
+        (tmp_path / "file").write_text("x")
+        with pytest.raises(NotADirectoryError, match="out"):
+            basin_study(frames, {"rgb": pyramid}, warp, torch.zeros(3), tmp_path / "file")
+        with pytest.raises(OSError, match="out"):
+            basin_study(frames, {"rgb": pyramid}, warp, torch.zeros(3), tmp_path / "file" / "below")
+        assert calls == [] and not (tmp_path / "a").exists()
+
+    def test_basin_study_unwritable_folder(self, crop, tmp_path, monkeypatch):
+        import kornia_lk.io as kio
+
+        real = kio.tempfile.mkstemp
+
+        def refuse(*args, dir=None, **kwargs):
+            if "locked" in str(dir):
+                raise PermissionError(13, "Permission denied")
+            return real(*args, dir=dir, **kwargs)
+
+        monkeypatch.setattr(kio.tempfile, "mkstemp", refuse)
+        frames = {"a": crop[..., :32, :32], "b": crop[..., :32, :32]}
+        with pytest.raises(PermissionError, match=r"locked.*Permission denied"):
+            basin_study(
+                frames,
+                {"rgb": ImagePyramid(2, min_size=8)},
+                Rotation.from_fov(60.0, 32, 32),
+                torch.zeros(3),
+                tmp_path / "locked",
+            )
+
+    @pytest.mark.parametrize("sigma", [0.0, float("nan"), float("inf")])
+    def test_blur_sigma(self, crop, sigma):
+        from kornia_lk.evaluation import blurred_pairs
+
+        with pytest.raises(ValueError, match="sigma"):
+            blurred_pairs({"a": crop}, sigma)
+
+
+class TestFigureFiles:
+    def test_written_whole_or_not_at_all(self, study_document, tmp_path, monkeypatch):
+        import matplotlib.figure
+
+        path = tmp_path / "study.png"
+        real = matplotlib.figure.Figure.savefig
+
+        def interrupted(self, *args, **kwargs):
+            raise KeyboardInterrupt
+
+        monkeypatch.setattr(matplotlib.figure.Figure, "savefig", interrupted)
+        with pytest.raises(KeyboardInterrupt):
+            plot_basin_study(study_document, path)
+        assert list(tmp_path.iterdir()) == []
+        monkeypatch.setattr(matplotlib.figure.Figure, "savefig", real)
+        import matplotlib.pyplot as plt
+
+        plt.close(plot_basin_study(study_document, path))
+        assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and [p.name for p in tmp_path.iterdir()] == ["study.png"]
+        with pytest.raises(ValueError, match="format"):
+            plt.close(plot_basin_study(study_document, tmp_path / "study.nope"))

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from numbers import Integral
 
 import torch
 from torch import Tensor
@@ -11,7 +12,10 @@ from torch import Tensor
 from kornia_lk.evaluation.landscape import (
     _center,
     _check_axes,
+    _check_count,
+    _check_number,
     _check_pyramids,
+    _check_warp,
     axis_labels,
     detached,
     grid_values,
@@ -23,7 +27,7 @@ from kornia_lk.lk import LucasKanade
 from kornia_lk.pyramids import PyramidLevel
 from kornia_lk.warps import Warp
 
-__all__ = ["ConvergenceBasin", "Progress", "convergence_basin"]
+__all__ = ["ConvergenceBasin", "Progress", "check_basin_settings", "convergence_basin"]
 
 #: A progress callback: ``progress(done, total, name)`` after each run (``name`` a level name or ``"whole"``).
 Progress = Callable[[int, int, str], None]
@@ -78,6 +82,51 @@ class ConvergenceBasin:
     def grid_area(self) -> float:
         """The grid's parameter area ``span_a * span_b``."""
         return _span(self.values[0]) * _span(self.values[1])
+
+
+def check_basin_settings(
+    iterations: object = 1000,
+    threshold: object = 0.07,
+    chunk_size: object = None,
+    stall: object = 0.5,
+    stall_window: object = 25,
+    image_size: object = None,
+) -> tuple:
+    """The scalar settings of :func:`convergence_basin`, checked (``TypeError`` / ``ValueError`` naming the
+    argument) and returned as ``(iterations, threshold, chunk_size, stall, stall_window, image_size)``; a basin
+    study checks them before any features are computed."""
+    iterations = _check_count(iterations, "iterations", 1)
+    threshold = _check_number(threshold, "threshold", minimum=0.0, above=True)
+    if chunk_size is not None:
+        chunk_size = _check_count(chunk_size, "chunk_size", 1)
+    if stall is not None:
+        stall = _check_number(stall, "stall", minimum=0.0, above=True)
+    stall_window = _check_count(stall_window, "stall_window", 1)
+    if image_size is not None:
+        if (
+            not isinstance(image_size, Sequence)
+            or len(image_size) != 2
+            or any(isinstance(side, bool) or not isinstance(side, Integral) or side < 1 for side in image_size)
+        ):
+            raise ValueError(f"image_size must be a (height, width) pair of positive ints, got {image_size!r}")
+        image_size = (int(image_size[0]), int(image_size[1]))
+    return iterations, threshold, chunk_size, stall, stall_window, image_size
+
+
+def _level_indices(levels: object) -> list[int]:
+    """``levels`` as a list of ints: a sequence (or 1-D tensor, array) of integers, bools and floats refused."""
+    items = None if isinstance(levels, (str, bytes)) or not hasattr(levels, "__iter__") else list(levels)
+    indices = []
+    for item in items or []:
+        if isinstance(item, Tensor) and item.numel() == 1 and not item.is_floating_point() and item.dtype != torch.bool:
+            item = item.item()
+        if isinstance(item, bool) or not isinstance(item, Integral):
+            items = None
+            break
+        indices.append(int(item))
+    if items is None:
+        raise ValueError(f"levels must be a sequence of level indices (ints, 0-based, finest first), got {levels!r}")
+    return indices
 
 
 def _span(values: Tensor) -> float:
@@ -152,15 +201,15 @@ def convergence_basin(
         template_levels: template pyramid, finest first, batch 1.
         reference_levels: reference pyramid, same geometry, batch 1.
         warp: the warp model in input-image pixels.
-        truth: ``(P,)`` or ``(1, P)`` ground-truth parameters (template -> reference, input-frame convention; use
-            ``warp.from_matrix`` for a pixel matrix).
+        truth: ``(P,)`` or ``(1, P)`` finite ground-truth parameters (template -> reference, input-frame
+            convention; use ``warp.from_matrix`` for a pixel matrix).
         axes: the two parameter indices offset; default ``(1, 0)``: pan then tilt for rotations.
         values: offsets per axis (see :func:`~kornia_lk.evaluation.grid_values`); ``None`` uses ``extent``, ``n``.
         extent: half-width of the symmetric offsets when ``values`` is ``None``.
         n: points per axis when ``values`` is ``None``.
-        iterations: iteration cap per level.
-        threshold: success threshold, in the units of ``warp.error`` (radians for rotations; for matrix warps
-            mean corner error in pixels of an image of ``image_size``).
+        iterations: iteration cap per level, an int >= 1.
+        threshold: success threshold, finite and > 0, in the units of ``warp.error`` (radians for rotations; for
+            matrix warps mean corner error in pixels of an image of ``image_size``).
         tol: solver step tolerance in level pixels (early stopping).
         levels: level indices (0-based, finest first) to run alone; default all, ``[]`` none.
         whole: also run the whole coarse-to-fine schedule.
@@ -173,6 +222,12 @@ def convergence_basin(
 
     Returns:
         :class:`ConvergenceBasin`.
+
+    Raises:
+        ValueError: a setting outside its rule (NaN or non-finite ``truth``, ``extent`` or ``threshold``,
+            ``iterations < 1``, ...); the message names the argument.
+        TypeError: a setting of the wrong type (a float ``iterations``, a warp that is not a
+            :class:`~kornia_lk.warps.Warp`, levels that are not :class:`~kornia_lk.pyramids.PyramidLevel`).
 
     Shape:
         - level features: ``(1, C_l, H_l, W_l)``.
@@ -187,15 +242,14 @@ def convergence_basin(
         (torch.Size([2, 3, 3]), True)
     """
     _check_pyramids(template_levels, reference_levels)
-    axes = _check_axes(warp, axes)
+    axes = _check_axes(_check_warp(warp), axes)
     num_levels = len(template_levels)
-    run_levels = list(range(num_levels)) if levels is None else [int(level) for level in levels]
+    run_levels = list(range(num_levels)) if levels is None else _level_indices(levels)
     if any(not 0 <= level < num_levels for level in run_levels):
         raise ValueError(f"levels must be indices in [0, {num_levels}), got {run_levels}")
-    if iterations < 1:
-        raise ValueError(f"iterations must be >= 1, got {iterations}")
-    if chunk_size is not None and chunk_size < 1:
-        raise ValueError(f"chunk_size must be None or >= 1, got {chunk_size}")
+    iterations, threshold, chunk_size, stall, stall_window, image_size = check_basin_settings(
+        iterations, threshold, chunk_size, stall, stall_window, image_size
+    )
     like = reference_levels[0].features
     warp = warp.to(device=like.device, dtype=like.dtype)
     truth = _center(warp, truth, like, "truth")
@@ -210,10 +264,6 @@ def convergence_basin(
     template_levels, reference_levels = detached(template_levels), detached(reference_levels)
 
     strides = [max(level.stride) for level in template_levels]
-    if stall is not None and not stall > 0:
-        raise ValueError(f"stall must be None or > 0, got {stall}")
-    if stall_window < 1:
-        raise ValueError(f"stall_window must be >= 1, got {stall_window}")
     reach = _reach(warp, starts, truth, image_size)
 
     def stall_options(stride: float) -> dict:

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, fields
+from numbers import Integral, Real
 
 import torch
 from torch import Tensor
@@ -14,6 +16,38 @@ from kornia_lk.solver.options import SolverOptions
 from kornia_lk.warps import Warp
 
 __all__ = ["CostLandscape", "axis_labels", "cost_landscape", "grid_values", "parameter_grid"]
+
+
+def _check_number(value: object, name: str, minimum: float | None = None, above: bool = False) -> float:
+    """A finite real number (not a bool) ``>= minimum`` (``> minimum`` with ``above``); ``TypeError`` or
+    ``ValueError`` naming ``name`` and the rule otherwise."""
+    rule = "a finite number" + ("" if minimum is None else f" {'>' if above else '>='} {minimum:g}")
+    if isinstance(value, bool) or not isinstance(value, Real):
+        raise TypeError(f"{name} must be {rule}, got {value!r} ({type(value).__name__})")
+    number = float(value)
+    ok = math.isfinite(number) and (minimum is None or (number > minimum if above else number >= minimum))
+    if not ok:
+        raise ValueError(f"{name} must be {rule}, got {value!r}")
+    return number
+
+
+def _check_count(value: object, name: str, minimum: int) -> int:
+    """An int (not a bool, not a float) ``>= minimum``; ``TypeError`` or ``ValueError`` naming ``name``."""
+    if isinstance(value, bool) or not isinstance(value, Integral):
+        raise TypeError(f"{name} must be an int >= {minimum}, got {value!r} ({type(value).__name__})")
+    if value < minimum:
+        raise ValueError(f"{name} must be an int >= {minimum}, got {value}")
+    return int(value)
+
+
+def _pair(value: object) -> tuple:
+    """The items of a sequence (or 1-D tensor), else ``value`` twice (one setting for both axes)."""
+    if isinstance(value, Tensor) and value.ndim == 0:
+        return (value.item(), value.item())
+    if isinstance(value, (Sequence, Tensor)) and not isinstance(value, str):
+        return tuple(v.item() if isinstance(v, Tensor) else v for v in value)
+    return (value, value)
+
 
 #: Names of the axis-angle components of :class:`~kornia_lk.warps.Rotation` for ``x_r ~ K R K^-1 x_t``: a rotation
 #: about the camera ``x`` axis moves the image vertically (tilt), one about ``y`` horizontally (pan).
@@ -71,20 +105,29 @@ def grid_values(
     """The two 1-D offset vectors of a grid.
 
     Args:
-        values: one ``(N,)`` tensor for both axes, a pair of them, or ``None`` to use ``extent`` and ``n``.
-        extent: half-width of the symmetric interval ``[-extent, extent]`` (one for both axes, or a pair).
-        n: number of points per axis (one, or a pair); odd counts put a point at 0.
+        values: one ``(N,)`` tensor for both axes, a pair of them, or ``None`` to use ``extent`` and ``n``; finite.
+        extent: half-width of the symmetric interval ``[-extent, extent]`` (one for both axes, or a pair), finite
+            and ``>= 0``.
+        n: number of points per axis (one int, or a pair), ``>= 1``; odd counts put a point at 0.
         like: tensor whose device and dtype the values take.
 
     Returns:
         ``(Na,)`` and ``(Nb,)`` offsets.
+
+    Raises:
+        ValueError: a NaN, infinite or negative ``extent``, ``n < 1``, or ``values`` that are not non-empty, finite
+            1-D tensors.
+        TypeError: ``extent`` or ``n`` of the wrong type (a string, a float count, a bool).
     """
     like = like if like is not None else torch.zeros(())
     if values is None:
-        extents = (float(extent),) * 2 if isinstance(extent, (int, float)) else tuple(float(e) for e in extent)
-        counts = (int(n), int(n)) if isinstance(n, int) else tuple(int(c) for c in n)
-        if len(extents) != 2 or len(counts) != 2 or min(counts) < 1 or min(extents) < 0:
-            raise ValueError(f"extent and n must be non-negative numbers or pairs, got {extent!r} and {n!r}")
+        extents, counts = _pair(extent), _pair(n)
+        if len(extents) != 2:
+            raise ValueError(f"extent must be a number or a pair of numbers, got {extent!r}")
+        if len(counts) != 2:
+            raise ValueError(f"n must be an int or a pair of ints, got {n!r}")
+        extents = tuple(_check_number(e, "extent", minimum=0.0) for e in extents)
+        counts = tuple(_check_count(c, "n", 1) for c in counts)
         pair = tuple(
             torch.linspace(-e, e, c) if c > 1 else torch.zeros(1) for e, c in zip(extents, counts, strict=True)
         )
@@ -94,6 +137,8 @@ def grid_values(
         pair = tuple(values)
     if len(pair) != 2 or any(not isinstance(v, Tensor) or v.ndim != 1 or v.numel() == 0 for v in pair):
         raise ValueError("values must be a non-empty 1-D tensor or a pair of them")
+    if not all(bool(torch.isfinite(v).all()) for v in pair):
+        raise ValueError("values must be finite offsets (no NaN or inf)")
     return tuple(v.to(device=like.device, dtype=like.dtype) for v in pair)  # type: ignore[return-value]
 
 
@@ -121,14 +166,30 @@ def parameter_grid(center: Tensor, axes: tuple[int, int], values: tuple[Tensor, 
     return params
 
 
+def _check_warp(warp: object) -> Warp:
+    if not isinstance(warp, Warp):
+        raise TypeError(f"warp must be a Warp (e.g. Rotation(K), Homography()), got {type(warp).__name__}")
+    return warp
+
+
 def _check_axes(warp: Warp, axes: Sequence[int]) -> tuple[int, int]:
+    rule = f"axes must be two distinct parameter indices in [0, {warp.num_params})"
+    if isinstance(axes, (str, bytes)) or not isinstance(axes, Sequence):
+        raise ValueError(f"{rule}, got {axes!r}")
+    if any(isinstance(a, bool) or not isinstance(a, Integral) for a in axes):
+        raise ValueError(f"{rule} (ints), got {tuple(axes)!r}")
     axes = tuple(int(a) for a in axes)
     if len(axes) != 2 or axes[0] == axes[1] or not all(0 <= a < warp.num_params for a in axes):
-        raise ValueError(f"axes must be two distinct parameter indices in [0, {warp.num_params}), got {axes}")
+        raise ValueError(f"{rule}, got {axes}")
     return axes  # type: ignore[return-value]
 
 
 def _check_pyramids(template_levels: Sequence[PyramidLevel], reference_levels: Sequence[PyramidLevel]) -> None:
+    for name, levels in (("template_levels", template_levels), ("reference_levels", reference_levels)):
+        if not isinstance(levels, Sequence) or not all(isinstance(level, PyramidLevel) for level in levels):
+            raise TypeError(
+                f"{name} must be a sequence of PyramidLevel (e.g. a pyramid's output), got {type(levels).__name__}"
+            )
     if len(template_levels) != len(reference_levels) or not template_levels:
         raise ValueError(
             f"template and reference pyramids must have the same, non-zero number of levels, got "
@@ -156,6 +217,8 @@ def _center(warp: Warp, center: Tensor | None, like: Tensor, name: str = "center
         raise ValueError(
             f"{name} must hold {warp.num_params} parameters for the {warp.name} warp, got {center.numel()}"
         )
+    if not bool(torch.isfinite(center).all()):
+        raise ValueError(f"{name} must be finite parameters, got {center.tolist()}")
     return center
 
 
@@ -224,9 +287,10 @@ def cost_landscape(
         (torch.Size([2, 5, 5]), [[2, 2], [2, 2]])
     """
     _check_pyramids(template_levels, reference_levels)
-    axes = _check_axes(warp, axes)
-    if chunk_size < 1:
-        raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
+    axes = _check_axes(_check_warp(warp), axes)
+    chunk_size = _check_count(chunk_size, "chunk_size", 1)
+    if options is not None and not isinstance(options, SolverOptions):
+        raise TypeError(f"options must be a SolverOptions or None, got {type(options).__name__}")
     like = reference_levels[0].features
     warp = warp.to(device=like.device, dtype=like.dtype)
     center = _center(warp, center, like)

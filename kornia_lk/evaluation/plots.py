@@ -3,6 +3,7 @@ a figure is drawn)."""
 
 from __future__ import annotations
 
+import io
 import math
 import os
 import sys
@@ -13,8 +14,9 @@ from typing import Any
 from kornia_lk.evaluation.basin import ConvergenceBasin
 from kornia_lk.evaluation.landscape import CostLandscape
 from kornia_lk.evaluation.report import level_group, study_methods
+from kornia_lk.io import write_atomic
 
-__all__ = ["METHOD_COLOURS", "plot_basin", "plot_basin_study", "plot_landscape"]
+__all__ = ["METHOD_COLOURS", "plot_basin", "plot_basin_study", "plot_landscape", "save_figure"]
 
 #: Bar colours per method: RGB red, SIFT green, CONV (VGG-16) blue, as in the paper.
 METHOD_COLOURS = {"rgb": "tab:red", "gray": "tab:orange", "sift": "tab:green", "vgg16": "tab:blue", "ecc": "tab:purple"}
@@ -186,7 +188,7 @@ def plot_basin_study(
     Args:
         document: a basin study document (``{"pairs": {"t->r": {method: record}}, "settings": ...}``); records of
             other tools in the same layout (e.g. an ECC benchmark's) may be merged into its pairs.
-        path: where to save the figure (PNG, PDF, ...); ``None`` only returns it.
+        path: where to save the figure (PNG, PDF, ...; atomically, :func:`save_figure`); ``None`` only returns it.
         methods: methods to draw, in order; default all found.
         title: figure title.
         labels: frame name -> label for the panel titles (e.g. the lighting of each frame).
@@ -220,5 +222,25 @@ def plot_basin_study(
         figure.suptitle(title, fontsize=10, x=0.02, ha="left")
     figure.tight_layout(rect=(0, 0, 1, 0.95))
     if path is not None:
-        figure.savefig(path, dpi=110)
+        save_figure(figure, path, dpi=110)
     return figure
+
+
+def save_figure(figure: Any, path: str | Path, **savefig_options: Any) -> None:
+    """Save a matplotlib figure atomically (:func:`kornia_lk.io.write_atomic`): it is drawn to memory in the format
+    of ``path``'s extension (PNG, PDF, SVG, ...), then written, so an interruption leaves the whole file or none.
+
+    Raises:
+        ValueError: matplotlib knows no format for the extension.
+        OSError: the file cannot be written.
+    """
+    path = Path(path)
+    kind = path.suffix.lower().lstrip(".")
+    if kind not in figure.canvas.get_supported_filetypes():
+        supported = ", ".join(sorted(figure.canvas.get_supported_filetypes()))
+        raise ValueError(
+            f"path {path}: unknown figure format {kind or '(no extension)'!r}; expected one of {supported}"
+        )
+    buffer = io.BytesIO()
+    figure.savefig(buffer, format=kind, **savefig_options)
+    write_atomic(path, buffer.getvalue())

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import inspect
 import math
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -12,8 +13,10 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from kornia_lk.evaluation.basin import ConvergenceBasin, convergence_basin
-from kornia_lk.io import write_json_atomic
+from kornia_lk.evaluation import basin as basin_module
+from kornia_lk.evaluation.basin import ConvergenceBasin, check_basin_settings, convergence_basin
+from kornia_lk.evaluation.landscape import _check_number, _check_warp, grid_values
+from kornia_lk.io import check_writable, write_json_atomic
 from kornia_lk.lk import LucasKanade
 from kornia_lk.pyramids import CroppedPyramid, make_pyramid
 from kornia_lk.warps import Warp
@@ -39,8 +42,7 @@ def blurred_pairs(frames: dict[str, Tensor], sigma: float) -> list[tuple[str, st
     ``2 ceil(3 sigma) + 1`` pixels) and return the pairs (frame, copy) and (copy, frame): the blur experiment."""
     from kornia.filters import gaussian_blur2d
 
-    if not sigma > 0:
-        raise ValueError(f"sigma must be > 0, got {sigma}")
+    sigma = _check_number(sigma, "sigma", minimum=0.0, above=True)
     size = 2 * math.ceil(3 * sigma) + 1
     pairs = []
     for name in list(frames):
@@ -85,6 +87,40 @@ def basin_record(basin: ConvergenceBasin) -> dict[str, Any]:
     return record
 
 
+def _check_frame(image: object, name: str) -> None:
+    """A study frame: a ``(1, C, H, W)`` float tensor with values in ``[0, 1]`` (up to ``1e-3``); errors name it."""
+    if not isinstance(image, Tensor) or image.ndim != 4 or image.shape[0] != 1 or min(image.shape) < 1:
+        shape = tuple(image.shape) if isinstance(image, Tensor) else type(image).__name__
+        raise ValueError(f"frames[{name!r}] must be a (1, C, H, W) image tensor, got {shape}")
+    if not image.is_floating_point():
+        raise ValueError(f"frames[{name!r}] must be a floating-point image in [0, 1], got {image.dtype}")
+    low, high = torch.aminmax(torch.nan_to_num(image.detach(), nan=0.5))
+    if float(low) < -1e-3 or float(high) > 1.0 + 1e-3:
+        raise ValueError(f"frames[{name!r}] values must lie in [0, 1], got [{float(low):.3g}, {float(high):.3g}]")
+
+
+def _check_basin_options(options: Mapping[str, Any]) -> None:
+    """The grid and scalar settings among ``options``, checked as :func:`convergence_basin` will check them (with
+    its defaults), before any features are computed."""
+    defaults = inspect.signature(basin_module.convergence_basin).parameters
+    names = ("iterations", "threshold", "chunk_size", "stall", "stall_window", "image_size")
+    check_basin_settings(*(options.get(name, defaults[name].default) for name in names))
+    grid_values(*(options.get(name, defaults[name].default) for name in ("values", "extent", "n")))
+
+
+def _output_folder(out: str | Path) -> Path:
+    """The study's folder, created, after checking that ``basins.json`` can be written there (before any work)."""
+    out = Path(out)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        check_writable(out / "basins.json")
+    except FileExistsError:
+        raise NotADirectoryError(f"out {out}: exists and is not a folder") from None
+    except OSError as error:
+        raise type(error)(f"out {out}: cannot write the study there: {error.strerror or error}") from None
+    return out
+
+
 def basin_study(
     frames: Mapping[str, Tensor],
     pyramids: Mapping[str, Callable[[Tensor], Sequence]],
@@ -109,7 +145,7 @@ def basin_study(
         pyramids: method name -> pyramid module.
         warp: the warp model (e.g. :class:`~kornia_lk.warps.Rotation`).
         truth: ``(P,)`` ground-truth parameters of every pair (identity for a static camera).
-        out: output folder (created).
+        out: output folder (created; checked writable before any work).
         progress: called with a label before each pair and method.
         pairs: ``(template, reference)`` names; default every ordered pair, a frame with itself included (its basin
             is the control: only the warp differs).
@@ -120,18 +156,31 @@ def basin_study(
 
     Returns:
         ``{"pairs": {"template->reference": {method: basin_record}}, "settings": ..., "timing": ...}``.
+
+    Raises:
+        ValueError: frames that are not ``(1, C, H, W)`` float images in ``[0, 1]`` of one size, unknown pair
+            names, a bad basin option (see :func:`~kornia_lk.evaluation.convergence_basin`).
+        OSError: ``out`` cannot be created or written in (``PermissionError``, ``NotADirectoryError``), raised before
+            any basin runs.
     """
+    if not isinstance(frames, Mapping):
+        raise TypeError(f"frames must be a mapping of name -> (1, 3, H, W) image, got {type(frames).__name__}")
     if len(frames) < 1 or (pairs is None and len(frames) < 2):
         raise ValueError(f"frames must hold at least two images, got {len(frames)}")
+    for name, image in frames.items():
+        _check_frame(image, name)
+    if not isinstance(pyramids, Mapping) or not all(callable(p) for p in pyramids.values()):
+        raise ValueError("pyramids must be a mapping of method name -> pyramid module")
+    _check_warp(warp)
     pairs = list(product(frames, repeat=2)) if pairs is None else [tuple(pair) for pair in pairs]
     missing = sorted({name for pair in pairs for name in pair} - set(frames))
-    if missing or not pairs:
-        raise ValueError(f"pairs must name frames of `frames`; unknown: {missing or 'no pairs given'}")
+    if missing or not pairs or any(len(pair) != 2 for pair in pairs):
+        raise ValueError(f"pairs must be (template, reference) names of `frames`; unknown: {missing or 'no pairs'}")
     sizes = sorted({tuple(image.shape[-2:]) for image in frames.values()})
     if len(sizes) != 1:
         raise ValueError(f"frames must all be of one size, got (height, width) {sizes}")
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    _check_basin_options(basin_options)
+    out = _output_folder(out)
     settings = {
         key: (value if isinstance(value, (int, float, str)) or value is None else str(value))
         for key, value in {**basin_options, **(settings or {})}.items()
