@@ -3,8 +3,9 @@
 Each subcommand is one module of this package with ``add_parser(subparsers)`` and ``run(args) -> int``
 (:mod:`~kornia_lk.cli.align`, :mod:`~kornia_lk.cli.basin`, :mod:`~kornia_lk.cli.mosaic`); what they share is in
 :mod:`~kornia_lk.cli.common`. User errors (missing or unreadable files, bad option values, images of different
-sizes, an unavailable device) print a single line ``kornia-lk: error: ...`` to stderr and exit with status 2.
-Nothing in the library imports this package.
+sizes, an unavailable device, an output that is one of the inputs, weights that cannot be had) print a single line
+``kornia-lk: error: ...`` to stderr and exit with status 2; Ctrl-C exits with 130. Nothing in the library imports
+this package.
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ import sys
 from kornia_lk import __version__
 from kornia_lk.cli import align, basin, mosaic
 from kornia_lk.cli.common import EXIT_USAGE, PROG, CliError, Parser
+from kornia_lk.weights import WeightsUnavailableError
 
 __all__ = ["CliError", "build_parser", "main"]
 
@@ -55,8 +57,15 @@ def main(argv: list[str] | None = None) -> int:
         return done.code if isinstance(done.code, int) else 0
     try:
         return args.handler(args)
-    except (CliError, FileNotFoundError, ValueError) as error:
+    except (CliError, ValueError, WeightsUnavailableError) as error:
         return _error(str(error))
+    except OSError as error:  # a file system error no check could foresee (a full disk, a vanished folder)
+        if error.filename is not None and error.strerror:
+            return _error(f"{error.filename}: {error.strerror}")
+        return _error(str(error))
+    except KeyboardInterrupt:  # the commands report what they kept; this is the fallback outside their loops
+        print(f"{PROG}: interrupted", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

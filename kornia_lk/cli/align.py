@@ -16,6 +16,7 @@ from kornia_lk.cli.common import (
     add_command,
     add_intrinsics_options,
     check_device,
+    check_distinct,
     check_writable,
     device_option,
     finite_or_none,
@@ -25,7 +26,9 @@ from kornia_lk.cli.common import (
     positive_float,
     read_image,
     read_matrix,
+    summary_stream,
     synchronize,
+    weights_file,
     write_json,
 )
 from kornia_lk.cli.features import add_feature_options, make_pyramid
@@ -79,7 +82,11 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         type=positive_float,
         help="initial Levenberg-Marquardt lambda (default: plain Gauss-Newton)",
     )
-    parser.add_argument("--json", metavar="FILE", help="also write the result as JSON to FILE")
+    parser.add_argument(
+        "--json",
+        metavar="FILE",
+        help="also write the result as JSON to FILE ('-': to standard output, the summary then going to stderr)",
+    )
     parser.add_argument("--device", type=device_option, default="cpu", help="'cpu', 'cuda' or 'cuda:N'")
     parser.set_defaults(handler=run)
 
@@ -172,8 +179,11 @@ def run(args: argparse.Namespace) -> int:
     Raises:
         CliError, FileNotFoundError, ValueError: user errors, reported by :func:`kornia_lk.cli.main`.
     """
-    device = check_device(args.device)
+    inputs = [("TEMPLATE", args.template), ("REFERENCE", args.reference), ("--init", args.init)]
+    inputs += [("--K", args.intrinsics), ("--weights", weights_file(args.weights))]
+    check_distinct(inputs, [("--json", args.json)])
     check_writable(args.json, "--json")
+    device = check_device(args.device)
     template = read_image(args.template, "TEMPLATE")
     reference = read_image(args.reference, "REFERENCE")
     if template.shape[-2:] != reference.shape[-2:]:
@@ -211,6 +221,6 @@ def run(args: argparse.Namespace) -> int:
     seconds = time.perf_counter() - start
 
     report = _report(result, seconds, K)
-    print(_summary(args, report, height, width))
+    print(_summary(args, report, height, width), file=summary_stream(args.json))
     write_json(args.json, report, "--json")
     return 0

@@ -1,8 +1,16 @@
-"""``kornia-lk basin FRAMES... --out DIR``: convergence basins of every ordered frame pair, per pyramid and level."""
+"""``kornia-lk basin FRAMES... --out DIR``: convergence basins of every ordered frame pair, per pyramid and level.
+
+``DIR/basins.json`` is rewritten atomically after every pair and ``DIR/basins.png`` is drawn at the end, written
+atomically too; before any work the folder is checked writable and neither file may be one of the frames. An
+interruption (Ctrl-C, exit status 130) says what ``basins.json`` then holds, and leaves a complete ``basins.png``
+or none.
+"""
 
 from __future__ import annotations
 
 import argparse
+import json
+import os
 import sys
 from pathlib import Path
 from typing import Any
@@ -13,11 +21,14 @@ from torch import Tensor
 from kornia_lk.cli.common import (
     CliError,
     add_command,
+    check_distinct,
+    check_output_folder,
     field_of_view,
     int_at_least,
     max_size,
     positive_float,
     read_image,
+    weights_file,
 )
 from kornia_lk.pyramids import PYRAMID_NAMES
 from kornia_lk.pyramids.resize import fit_size, resize_images
@@ -123,12 +134,33 @@ def _pairs(frames: dict[str, Tensor], args: argparse.Namespace) -> list[tuple[st
 
 
 def _save_figures(document: dict[str, Any], out: Path) -> None:
-    """The study's figure: per pair, per level, one bar per method."""
+    """The study's figure: per pair, per level, one bar per method (written atomically: whole or not at all)."""
     import matplotlib.pyplot as plt
 
     from kornia_lk.evaluation import plot_basin_study
 
     plt.close(plot_basin_study(document, out / "basins.png"))
+
+
+def _stamp(path: Path) -> tuple[int, int] | None:
+    """``(inode, mtime_ns)`` of a file, ``None`` when absent: an atomic rewrite changes the inode."""
+    try:
+        stat = os.stat(path)
+    except OSError:
+        return None
+    return stat.st_ino, stat.st_mtime_ns
+
+
+def _held(path: Path, before: tuple[int, int] | None) -> str:
+    """What ``path`` (``basins.json``) holds after an interruption, given its :func:`_stamp` before the run."""
+    if _stamp(path) == before:
+        was = "left as it was" if before is not None else "not created"
+        return f"no pair finished, nothing was written ({path} {was})"
+    try:
+        count = sum(len(methods) for methods in json.loads(path.read_text())["pairs"].values())
+    except (OSError, ValueError, KeyError, AttributeError):
+        return f"{path} holds the pairs finished so far"
+    return f"{path} holds the {count} basin{'' if count == 1 else 's'} finished (one per pair and pyramid)"
 
 
 def _table(document: dict[str, Any]) -> str:
@@ -145,7 +177,8 @@ def run(args: argparse.Namespace) -> int:
     """The ``basin`` subcommand: a basin study over every ordered pair of frames.
 
     Returns:
-        Exit status: 0, or 130 when interrupted (Ctrl-C), ``DIR/basins.json`` then holding the pairs finished.
+        Exit status: 0, or 130 when interrupted (Ctrl-C): ``DIR/basins.json`` then holds the pairs finished (the
+        message says how many, or that nothing was written), ``DIR/basins.png`` is whole or not written.
     """
     from tqdm import tqdm
 
@@ -157,17 +190,20 @@ def run(args: argparse.Namespace) -> int:
     unknown = [name for name in names if name not in PYRAMID_NAMES]
     if not names or unknown:
         raise CliError(f"--pyramids {args.pyramids}: expected a comma-separated subset of {', '.join(PYRAMID_NAMES)}")
+    out = Path(args.out)
+    check_output_folder(args.out, "--out")
+    inputs = [("FRAMES", path) for path in args.frames] + [("--weights", weights_file(args.weights))]
+    check_distinct(inputs, [("--out", str(out / "basins.json")), ("--out", str(out / "basins.png"))])
     weights = None if args.weights == "none" else args.weights
     frames = _frames(args)
     height, width = next(iter(frames.values())).shape[-2:]
     pairs = _pairs(frames, args)
-    out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise CliError(f"--out {args.out}: exists and is not a directory")
     warp = Rotation(intrinsics_from_fov(args.fov, height, width))
     pyramids = study_pyramids(names, weights, crop=args.crop)
     total = len(pyramids) * len(pairs)
     bar = tqdm(total=total, desc="basins", unit="pair")
+    record = out / "basins.json"
+    before = _stamp(record)
 
     started = [0]
 
@@ -194,11 +230,22 @@ def run(args: argparse.Namespace) -> int:
         )
     except KeyboardInterrupt:
         bar.close()
-        print(f"interrupted: {out / 'basins.json'} holds the pairs finished so far", file=sys.stderr)
+        print(f"interrupted: {_held(record, before)}", file=sys.stderr)
         return 130
+    except OSError as error:
+        bar.close()
+        raise CliError(f"--out {args.out}: cannot write: {error.strerror or error}") from None
     bar.n = total
     bar.close()
-    _save_figures(document, out)
+    try:
+        _save_figures(document, out)
+    except KeyboardInterrupt:
+        print(
+            f"interrupted while plotting: {record} holds every pair; {out / 'basins.png'} not written", file=sys.stderr
+        )
+        return 130
+    except OSError as error:
+        raise CliError(f"--out {args.out}: cannot write basins.png: {error.strerror or error}") from None
     print(_table(document))
-    print(f"wrote {out / 'basins.json'}")
+    print(f"wrote {record} and {out / 'basins.png'}")
     return 0

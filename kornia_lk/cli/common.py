@@ -4,33 +4,47 @@ A user error (a missing or unreadable file, a bad option value, an unavailable d
 written) is a :class:`CliError`; :func:`kornia_lk.cli.main` prints it as one line ``kornia-lk: error: ...`` on
 stderr and exits with :data:`EXIT_USAGE`. The parser's own errors raise it too (:class:`Parser`), so a bad option
 value reads the same as a bad file.
+
+Outputs are checked before any work: :func:`check_distinct` refuses an output that is one of the inputs (paths
+compared with symbolic links, ``./`` and relative parts resolved, hard links by :func:`os.path.samefile`) or another
+output of the same run, and :func:`check_writable` creates and removes a file where each output will be written.
+A JSON output given as :data:`STDOUT` (``-``) is written to standard output (:func:`write_json`), the command's
+summary then going to standard error.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import math
+import os
+import sys
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
+from itertools import combinations
 from pathlib import Path
 from typing import Any, NoReturn
 
 import torch
 from torch import Tensor
 
+from kornia_lk import io as kio
 from kornia_lk.io import load_image, load_matrix, write_json_atomic
-from kornia_lk.warps import intrinsics_from_fov, scale_intrinsics
+from kornia_lk.warps import check_intrinsics, intrinsics_from_fov, scale_intrinsics
 
 __all__ = [
     "EXIT_USAGE",
     "PROG",
+    "STDOUT",
     "CliError",
     "HelpFormatter",
     "Parser",
     "add_command",
     "add_intrinsics_options",
     "check_device",
+    "check_distinct",
     "check_image_output",
+    "check_output_folder",
     "check_writable",
     "device_option",
     "field_of_view",
@@ -43,7 +57,9 @@ __all__ = [
     "positive_float",
     "read_image",
     "read_matrix",
+    "summary_stream",
     "synchronize",
+    "weights_file",
     "write_json",
 ]
 
@@ -51,6 +67,9 @@ PROG = "kornia-lk"
 
 #: Exit status of every user error (the one argparse uses).
 EXIT_USAGE = 2
+
+#: The file name of standard output for a JSON output (``--json -``).
+STDOUT = "-"
 
 
 class CliError(Exception):
@@ -184,16 +203,10 @@ def read_image(path: str, what: str) -> Tensor:
 
 def image_size(path: str, what: str) -> tuple[int, int]:
     """``(height, width)`` of an image file from its header (no decoding), errors prefixed by ``what``."""
-    from PIL import Image, UnidentifiedImageError
-
-    if not Path(path).is_file():
-        raise CliError(f"{what}: image file not found: {path}")
     try:
-        with Image.open(path) as image:
-            width, height = image.size
-    except (UnidentifiedImageError, OSError) as error:
-        raise CliError(f"{what}: cannot read image {path}: {error}") from None
-    return height, width
+        return kio.image_size(path)
+    except (FileNotFoundError, ValueError) as error:
+        raise CliError(f"{what}: {error}") from None
 
 
 def add_intrinsics_options(parser: argparse.ArgumentParser, required: bool, applies_to: str) -> None:
@@ -220,22 +233,18 @@ def add_intrinsics_options(parser: argparse.ArgumentParser, required: bool, appl
 def intrinsics(args: argparse.Namespace, size_in: tuple[int, int], size: tuple[int, int] | None = None) -> Tensor:
     """``K`` ``(3, 3)`` float64 in the pixels of images of ``size`` (default ``size_in``) from ``--K`` or ``--fov``.
 
-    ``--K FILE`` (``args.intrinsics``) holds a 3x3 matrix in the pixels of the input images (``size_in``): its last
-    row must be ``0 0 1`` and its focal lengths ``K[0, 0]``, ``K[1, 1]`` positive; it is scaled to ``size``.
+    ``--K FILE`` (``args.intrinsics``) holds a 3x3 matrix in the pixels of the input images (``size_in``) that
+    passes :func:`~kornia_lk.warps.check_intrinsics` (the rules of ``Rotation(K)``: finite, positive focal lengths
+    ``K[0, 0]``, ``K[1, 1]``, last row ``0 0 1``, invertible); it is scaled to ``size``.
     ``--fov DEG`` (``args.fov``) gives square pixels and the principal point at the centre of ``size``.
     """
     size = size_in if size is None else size
     if args.intrinsics is not None:
         K = read_matrix(args.intrinsics, ((3, 3),), "--K")
-        if not torch.allclose(K[2], K.new_tensor([0.0, 0.0, 1.0]), atol=1e-9):
-            raise CliError(f"--K {args.intrinsics}: the last row of an intrinsics matrix must be 0 0 1")
-        if abs(float(torch.det(K))) < 1e-12:
-            raise CliError(f"--K {args.intrinsics}: the intrinsics matrix is singular")
-        if float(K[0, 0]) <= 0 or float(K[1, 1]) <= 0:
-            raise CliError(
-                f"--K {args.intrinsics}: expected positive focal lengths K[0, 0] and K[1, 1], got "
-                f"{float(K[0, 0]):g} and {float(K[1, 1]):g}"
-            )
+        try:
+            check_intrinsics(K, "the intrinsics matrix")
+        except ValueError as error:
+            raise CliError(f"--K {args.intrinsics}: {error}") from None
         return K if tuple(size) == tuple(size_in) else scale_intrinsics(K, size_in, size)
     if args.fov is not None:
         return intrinsics_from_fov(args.fov, *size, dtype=torch.float64)
@@ -259,30 +268,104 @@ def synchronize(device: torch.device) -> None:
 
 
 # -- outputs --------------------------------------------------------------------------------------------------------
+def _same_file(a: str, b: str) -> bool:
+    """Whether two paths name one file: equal once symbolic links, ``.`` and ``..`` are resolved against the current
+    folder, or the same file on disk (hard links, case-insensitive file systems) where both exist."""
+    if os.path.realpath(a) == os.path.realpath(b):
+        return True
+    try:
+        return os.path.samefile(a, b)
+    except (OSError, ValueError):
+        return False
+
+
+def check_distinct(inputs: Sequence[tuple[str, str | None]], outputs: Sequence[tuple[str, str | None]]) -> None:
+    """Refuse, before any work, an output that is one of the inputs or another output of the same run.
+
+    Args:
+        inputs: ``(option, path)`` of every file the command reads (``None`` paths are skipped).
+        outputs: ``(option, path)`` of every file it writes (``None`` and :data:`STDOUT` are skipped).
+
+    Raises:
+        CliError: naming the output's option, its path and the input or output it coincides with.
+    """
+    written = [(option, path) for option, path in outputs if path is not None and path != STDOUT]
+    for option, path in written:
+        for source, read in inputs:
+            if read is not None and _same_file(path, read):
+                same = "" if read == path else f" ({read})"
+                raise CliError(
+                    f"{option} {path}: is the input {source}{same}; refusing to overwrite an input, give another file"
+                )
+    for (first, one), (second, other) in combinations(written, 2):
+        if _same_file(one, other):
+            raise CliError(f"{second} {other}: is the same file as {first} {one}; give each output its own file")
+
+
+def weights_file(weights: str | None) -> str | None:
+    """The file a ``--weights`` value reads, ``None`` for the named weights (``hed``, ``imagenet``, ``none``)."""
+    return None if weights is None or weights in ("hed", "imagenet", "none") else weights
+
+
 def check_writable(path: str | None, option: str) -> None:
-    """Refuse an output ``path`` that is a directory or lies in a missing one (before any long work)."""
-    if path is None:
+    """Refuse, before any long work, an output ``path`` that cannot be written: a folder, a missing folder, a folder
+    where no file can be created (:func:`kornia_lk.io.check_writable`); ``None`` and :data:`STDOUT` pass."""
+    if path is None or path == STDOUT:
         return
-    target = Path(path)
-    if target.is_dir():
-        raise CliError(f"{option} {path}: is a directory")
-    if not target.parent.is_dir():
-        raise CliError(f"{option} {path}: directory {target.parent} does not exist")
+    try:
+        kio.check_writable(path)
+    except IsADirectoryError:
+        raise CliError(f"{option} {path}: is a directory") from None
+    except FileNotFoundError:
+        raise CliError(f"{option} {path}: directory {Path(path).parent} does not exist") from None
+    except OSError as error:
+        raise CliError(f"{option} {path}: cannot write: {error}") from None
+
+
+def check_output_folder(path: str, option: str) -> None:
+    """Refuse, before any long work, an output folder that is a file, lies under a file, or cannot be written in
+    (it or, when it does not exist yet, the folder it will be created in)."""
+    if path == STDOUT:
+        raise CliError(f"{option} {path}: expected a folder (the command writes several files), not standard output")
+    folder = Path(path)
+    existing = folder
+    while not existing.exists() and existing != existing.parent:
+        existing = existing.parent
+    if not existing.is_dir():
+        where = "is" if existing == folder else f"lies under {existing}, which is"
+        raise CliError(f"{option} {path}: {where} a file, not a directory")
+    try:
+        kio.check_writable(existing / ".kornia-lk-probe")
+    except OSError as error:
+        raise CliError(f"{option} {path}: cannot write: {error}") from None
 
 
 def check_image_output(path: str, option: str) -> None:
     """:func:`check_writable`, and an image extension Pillow knows."""
     from PIL import Image
 
+    if path == STDOUT:
+        raise CliError(f"{option} {path}: an image cannot go to standard output; give an image file (.png, .jpg)")
     check_writable(path, option)
     suffix = Path(path).suffix.lower()
     if suffix not in Image.registered_extensions():
         raise CliError(f"{option} {path}: unknown image extension {suffix or '(none)'!r}; use .png or .jpg")
 
 
+def summary_stream(*outputs: str | None) -> Any:
+    """Where a command prints its summary: standard error when one of its JSON ``outputs`` is :data:`STDOUT`,
+    else standard output."""
+    return sys.stderr if STDOUT in outputs else sys.stdout
+
+
 def write_json(path: str | None, document: Any, option: str) -> None:
-    """Write ``document`` as JSON to ``path`` atomically (nothing when ``path`` is ``None``)."""
+    """Write ``document`` as JSON to ``path`` atomically, or to standard output for :data:`STDOUT` (nothing when
+    ``path`` is ``None``)."""
     if path is None:
+        return
+    if path == STDOUT:
+        sys.stdout.write(json.dumps(document, indent=1) + "\n")
+        sys.stdout.flush()
         return
     try:
         write_json_atomic(path, document)

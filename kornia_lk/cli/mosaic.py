@@ -2,7 +2,10 @@
 
 The frames are read in order and tracked with :class:`~kornia_lk.mosaic.RotationTracker` against its keyframe map;
 the tracked frames are rendered onto an equirectangular panorama with :func:`~kornia_lk.mosaic.render_panorama`
-and written as an image; ``--poses`` writes the per-frame rotations as JSON. Both are written atomically.
+and written as an image; ``--poses`` writes the per-frame rotations as JSON (``-``: to standard output). Both are
+written atomically, after checks that run before any frame is tracked: no output is one of the inputs or the other
+output, and both can be written. Panoramas are bounded: ``--pano-width`` at most :data:`MAX_PANORAMA_WIDTH`, and at
+most :data:`MAX_PANORAMA_PIXELS` pixels in all.
 """
 
 from __future__ import annotations
@@ -19,10 +22,12 @@ import torch
 from torch import Tensor
 
 from kornia_lk.cli.common import (
+    STDOUT,
     CliError,
     add_command,
     add_intrinsics_options,
     check_device,
+    check_distinct,
     check_image_output,
     check_writable,
     device_option,
@@ -33,7 +38,9 @@ from kornia_lk.cli.common import (
     intrinsics,
     max_size,
     read_image,
+    summary_stream,
     synchronize,
+    weights_file,
     write_json,
 )
 from kornia_lk.cli.features import add_feature_options, make_pyramid
@@ -44,7 +51,21 @@ from kornia_lk.mosaic.tracker import TRACKER_VGG16_LEVELS
 from kornia_lk.pyramids.resize import fit_size, resize_images
 from kornia_lk.solver import Status
 
-__all__ = ["add_parser", "run"]
+__all__ = ["MAX_PANORAMA_PIXELS", "MAX_PANORAMA_WIDTH", "add_parser", "run"]
+
+#: Largest panorama the command composites: compositing takes about 150 bytes a pixel (rays, sums, weights and the
+#: projected frames), so about 5 GB at this size (8192 x 4096 pixels).
+MAX_PANORAMA_PIXELS = 1 << 25
+
+#: Largest ``--pano-width`` (every image format's side limit is above it; JPEG's is 65535).
+MAX_PANORAMA_WIDTH = 32768
+
+
+def _pano_width(text: str) -> int:
+    value = int_at_least(16)(text)
+    if value > MAX_PANORAMA_WIDTH:
+        raise argparse.ArgumentTypeError(f"must be at most {MAX_PANORAMA_WIDTH} pixels, got {value}")
+    return value
 
 
 def _tracker_defaults() -> dict[str, Any]:
@@ -98,10 +119,10 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--pano-width",
         metavar="N",
-        type=int_at_least(16),
+        type=_pano_width,
         default=None,
-        help="panorama width in pixels; the height follows at the same angular resolution (default: about the "
-        "frames' resolution)",
+        help=f"panorama width in pixels, 16 to {MAX_PANORAMA_WIDTH}; the height follows at the same angular "
+        f"resolution, the panorama at most {MAX_PANORAMA_PIXELS} pixels (default: about the frames' resolution)",
     )
     parser.add_argument(
         "--keyframes-only",
@@ -109,7 +130,12 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         help="composite the keyframes only, not every tracked frame (less ghosting, less coverage)",
     )
     parser.add_argument("--out", metavar="FILE", required=True, help="panorama image file (.png, .jpg, ...)")
-    parser.add_argument("--poses", metavar="FILE", help="also write the per-frame rotations as JSON to FILE")
+    parser.add_argument(
+        "--poses",
+        metavar="FILE",
+        help="also write the per-frame rotations as JSON to FILE ('-': to standard output, the summary then going to "
+        "stderr)",
+    )
     parser.add_argument("--device", type=device_option, default="cpu", help="'cpu', 'cuda' or 'cuda:N'")
     parser.set_defaults(handler=run)
 
@@ -225,9 +251,22 @@ def _document(args: argparse.Namespace, K: Tensor, size_in: tuple[int, int], siz
 
 # -- panorama -------------------------------------------------------------------------------------------------------
 def _panorama_size(width: int, rotations: Tensor, K: Tensor, size: tuple[int, int]) -> tuple[int, int]:
-    """``(height, width)`` of a panorama ``width`` pixels wide at the aspect of the frames' angular extent."""
+    """``(height, width)`` of a panorama ``width`` pixels wide at the aspect of the frames' angular extent; a user
+    error when that is more than :data:`MAX_PANORAMA_PIXELS` pixels."""
     lon0, lon1, lat0, lat1 = footprint_extent(rotations, K, size)
-    height = max(2, round(width * (lat1 - lat0) / max(lon1 - lon0, 1e-9)))
+    aspect = float(lat1 - lat0) / max(float(lon1 - lon0), 1e-9)
+    height = max(2, round(width * aspect))
+    if height * width > MAX_PANORAMA_PIXELS:
+        widest = math.isqrt(int(MAX_PANORAMA_PIXELS / max(aspect, 1e-9)))
+        advice = (
+            f"give a --pano-width of at most {widest}"
+            if widest >= 16
+            else f"the frames' footprint is too narrow for any width (height/width {aspect:.3g})"
+        )
+        raise CliError(
+            f"--pano-width {width}: the panorama would be {width}x{height} pixels, more than the "
+            f"{MAX_PANORAMA_PIXELS} this command composites (about 150 bytes a pixel); {advice}"
+        )
     return height, width
 
 
@@ -271,6 +310,17 @@ def _summary(document: dict, run: _Run, panorama: Any, out: str) -> str:
 
 
 # -- the subcommand -------------------------------------------------------------------------------------------------
+def _kept(args: argparse.Namespace, run: _Run) -> str:
+    """What an interrupted run kept of the poses."""
+    count = len(run.records)
+    frames = f"{count} frame{'' if count == 1 else 's'} tracked"
+    if args.poses is None:
+        return "no poses written"
+    if args.poses == STDOUT:
+        return f"the poses of the {frames} went to standard output"
+    return f"{args.poses} holds the poses of the {frames}"
+
+
 def run(args: argparse.Namespace) -> int:
     """The ``mosaic`` subcommand: track every frame, write the panorama and (``--poses``) the rotations.
 
@@ -283,27 +333,32 @@ def run(args: argparse.Namespace) -> int:
     Raises:
         CliError, FileNotFoundError, ValueError: user errors, reported by :func:`kornia_lk.cli.main`.
     """
-    check_device(args.device)
+    inputs = [("FRAMES", path) for path in args.frames]
+    inputs += [("--K", args.intrinsics), ("--weights", weights_file(args.weights))]
+    check_distinct(inputs, [("--out", args.out), ("--poses", args.poses)])
     check_image_output(args.out, "--out")
     check_writable(args.poses, "--poses")
+    check_device(args.device)
     size_in = _check_frames(args.frames)
     size = fit_size(*size_in, args.max_size)
     K = intrinsics(args, size_in, size)
     tracker = _make_tracker(args, K, args.device)
+    summary = summary_stream(args.poses)
 
     run_ = _Run()
-    kept = f"{args.poses} holds the frames tracked" if args.poses else "no poses written"
     try:
         _track(args, tracker, size, run_)
     except KeyboardInterrupt:
         write_json(args.poses, _document(args, K, size_in, size, run_), "--poses")
         print(
-            f"interrupted after {len(run_.records)} of {len(args.frames)} frames: {kept}; no panorama written",
+            f"interrupted after {len(run_.records)} of {len(args.frames)} frames: {_kept(args, run_)}; no panorama "
+            "written",
             file=sys.stderr,
         )
         return 130
     document = _document(args, K, size_in, size, run_)
-    write_json(args.poses, document, "--poses")
+    if args.poses != STDOUT:  # kept whatever happens to the panorama; standard output gets the final document once
+        write_json(args.poses, document, "--poses")
     try:
         panorama = _panorama(args, tracker, K, run_)
         if panorama is not None:
@@ -312,13 +367,21 @@ def run(args: argparse.Namespace) -> int:
             except OSError as error:
                 raise CliError(f"--out {args.out}: cannot write: {error.strerror or error}") from None
     except KeyboardInterrupt:
-        print(f"interrupted while compositing: {kept}; no panorama written", file=sys.stderr)
+        if args.poses == STDOUT:
+            write_json(args.poses, document, "--poses")
+        print(f"interrupted while compositing: {_kept(args, run_)}; no panorama written", file=sys.stderr)
         return 130
+    except CliError:
+        if args.poses == STDOUT:
+            write_json(args.poses, document, "--poses")
+        raise
     if panorama is not None:
         extent = [float(value) for value in panorama.extent]
         document["panorama"] = {"file": args.out, "size": list(panorama.size), "extent": extent}
         write_json(args.poses, document, "--poses")
-    print(_summary(document, run_, panorama, args.out))
-    if args.poses is not None:
-        print(f"poses: {args.poses}")
+    elif args.poses == STDOUT:
+        write_json(args.poses, document, "--poses")
+    print(_summary(document, run_, panorama, args.out), file=summary)
+    if args.poses is not None and args.poses != STDOUT:
+        print(f"poses: {args.poses}", file=summary)
     return 0
