@@ -108,9 +108,11 @@ def _initial_warp(args: argparse.Namespace, K: Tensor | None) -> Tensor | None:
         return None
     if args.warp != "rotation":
         matrix = read_matrix(args.init, ((3, 3),), "--init")
-        determinant, size = abs(float(torch.det(matrix))), float(matrix.abs().max())
-        if determinant == 0.0 or determinant < 1e-12 * size**3:
-            raise CliError(f"--init {args.init}: the matrix is singular")
+        # Singular as the Python API judges it: the determinant once the matrix is divided by its largest unitless
+        # entry (the linear part and M[2, 2]; translations carry pixels), so a far translation is a warp.
+        unitless = torch.cat([matrix[:2, :2].flatten(), matrix[2, 2:]]).abs().max()
+        if float(unitless) == 0.0 or abs(float(torch.det(matrix / unitless))) < 1e-12:
+            raise CliError(f"--init {args.init}: the matrix is singular (not an invertible warp)")
         if args.warp == "homography" and abs(float(matrix[2, 2])) < 1e-12:
             raise CliError(f"--init {args.init}: a homography needs a non-zero bottom-right entry")
         return matrix[None]
