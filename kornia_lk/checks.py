@@ -2,14 +2,84 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
+from numbers import Integral, Real
+from typing import TYPE_CHECKING
 
 import torch
 from torch import Tensor
 
-from kornia_lk.pyramids import PyramidLevel
+if TYPE_CHECKING:
+    from kornia_lk.pyramids import PyramidLevel
 
-__all__ = ["channel_subsets", "check_images", "check_level_pair", "check_pair", "check_unit_range"]
+__all__ = [
+    "channel_subsets",
+    "check_count",
+    "check_images",
+    "check_init_matrices",
+    "check_level_pair",
+    "check_number",
+    "check_pair",
+    "check_unit_range",
+]
+
+
+def check_number(
+    value: object,
+    name: str,
+    *,
+    minimum: float | None = None,
+    maximum: float | None = None,
+    above: bool = False,
+    below: bool = False,
+    finite: bool = True,
+) -> float:
+    """A real number (not a bool), finite unless ``finite=False``, in ``[minimum, maximum]`` (open ends with
+    ``above`` / ``below``); a ``TypeError`` or ``ValueError`` naming ``name`` otherwise.
+
+    Example:
+        >>> check_number(0.5, "tol", minimum=0.0)
+        0.5
+        >>> check_number(float("inf"), "tol", minimum=0.0)
+        Traceback (most recent call last):
+        ...
+        ValueError: tol must be a finite number >= 0, got inf
+    """
+    rule = "a finite number" if finite else "a number"
+    if minimum is not None:
+        rule += f" {'>' if above else '>='} {minimum:g}"
+    if maximum is not None:
+        rule += f"{' and' if minimum is not None else ''} {'<' if below else '<='} {maximum:g}"
+    if isinstance(value, bool) or not isinstance(value, Real):
+        raise TypeError(f"{name} must be {rule}, got {value!r} ({type(value).__name__})")
+    number = float(value)
+    ok = not math.isnan(number) and (not finite or math.isfinite(number))
+    if ok and minimum is not None:
+        ok = number > minimum if above else number >= minimum
+    if ok and maximum is not None:
+        ok = number < maximum if below else number <= maximum
+    if not ok:
+        raise ValueError(f"{name} must be {rule}, got {value!r}")
+    return number
+
+
+def check_count(value: object, name: str, minimum: int = 0) -> int:
+    """An integer (not a bool, not a float) ``>= minimum``; a ``TypeError`` or ``ValueError`` naming ``name``.
+
+    Example:
+        >>> check_count(3, "iterations")
+        3
+        >>> check_count(2.5, "iterations")
+        Traceback (most recent call last):
+        ...
+        TypeError: iterations must be an integer >= 0, got 2.5 (float)
+    """
+    if isinstance(value, bool) or not isinstance(value, Integral):
+        raise TypeError(f"{name} must be an integer >= {minimum}, got {value!r} ({type(value).__name__})")
+    if value < minimum:
+        raise ValueError(f"{name} must be an integer >= {minimum}, got {value}")
+    return int(value)
 
 
 def channel_subsets(channels: Sequence[Tensor | Sequence[int] | None] | None) -> list[Tensor | None] | None:
@@ -44,9 +114,13 @@ def check_level_pair(
     if (template.stride, template.offset) != (reference.stride, reference.offset):
         raise ValueError(f"level {name}: template and reference levels have different geometry")
     if tpl.shape[0] not in (1, batch):
-        raise ValueError(f"level {name}: template batch {tpl.shape[0]} must be 1 or {batch}")
+        raise ValueError(
+            f"level {name}: the template batch ({tpl.shape[0]}) must be 1 or the number of alignments ({batch})"
+        )
     if ref.shape[0] not in (1, batch):
-        raise ValueError(f"level {name}: reference batch {ref.shape[0]} must be 1 or {batch}")
+        raise ValueError(
+            f"level {name}: the reference batch ({ref.shape[0]}) must be 1 or the number of alignments ({batch})"
+        )
 
 
 def check_images(images: Tensor, name: str) -> None:
@@ -93,3 +167,21 @@ def check_unit_range(images: Tensor, name: str) -> None:
         raise ValueError(
             f"{name} values must lie in [0, 1] (float images), got range [{float(low):.3g}, {float(high):.3g}]"
         )
+
+
+def check_init_matrices(matrices: Tensor, name: str) -> None:
+    """``(B, 3, 3)`` starting warps are finite and invertible; errors name ``name`` and the first offending sample.
+
+    A matrix is singular when its determinant is below ``1e-12`` after dividing it by its largest unitless entry
+    (the linear part and ``M[2, 2]``; the translation and projective entries carry pixel units), so that a large
+    translation is a valid, if far, warp and a collapsing one is not.
+    """
+    finite = torch.isfinite(matrices).flatten(1).all(dim=1)
+    if not bool(finite.all()):
+        raise ValueError(f"{name}: matrix {int((~finite).nonzero()[0])} is not finite")
+    unitless = torch.cat([matrices[:, :2, :2].flatten(1), matrices[:, 2, 2:]], dim=1)
+    scale = unitless.abs().amax(dim=1).clamp_min(torch.finfo(matrices.dtype).tiny)
+    determinant = torch.linalg.det((matrices / scale[:, None, None]).double())
+    singular = determinant.abs() < 1e-12
+    if bool(singular.any()):
+        raise ValueError(f"{name}: matrix {int(singular.nonzero()[0])} is singular (not an invertible warp)")

@@ -11,7 +11,14 @@ from collections.abc import Callable, Sequence
 import torch
 from torch import Tensor, nn
 
-from kornia_lk.checks import channel_subsets, check_level_pair, check_pair
+from kornia_lk.checks import (
+    channel_subsets,
+    check_count,
+    check_init_matrices,
+    check_level_pair,
+    check_number,
+    check_pair,
+)
 from kornia_lk.geometry import pixel_from_normalized
 from kornia_lk.prepared import LevelCosts, PreparedTemplate
 from kornia_lk.pyramids import PyramidLevel, ResizedPyramid, as_levels, make_pyramid
@@ -34,7 +41,7 @@ class LucasKanade(nn.Module):
     The pyramid turns each image into levels, finest first (level 0); alignment runs from the last (coarsest)
     level to the first, carrying the warp across levels through each level's stride and offset. Each level's
     Hessian is built from the template alone (plus per-iteration validity and IRLS weights). Gradients flow through
-    every iteration into the features (and so into a trainable pyramid) unless ``detach=True``.
+    every iteration into the features (and so into a trainable pyramid) when a graph is built (see ``detach``).
 
     Args:
         warp: a :class:`~kornia_lk.warps.Warp` or one of ``"translation"``, ``"affine"``, ``"homography"``,
@@ -51,7 +58,12 @@ class LucasKanade(nn.Module):
         min_overlap: smallest weighted overlap before a sample is stopped as having left the image.
         channels: optional per-level channel subsets (finest first): a sequence of ``None`` or ``(C'_l,)`` index
             tensors or lists, so that a chosen subset of each level's channels is aligned.
-        detach: run without building an autograd graph (pure inference).
+        detach: whether to build an autograd graph through the pyramid and the iterations: ``True`` never,
+            ``False`` whenever grad mode is on, ``None`` (default) only where it can be used — grad mode on and
+            either an input (images, ``init``) requires grad or the layer is in training mode (``.train()``, the
+            default of a new module) with a pyramid that has trainable parameters. Call ``.eval()`` (or use
+            ``torch.no_grad()``) for inference with a pretrained CNN: then no graph is kept and memory does not grow
+            with the number of iterations.
         K: intrinsics for ``warp="rotation"``.
         **options: further :class:`~kornia_lk.solver.SolverOptions` fields (``gradient``, ``min_eigenvalue``,
             ``check_every``, ``stall_window``, ``stall_tol``).
@@ -81,19 +93,20 @@ class LucasKanade(nn.Module):
         border: float = 1.0,
         min_overlap: float = 0.1,
         channels: Sequence[Tensor | Sequence[int] | None] | None = None,
-        detach: bool = False,
+        detach: bool | None = None,
         K: Tensor | None = None,
         **options,
     ) -> None:
         super().__init__()
         self.warp = make_warp(warp, K)
         self.pyramid = make_pyramid(pyramid) if pyramid is not None else None
-        if isinstance(iterations, int):
-            if iterations < 0:
-                raise ValueError(f"iterations must be >= 0, got {iterations}")
-        elif any(int(n) < 0 for n in iterations):
-            raise ValueError(f"iterations must all be >= 0, got {list(iterations)}")
+        if isinstance(iterations, Sequence) and not isinstance(iterations, str):
+            iterations = [check_count(n, f"iterations[{i}]") for i, n in enumerate(iterations)]
+        else:
+            iterations = check_count(iterations, "iterations (an int or one int per level)")
         self.iterations = iterations
+        if detach is not None and not isinstance(detach, bool):
+            raise TypeError(f"detach must be None (automatic), True or False, got {detach!r}")
         self.options = SolverOptions(
             tol=tol,
             damping=damping,
@@ -131,10 +144,16 @@ class LucasKanade(nn.Module):
         if not isinstance(init, Tensor):
             raise ValueError(f"init must be a tensor, got {type(init).__name__}")
         init = init.to(device=like.device, dtype=like.dtype)
+        if not init.is_floating_point():
+            raise TypeError(f"init must be a floating-point tensor, got {init.dtype}")
         if init.ndim == 3 and init.shape[-2:] == (3, 3):
+            check_init_matrices(init, "init")
             params = warp.from_matrix(init)
         elif init.ndim == 2 and init.shape[-1] == warp.num_params:
             params = init
+            if not torch.isfinite(params).all():
+                raise ValueError("init parameters must be finite")
+            check_init_matrices(warp.matrix(params), "init parameters")
         else:
             raise ValueError(
                 f"init must be (B, {warp.num_params}) parameters or (B, 3, 3) pixel matrices for the {warp.name} "
@@ -143,17 +162,49 @@ class LucasKanade(nn.Module):
         if params.shape[0] not in (1, batch_size):
             raise ValueError(f"init has batch size {params.shape[0]}, expected 1 or {batch_size}")
         if not torch.isfinite(params).all():
-            raise ValueError("init must be finite")
+            raise ValueError(f"init is not a {warp.name} warp: its parameters are not finite")
         return params.expand(batch_size, -1).clone()
 
     def levels(self, images: Tensor) -> list[PyramidLevel]:
-        """The pyramid of ``(B, C, H, W)`` images as :class:`PyramidLevel` objects, finest first."""
+        """The pyramid of ``(B, C, H, W)`` images as :class:`PyramidLevel` objects, finest first.
+
+        Non-finite pixels (NaN marks pixels to ignore) never enter the pyramid: it runs on the images with those
+        pixels set to 0, and the features that depend on them (found by a gradient-free pass over the images as
+        given) are NaN, which the solver masks. So no NaN reaches a feature's gradient or the pyramid's weights.
+        """
         if self.pyramid is None:
             raise ValueError("this LucasKanade has no pyramid: pass one, or call align_levels with feature levels")
-        return as_levels(self.pyramid(images), images.shape[-2], images.shape[-1])
+        height, width = images.shape[-2:]
+        finite = torch.isfinite(images)
+        if bool(finite.all()):
+            return as_levels(self.pyramid(images), height, width)
+        with torch.no_grad():
+            probe = as_levels(self.pyramid(images), height, width)
+        levels = as_levels(self.pyramid(torch.where(finite, images, torch.zeros_like(images))), height, width)
+        return [
+            level.with_features(
+                torch.where(torch.isfinite(mark.features), level.features, torch.full_like(level.features, torch.nan))
+            )
+            for level, mark in zip(levels, probe, strict=True)
+        ]
 
     def _graph(self) -> contextlib.AbstractContextManager:
+        """No graph with ``detach=True``; otherwise autograd tracks whatever requires grad."""
         return torch.no_grad() if self.detach else contextlib.nullcontext()
+
+    def _tracks(self, *inputs: Tensor | None) -> bool:
+        """Whether an alignment of images (and ``init``) builds an autograd graph (the ``detach`` rule)."""
+        if self.detach is not None:
+            return not self.detach and torch.is_grad_enabled()
+        if not torch.is_grad_enabled():
+            return False
+        if any(isinstance(t, Tensor) and t.requires_grad for t in inputs):
+            return True
+        parameters = self.pyramid.parameters() if isinstance(self.pyramid, nn.Module) else ()
+        return self.training and any(p.requires_grad for p in parameters)
+
+    def _image_graph(self, *inputs: Tensor | None) -> contextlib.AbstractContextManager:
+        return contextlib.nullcontext() if self._tracks(*inputs) else torch.no_grad()
 
     # -- the template side ----------------------------------------------------------------------------------------
     def prepare(self, template_levels: Sequence[PyramidLevel]) -> PreparedTemplate:
@@ -195,7 +246,7 @@ class LucasKanade(nn.Module):
         """Align ``reference`` to ``template`` (float images in ``[0, 1]``, checked as :func:`align` checks them):
         the result maps template pixels to reference pixels."""
         check_pair(template, reference)
-        with self._graph():
+        with self._image_graph(template, reference, init):
             return self.align_levels(self.levels(template), self.levels(reference), init)
 
     def align_levels(
@@ -213,7 +264,7 @@ class LucasKanade(nn.Module):
         """
         prepared = self._prepared(template, len(reference_levels))
         schedule = self._schedule(len(prepared))
-        first = reference_levels[0].features
+        first = _solver_like(reference_levels[0].features)
         batch = first.shape[0]
         if batch == 1 and isinstance(init, Tensor) and init.ndim in (2, 3):
             batch = init.shape[0]  # many starts against one reference
@@ -234,7 +285,11 @@ class LucasKanade(nn.Module):
                     outcome = solver.run(warp.params_to_frame(params, input_from_normalized), schedule[level])
                 # A sample whose warp left the image (or became non-finite) on this level keeps the warp it
                 # entered the level with, so a failed coarse level does not hand a runaway warp to the finer ones.
-                failed = (outcome.status == Status.LEFT_IMAGE) | (outcome.status == Status.NON_FINITE)
+                failed = (
+                    (outcome.status == Status.LEFT_IMAGE)
+                    | (outcome.status == Status.NON_FINITE)
+                    | (outcome.status == Status.NO_DATA)
+                )
                 params = torch.where(
                     failed[:, None], params, warp.params_from_frame(outcome.params, input_from_normalized)
                 )
@@ -256,7 +311,7 @@ class LucasKanade(nn.Module):
             :class:`~kornia_lk.prepared.LevelCosts` with ``(L, B)`` costs and overlaps, levels finest first.
         """
         prepared = self._prepared(template, len(reference_levels))
-        first = reference_levels[0].features
+        first = _solver_like(reference_levels[0].features)
         if not isinstance(params, Tensor) or params.ndim not in (2, 3):
             raise ValueError(f"params must be (B, P) parameters or (B, 3, 3) matrices, got {params!r}")
         batch = params.shape[0]
@@ -305,7 +360,8 @@ class LucasKanade(nn.Module):
             raise ValueError(f"channels has {len(self.channels)} entries, the pyramid {num_levels} levels")
 
     def _used_level(self, level: PyramidLevel, index: int) -> PyramidLevel:
-        """``level`` with only the aligned channels (``channels``), detached with ``detach``."""
+        """``level`` with only the aligned channels (``channels``), in a solver dtype (float32 for half and
+        bfloat16 features), detached with ``detach=True``."""
         features = level.features
         subset = None if self.channels is None else self.channels[index]
         if subset is not None:
@@ -315,6 +371,8 @@ class LucasKanade(nn.Module):
                     f"channels[{index}] indexes channel {largest}, but level {index} has {features.shape[1]} channels"
                 )
             features = features.index_select(1, subset.to(features.device))
+        if features.dtype not in SOLVER_DTYPES:
+            features = features.float()  # half / bfloat16 features: the solver works in float32
         features = features.detach() if self.detach else features
         return level if features is level.features else level.with_features(features)
 
@@ -322,13 +380,32 @@ class LucasKanade(nn.Module):
         return f"warp={self.warp!r}, iterations={self.iterations}, options={self.options}"
 
 
+#: The dtypes the solver computes in; features of other float dtypes (half, bfloat16) are aligned in float32, so
+#: that sampling, the normal equations and the small P x P solves keep their precision.
+SOLVER_DTYPES = (torch.float32, torch.float64)
+
+
+def _solver_like(features: Tensor) -> Tensor:
+    """A tensor of ``features``' device and batch in the dtype the solver uses for them (no copy of the data)."""
+    return features if features.dtype in SOLVER_DTYPES else features[:, :1, :1, :1].float()
+
+
 def resolve_warp(warp: str | Warp, height: int, width: int, K: Tensor | None = None, fov: float | None = None) -> Warp:
     """A warp model from a name or instance; ``"rotation"`` takes ``K`` (pixels of the input images) or a
     horizontal field of view ``fov`` in degrees (principal point at the image centre)."""
-    if isinstance(warp, str) and warp == "rotation" and K is None:
+    rotation = warp == "rotation" if isinstance(warp, str) else False
+    if (K is not None or fov is not None) and not rotation:
+        given = "K" if K is not None else "fov"
+        what = f"warp={warp!r}" if isinstance(warp, str) else f"a {type(warp).__name__} instance (it holds its own K)"
+        raise ValueError(f"{given} applies to warp='rotation' only, not to {what}")
+    if K is not None and fov is not None:
+        raise ValueError("pass K or fov, not both: fov builds K (principal point at the image centre)")
+    if rotation and K is None:
         if fov is None:
             raise ValueError("warp='rotation' needs intrinsics: pass K=(3, 3) or (B, 3, 3) tensor, or fov=degrees")
-        K = intrinsics_from_fov(fov, height, width)
+        K = intrinsics_from_fov(
+            check_number(fov, "fov", minimum=0.0, maximum=180.0, above=True, below=True), height, width
+        )
     return make_warp(warp, K)
 
 
@@ -361,7 +438,10 @@ def align(
             most this (at least 8; aspect kept, never up); an ``(h, w)`` pair: exactly that size — and the result
             expressed back in the input images' pixels (:func:`~kornia_lk.pyramids.fit_size`).
         **options: :class:`~kornia_lk.LucasKanade` options (``iterations``, ``tol``, ``damping``, ``robust``,
-            ``robust_scale``, ``border``, ``channels``, ``detach``, ...).
+            ``robust_scale``, ``border``, ``channels``, ``detach``, ...). With the default ``detach=None`` an
+            autograd graph is built only when grad mode is on and ``template``, ``reference`` or ``init`` requires
+            grad; pass ``detach=False`` to train a pyramid module through this call (the pyramid's own ``training``
+            flag is left as it is).
 
     Returns:
         :class:`~kornia_lk.AlignmentResult` whose ``matrix`` ``(B, 3, 3)`` maps template pixels to reference
@@ -380,5 +460,6 @@ def align(
     lk = LucasKanade(resolve_warp(warp, height, width, K=K, fov=fov), pyramid=pyramid, **options)
     if max_size is not None:
         lk.pyramid = ResizedPyramid(lk.pyramid, max_size)
-    with lk._graph():  # the pyramids too, not only the iterations
+    lk.training = False  # the pyramid is used, not trained, unless detach=False or an input requires grad
+    with lk._image_graph(template, reference, init):
         return lk.align_levels(lk.levels(template), lk.levels(reference), init)

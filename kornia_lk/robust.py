@@ -15,6 +15,8 @@ from abc import ABC, abstractmethod
 import torch
 from torch import Tensor
 
+from kornia_lk.checks import check_number
+
 __all__ = ["L2", "MEDIAN_SAMPLES", "ROBUST_NAMES", "Cauchy", "Huber", "RobustLoss", "Tukey", "make_robust"]
 
 #: Pixels used (evenly strided) by the automatic scale estimate.
@@ -29,8 +31,8 @@ class RobustLoss(ABC):
     name: str = "robust"
 
     def __init__(self, scale: float | None = None) -> None:
-        if scale is not None and not scale > 0:
-            raise ValueError(f"scale must be positive or None (automatic), got {scale}")
+        if scale is not None:
+            scale = check_number(scale, "robust scale (None for automatic)", minimum=0.0, above=True)
         self.scale = scale
 
     def threshold(self, squared: Tensor, mask: Tensor) -> Tensor:

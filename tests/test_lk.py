@@ -368,7 +368,46 @@ class TestDegenerate:
         result = kl.align(image, allnan, warp="homography")
         assert torch.isfinite(result.matrix).all()
         assert not result.converged.any()
-        assert torch.isfinite(result.cost).all()
+        assert (result.final_status == Status.LEFT_IMAGE).all()  # nothing of the reference overlaps
+        assert torch.isnan(result.cost).all()  # a mean over no pixel: undefined, not 0
+
+    @pytest.mark.parametrize("side", ["template", "reference"])
+    @pytest.mark.parametrize("pyramid", ["rgb", "conv"])
+    def test_nan_pixels_reach_no_gradient(self, image, side, pyramid):
+        """NaN pixels on either side are ignored and no NaN reaches any gradient: of the images, of the warp or of
+        a trainable pyramid's weights."""
+        torch.manual_seed(0)
+        small = image[..., :64, :80].contiguous()
+        height, width = small.shape[-2:]
+        truth = perturbed_corners(torch.eye(3)[None], height, width, pixels=2.0, seed=21)
+        template, reference = small.clone(), render(small, truth)
+        target = template if side == "template" else reference
+        target[..., 20:26, 30:38] = float("nan")
+        template.requires_grad_(True)
+        reference.requires_grad_(True)
+        conv = nn.Conv2d(3, 4, 3, padding=1)
+        model = (
+            ImagePyramid(2, mode="rgb", min_size=8)
+            if pyramid == "rgb"
+            else (lambda x: [conv(x), conv(x)[..., ::2, ::2]])
+        )
+        result = kl.align(template, reference, warp="homography", pyramid=model, iterations=10)
+        assert torch.isfinite(result.matrix).all()
+        (result.matrix[:, :2, 2].sum() + result.cost.sum()).backward()
+        grads = [template.grad, reference.grad] + ([conv.weight.grad, conv.bias.grad] if pyramid == "conv" else [])
+        for grad in grads:
+            assert grad is not None and torch.isfinite(grad).all()
+        assert template.grad.abs().sum() > 0 and reference.grad.abs().sum() > 0
+
+    def test_no_data_status(self):
+        """An all-NaN template or a 2x2 image has no pixel to align: NO_DATA, identity kept, cost NaN."""
+        image = torch.rand(1, 3, 32, 32)
+        nan = torch.full_like(image, float("nan"))
+        for template, reference in [(nan, image), (image[..., :2, :2], image[..., :2, :2])]:
+            result = kl.align(template, reference, warp="translation")
+            assert (result.final_status == Status.NO_DATA).all() and (result.status == Status.NO_DATA).all()
+            assert torch.equal(result.params, torch.zeros(1, 2)) and torch.isnan(result.cost).all()
+            assert (result.iterations == 0).all() and not result.converged.any()
 
 
 def smooth_features(batch: int, channels: int, height: int, width: int, seed: int) -> torch.Tensor:
@@ -440,6 +479,74 @@ class TestGradients:
         assert not result.matrix.requires_grad
 
 
+class ConvPyramid(nn.Module):
+    """A small trainable two-level pyramid (as a pretrained CNN would be: parameters that require grad)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.conv = nn.Conv2d(3, 4, 3, padding=1)
+
+    def forward(self, images):
+        features = torch.relu(self.conv(images))
+        return [features, nn.functional.avg_pool2d(features, 2)]
+
+
+def saved_for_backward(call) -> int:
+    """The number of tensors autograd saves for a backward pass while ``call()`` runs (0: no graph is kept)."""
+    count = 0
+
+    def pack(tensor):
+        nonlocal count
+        count += 1
+        return tensor
+
+    with torch.autograd.graph.saved_tensors_hooks(pack, lambda tensor: tensor):
+        call()
+    return count
+
+
+class TestAutogradGraphRule:
+    """A graph is built only where it can be used, so inference with a trainable pyramid keeps none and its memory
+    does not grow with the number of iterations."""
+
+    def _pair(self, image):
+        small = image[..., :64, :80].contiguous()
+        truth = perturbed_corners(torch.eye(3)[None], 64, 80, pixels=3.0, seed=30)
+        return small, render(small, truth)
+
+    def test_align_with_a_trainable_pyramid_keeps_no_graph(self, image):
+        template, reference = self._pair(image)
+        pyramid = ConvPyramid()
+        for iterations in (2, 40):
+            saved = saved_for_backward(
+                lambda n=iterations: kl.align(template, reference, warp="homography", pyramid=pyramid, iterations=n)
+            )
+            assert saved == 0, f"{saved} tensors kept for backward with {iterations} iterations"
+        result = kl.align(template, reference, warp="homography", pyramid=pyramid)
+        assert not result.matrix.requires_grad and pyramid.training  # the user's module flag is left as it is
+
+    def test_eval_mode_layer_keeps_no_graph_and_train_mode_builds_one(self, image):
+        template, reference = self._pair(image)
+        lk = kl.LucasKanade("homography", pyramid=ConvPyramid(), iterations=[3, 3])
+        assert saved_for_backward(lambda: lk(template, reference)) > 0  # a new module trains: a graph
+        lk.eval()
+        assert saved_for_backward(lambda: lk(template, reference)) == 0
+        assert not lk(template, reference).matrix.requires_grad
+
+    def test_graph_where_an_input_asks_for_it(self, image):
+        template, reference = self._pair(image)
+        few = saved_for_backward(
+            lambda: kl.align(template.requires_grad_(True), reference, warp="homography", iterations=2)
+        )
+        many = saved_for_backward(lambda: kl.align(template, reference, warp="homography", iterations=8, tol=0.0))
+        assert 0 < few < many  # the graph runs through the iterations, so it grows with them
+        template.requires_grad_(False)
+        pyramid = ConvPyramid()
+        result = kl.align(template, reference, warp="homography", pyramid=pyramid, detach=False)
+        result.matrix.sum().backward()
+        assert pyramid.conv.weight.grad is not None and torch.isfinite(pyramid.conv.weight.grad).all()
+
+
 DEVICES = [
     "cpu",
     pytest.param("cuda", marks=pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")),
@@ -477,6 +584,24 @@ class TestDtypeDevice:
         result = kl.align(image.double(), render(image.double(), truth), warp="homography")
         assert result.matrix.dtype == torch.float64
         assert corner_error(result.matrix, truth, height, width).item() < 0.05
+
+    @pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16])
+    def test_half_and_bfloat16_features_align_in_float32(self, image, dtype):
+        """Half or bfloat16 features (a CNN run under autocast) are aligned in float32 and converge."""
+        small = image[..., :96, :128]
+        height, width = small.shape[-2:]
+        truth = perturbed_corners(torch.eye(3)[None], height, width, pixels=3.0, seed=31)
+        pyramid = ImagePyramid(3, mode="rgb")
+        low = [lv.with_features(lv.features.to(dtype)) for lv in pyramid(small)]
+        reference = [lv.with_features(lv.features.to(dtype)) for lv in pyramid(render(small, truth))]
+        lk = kl.LucasKanade("homography", pyramid=None)
+        result = lk.align_levels(lk.prepare(low), reference)
+        assert result.matrix.dtype == torch.float32 and result.converged.all()
+        assert corner_error(result.matrix, truth, height, width).item() < 0.1
+        images = lk.cost_at(low, reference, torch.eye(3)[None])
+        assert images.cost.dtype == torch.float32 and torch.isfinite(images.cost).all()
+        whole = kl.align(small.to(dtype), render(small, truth).to(dtype), warp="homography")
+        assert whole.converged.all() and corner_error(whole.matrix, truth, height, width).item() < 0.2
 
     def test_generic_path_equals_cpu_path(self, image, monkeypatch):
         """With the CPU tiling switched off (the code an accelerator runs), alignments equal the CPU path's."""
@@ -533,8 +658,43 @@ class TestBadInput:
             kl.align(image, image, init=torch.zeros(1, 6))
 
     def test_init_not_finite(self, image):
-        with pytest.raises(ValueError, match="init must be finite"):
+        with pytest.raises(ValueError, match="init parameters must be finite"):
             kl.align(image, image, warp="translation", init=torch.tensor([[math.nan, 0.0]]))
+        with pytest.raises(ValueError, match="init: matrix 0 is not finite"):
+            kl.align(image, image, init=torch.full((1, 3, 3), math.inf))
+
+    def test_singular_init_is_refused_and_a_far_one_is_not(self, image):
+        with pytest.raises(ValueError, match="init: matrix 1 is singular"):
+            kl.align(image, image, init=torch.stack([torch.eye(3), torch.zeros(3, 3)]))
+        with pytest.raises(ValueError, match="init parameters: matrix 0 is singular"):
+            kl.align(image, image, warp="affine", init=torch.tensor([[-1.0, 0.0, 0.0, 0.0, -1.0, 0.0]]))
+        far = kl.align(image, image, warp="translation", init=torch.tensor([[1e30, 0.0]]))
+        assert (far.final_status == Status.LEFT_IMAGE).all() and torch.isnan(far.cost).all()
+
+    @pytest.mark.parametrize(
+        "options, error, message",
+        [
+            (dict(tol=math.inf), ValueError, "tol must be a finite number >= 0"),
+            (dict(tol=math.nan), ValueError, "tol must be"),
+            (dict(damping=math.inf), ValueError, "damping"),
+            (dict(iterations=True), TypeError, "iterations"),
+            (dict(iterations=2.5), TypeError, "iterations"),
+            (dict(iterations=[3, -1, 2, 2]), ValueError, r"iterations\[1\]"),
+            (dict(border=-1.0), ValueError, "border"),
+            (dict(min_overlap=1.0), ValueError, "min_overlap"),
+            (dict(robust="huber", robust_scale=0.0), ValueError, "robust scale"),
+            (dict(check_every=0), ValueError, "check_every"),
+            (dict(stall_window=2.0), TypeError, "stall_window"),
+            (dict(detach="yes"), TypeError, "detach"),
+            (dict(warp="homography", fov=60.0), ValueError, "fov applies to warp='rotation' only"),
+            (dict(warp="rotation", fov=60.0, K=torch.eye(3)), ValueError, "pass K or fov, not both"),
+            (dict(warp="rotation", fov=200.0), ValueError, "fov must be"),
+        ],
+    )
+    def test_options_refused_at_the_boundary(self, image, options, error, message):
+        options = {"warp": "homography", **options}
+        with pytest.raises(error, match=message):
+            kl.align(image, image, **options)
 
     def test_schedule_length(self, image):
         with pytest.raises(ValueError, match="iterations has 2 entries"):

@@ -21,7 +21,7 @@ from torch import Tensor
 from kornia_lk.solver.gradients import image_gradient
 from kornia_lk.solver.normal_equations import make_assembler, select_samples
 from kornia_lk.solver.options import SolverOptions
-from kornia_lk.solver.sampling import residual_reductions
+from kornia_lk.solver.sampling import residual_reductions, sample
 from kornia_lk.warps.base import Warp
 
 __all__ = ["Evaluation", "LevelCost", "TemplateState", "normalized_grid"]
@@ -125,6 +125,13 @@ class LevelCost:
 
     def __init__(self, warp: Warp, state: TemplateState, reference: Tensor, options: SolverOptions) -> None:
         self.state = state
+        # Non-finite reference features are masked before sampling, so that none reaches a sample or a gradient:
+        # the values become 0 and a validity map is sampled beside them.
+        finite = torch.isfinite(reference.sum(dim=1, keepdim=True))  # (B, 1, H', W')
+        self.reference_valid: Tensor | None = None
+        if not bool(finite.all()):
+            self.reference_valid = finite.to(reference.dtype)
+            reference = torch.nan_to_num(reference, nan=0.0, posinf=0.0, neginf=0.0)
         self.reference = reference
         self.options = options
         self.cpu_tiling = reference.device.type == "cpu"
@@ -135,8 +142,6 @@ class LevelCost:
         points = torch.stack([grid_x.reshape(-1), grid_y.reshape(-1)], dim=-1)  # (N, 2)
         self.homogeneous = torch.cat([points.T, torch.ones_like(points[:, :1]).T])  # (3, N)
         self.assembler = make_assembler(warp, points, xs, ys)
-        ref_height, ref_width = reference.shape[-2:]
-        self.reference_half = (max(ref_width - 1, 1) / 2.0, max(ref_height - 1, 1) / 2.0)
 
     def evaluate(self, warp: Warp, params: Tensor, index: Tensor | None = None) -> Evaluation:
         """Cost and normal equations of the warps ``params`` ``(b, P)`` of the samples ``index``.
@@ -168,6 +173,10 @@ class LevelCost:
         mask = self._border_weight(x, y)
         if state.valid is not None:
             mask = mask * select_samples(state.valid, index)
+        if self.reference_valid is not None:
+            # A sample is valid where every reference pixel it interpolates is (the sampled validity is then 1).
+            validity = sample(select_samples(self.reference_valid, index), grid).flatten(1)  # (b, N)
+            mask = mask * (validity >= 1.0 - 1e-6).to(mask.dtype)
         finite = torch.isfinite(squared + vector_px[:, 0] + vector_px[:, 1]) & finite_grid
         invalid = ~finite
         mask, squared = mask.masked_fill(invalid, 0.0), squared.masked_fill(invalid, 0.0)
@@ -175,20 +184,33 @@ class LevelCost:
 
         rho, weight = self.options.robust(squared, mask)
         total = mask.sum(1)
-        cost = (mask * rho).sum(1) / total.clamp_min(1e-12)
+        # The mean over no pixel is undefined: NaN, never a cost of 0 that would look like a perfect fit.
+        cost = torch.where(total > 0, (mask * rho).sum(1) / total.clamp_min(1e-12), torch.nan)
         omega = mask * weight  # (b, N)
 
         weights = omega.unsqueeze(1) * select_samples(state.structure, index)  # (b, 3, N)
         hessian, vector = self.assembler(weights, omega.unsqueeze(1) * vector_px, index)
         return Evaluation(cost, hessian, vector, total / (self.height * self.width))
 
-    def _border_weight(self, x: Tensor, y: Tensor) -> Tensor:
-        """Soft validity of reference samples at normalised ``(b, N)`` coordinates: 1 inside, a ramp of ``border``
-        pixels down to 0 at the outermost pixel centres."""
-        x = (x + 1.0) * self.reference_half[0]
-        y = (y + 1.0) * self.reference_half[1]
-        dist_x = torch.minimum(x, (self.reference.shape[-1] - 1) - x)
-        dist_y = torch.minimum(y, (self.reference.shape[-2] - 1) - y)
+    def template_support(self) -> Tensor:
+        """``(Bt,)`` weighted fraction of template pixels that can take part at all: finite in every channel and
+        inside the border ramp (0 for an all-NaN template or a 2x2 level with a one-pixel ramp)."""
+        state = self.state
+        xs, ys = normalized_grid(self.height, self.width, state.template)
+        grid_y, grid_x = torch.meshgrid(ys, xs, indexing="ij")
+        inside = self._border_weight(grid_x.reshape(1, -1), grid_y.reshape(1, -1), self.height, self.width)
+        valid = inside if state.valid is None else state.valid * inside
+        return valid.mean(dim=1).expand(state.template.shape[0])
+
+    def _border_weight(self, x: Tensor, y: Tensor, height: int | None = None, width: int | None = None) -> Tensor:
+        """Soft validity of samples at normalised ``(b, N)`` coordinates of an image of ``height x width`` pixels
+        (default: the reference): 1 inside, a ramp of ``border`` pixels down to 0 at the outermost pixel centres."""
+        height = self.reference.shape[-2] if height is None else height
+        width = self.reference.shape[-1] if width is None else width
+        x = (x + 1.0) * (max(width - 1, 1) / 2.0)
+        y = (y + 1.0) * (max(height - 1, 1) / 2.0)
+        dist_x = torch.minimum(x, (width - 1) - x)
+        dist_y = torch.minimum(y, (height - 1) - y)
         border = self.options.border
         if border == 0:
             return ((dist_x >= 0) & (dist_y >= 0)).to(x.dtype)

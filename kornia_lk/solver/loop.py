@@ -152,6 +152,9 @@ class LevelSolver:
         """Iterate from ``params`` ``(B, P)`` (normalised frame) for at most ``iterations`` steps per sample."""
         opts = self.options
         state = LoopState.start(params, opts.damping)
+        no_data = self.cost.template_support().expand(params.shape[0]) <= 0
+        if bool(no_data.any()):
+            state = replace(state, status=state.status.masked_fill(no_data, int(Status.NO_DATA)), done=no_data)
         full = state
         index: Tensor | None = None  # None: all samples, in order
         warp = self.warp  # the model of the samples being iterated (a subset after compaction)

@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from enum import IntEnum
 
+from kornia_lk.checks import check_count, check_number
 from kornia_lk.robust import L2, RobustLoss
 
 __all__ = ["SolverOptions", "Status"]
@@ -26,6 +27,9 @@ class Status(IntEnum):
     #: The warp moved less than ``stall_tol`` level pixels over the last ``stall_window`` iterations (an early stop
     #: for samples that creep; off unless ``SolverOptions.stall_window`` is set). The warp is kept.
     STALLED = 5
+    #: The template has no pixel to align on this level (every pixel non-finite, or none inside the border ramp,
+    #: as in a 2x2 image): nothing was done, the warp is kept and the cost is NaN.
+    NO_DATA = 6
 
 
 @dataclass
@@ -67,19 +71,18 @@ class SolverOptions:
     stall_tol: float = 0.5
 
     def __post_init__(self) -> None:
-        if not self.tol >= 0:
-            raise ValueError(f"tol must be >= 0, got {self.tol}")
-        if self.damping is not None and not self.damping > 0:
-            raise ValueError(f"damping must be None (Gauss-Newton) or > 0, got {self.damping}")
-        if not self.border >= 0:
-            raise ValueError(f"border must be >= 0, got {self.border}")
-        if not 0 <= self.min_overlap < 1:
-            raise ValueError(f"min_overlap must be in [0, 1), got {self.min_overlap}")
+        self.tol = check_number(self.tol, "tol", minimum=0.0)
+        if self.damping is not None:
+            self.damping = check_number(self.damping, "damping (None for Gauss-Newton)", minimum=0.0, above=True)
+        if not isinstance(self.robust, RobustLoss):
+            raise TypeError(f"robust must be a RobustLoss, got {type(self.robust).__name__}")
+        self.border = check_number(self.border, "border", minimum=0.0)
+        self.min_overlap = check_number(self.min_overlap, "min_overlap", minimum=0.0, maximum=1.0, below=True)
+        self.min_eigenvalue = check_number(self.min_eigenvalue, "min_eigenvalue", minimum=0.0)
         if self.gradient not in ("sobel", "diff"):
             raise ValueError(f"gradient must be 'sobel' or 'diff', got {self.gradient!r}")
-        if self.check_every is not None and self.check_every < 1:
-            raise ValueError(f"check_every must be >= 1, got {self.check_every}")
-        if self.stall_window is not None and self.stall_window < 1:
-            raise ValueError(f"stall_window must be None or >= 1, got {self.stall_window}")
-        if not self.stall_tol >= 0:
-            raise ValueError(f"stall_tol must be >= 0, got {self.stall_tol}")
+        if self.check_every is not None:
+            self.check_every = check_count(self.check_every, "check_every", minimum=1)
+        if self.stall_window is not None:
+            self.stall_window = check_count(self.stall_window, "stall_window (None for off)", minimum=1)
+        self.stall_tol = check_number(self.stall_tol, "stall_tol", minimum=0.0)
