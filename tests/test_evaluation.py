@@ -399,6 +399,12 @@ class TestBadSettings:
         with pytest.raises(error, match=words):
             convergence_basin(levels, levels, warp, **options)
 
+    def test_mixed_dtypes(self, identical):
+        levels, warp = identical
+        doubled = [level.with_features(level.features.double()) for level in levels]
+        with pytest.raises(ValueError, match="dtype"):
+            cost_landscape(levels, doubled, warp, n=3)
+
     def test_levels_and_warp_types(self, identical):
         levels, warp = identical
         with pytest.raises(TypeError, match="warp"):

@@ -207,6 +207,11 @@ def _check_pyramids(template_levels: Sequence[PyramidLevel], reference_levels: S
                 f"level {name}: template {tuple(tpl.features.shape)} and reference "
                 f"{tuple(ref.features.shape)} features differ in shape"
             )
+        if tpl.features.dtype != ref.features.dtype or tpl.features.device != ref.features.device:
+            raise ValueError(
+                f"level {name}: template ({tpl.features.dtype}, {tpl.features.device}) and reference "
+                f"({ref.features.dtype}, {ref.features.device}) features differ in dtype or device"
+            )
 
 
 def _center(warp: Warp, center: Tensor | None, like: Tensor, name: str = "center") -> Tensor:
