@@ -1,4 +1,10 @@
-"""The feature options of ``align`` and ``mosaic``: ``--pyramid``, ``--weights``, ``--levels``, ``--normalize``."""
+"""The feature options of ``align`` and ``mosaic``: ``--pyramid``, ``--weights``, ``--levels``, ``--normalize``,
+``--precision``.
+
+Options that do not apply to the chosen pyramid are refused, not ignored: ``--weights`` and ``--precision bf16``
+belong to the CNN pyramid (``vgg16``), ``--normalize`` to ``rgb`` and ``gray``. ``--precision fp32`` is accepted
+everywhere (the image and SIFT pyramids compute in float32 anyway).
+"""
 
 from __future__ import annotations
 
@@ -9,9 +15,26 @@ from pathlib import Path
 import torch
 
 from kornia_lk.cli.common import CliError
-from kornia_lk.pyramids import PYRAMID_NAMES, VGG16_LEVEL_NAMES, DenseSIFTPyramid, ImagePyramid, VGG16Pyramid
+from kornia_lk.pyramids import (
+    CNN_PYRAMID_NAMES,
+    DEFAULT_PRECISION,
+    PRECISIONS,
+    PYRAMID_NAMES,
+    VGG16_LEVEL_NAMES,
+    DenseSIFTPyramid,
+    ImagePyramid,
+    VGG16Pyramid,
+)
 
-__all__ = ["DEFAULT_LEVELS", "NORMALIZE_CHOICES", "add_feature_options", "make_pyramid"]
+__all__ = [
+    "DEFAULT_LEVELS",
+    "DEFAULT_WEIGHTS",
+    "NORMALIZE_CHOICES",
+    "add_feature_options",
+    "add_precision_option",
+    "check_cnn_options",
+    "make_pyramid",
+]
 
 #: Levels of the ``rgb``, ``gray`` and ``sift`` pyramids without ``--levels``.
 DEFAULT_LEVELS = 5
@@ -19,11 +42,14 @@ DEFAULT_LEVELS = 5
 #: Values of ``--normalize`` (``ImagePyramid(normalize=...)``).
 NORMALIZE_CHOICES = ("std",)
 
+#: VGG-16 weights without ``--weights``.
+DEFAULT_WEIGHTS = "hed"
+
 
 def add_feature_options(
     parser: argparse.ArgumentParser, pyramid_help: str, vgg_levels: Sequence[str] | None = None
 ) -> None:
-    """Add ``--pyramid``, ``--weights``, ``--levels`` and ``--normalize`` to ``parser``.
+    """Add ``--pyramid``, ``--weights``, ``--levels``, ``--normalize`` and ``--precision`` to ``parser``.
 
     Args:
         parser: a subcommand's parser.
@@ -34,8 +60,9 @@ def add_feature_options(
     parser.add_argument(
         "--weights",
         metavar="WEIGHTS",
-        default="hed",
-        help="VGG-16 weights for --pyramid vgg16: hed, imagenet, none or a state-dict file",
+        default=None,
+        help=f"VGG-16 weights for --pyramid vgg16: hed, imagenet, none or a state-dict file "
+        f"(default: {DEFAULT_WEIGHTS})",
     )
     vgg_default = "all 13" if vgg_levels is None else ",".join(vgg_levels)
     parser.add_argument(
@@ -52,6 +79,35 @@ def add_feature_options(
         help="rgb, gray: 'std' standardises each pyramid level per image and channel (invariance to a global gain "
         "and bias; default: off)",
     )
+    add_precision_option(parser)
+
+
+def add_precision_option(parser: argparse.ArgumentParser) -> None:
+    """Add ``--precision {fp32,bf16}`` (the CNN pyramids' feature precision) to ``parser``; default ``None``, the
+    library's :data:`~kornia_lk.pyramids.DEFAULT_PRECISION`, so that an explicit ``bf16`` can be told apart."""
+    parser.add_argument(
+        "--precision",
+        choices=PRECISIONS,
+        default=None,
+        help="vgg16: feature precision; bf16 runs the convolutions in bfloat16 (several times faster on CPUs with "
+        f"AMX or AVX512-BF16 and on recent GPUs; alignments within 0.1 px of fp32) (default: {DEFAULT_PRECISION})",
+    )
+
+
+def check_cnn_options(args: argparse.Namespace, pyramids: Sequence[str]) -> None:
+    """Refuse ``--weights`` and ``--precision bf16`` where none of ``pyramids`` is a CNN pyramid.
+
+    Args:
+        args: parsed options; ``weights`` and ``precision`` are read where present (``None``: not given).
+        pyramids: the pyramid names the command will build.
+    """
+    if any(name in CNN_PYRAMID_NAMES for name in pyramids):
+        return
+    given = ", ".join(pyramids)
+    if getattr(args, "weights", None) is not None:
+        raise CliError(f"--weights {args.weights}: applies to --pyramid vgg16 only, not {given}")
+    if getattr(args, "precision", None) == "bf16":
+        raise CliError(f"--precision bf16: applies to --pyramid vgg16 only; {given} computes in fp32")
 
 
 def _vgg_levels(text: str) -> list[str]:
@@ -66,22 +122,25 @@ def _vgg_levels(text: str) -> list[str]:
 
 
 def make_pyramid(args: argparse.Namespace, vgg_levels: Sequence[str] | None = None) -> torch.nn.Module:
-    """The pyramid module of ``--pyramid``, ``--levels``, ``--weights`` and ``--normalize``.
+    """The pyramid module of ``--pyramid``, ``--levels``, ``--weights``, ``--normalize`` and ``--precision``.
 
     Args:
         args: parsed options holding those of :func:`add_feature_options`.
         vgg_levels: the VGG-16 levels without ``--levels`` (default: all 13).
     """
+    check_cnn_options(args, [args.pyramid])
     if args.pyramid == "vgg16":
         if args.normalize is not None:
             raise CliError("--normalize applies to --pyramid rgb and gray; VGG-16 features are used as they are")
         levels = list(vgg_levels) if vgg_levels is not None else None
         if args.levels is not None:
             levels = _vgg_levels(args.levels)
-        weights = None if args.weights == "none" else args.weights
+        given = DEFAULT_WEIGHTS if args.weights is None else args.weights
+        weights = None if given == "none" else given
         if weights not in (None, "hed", "imagenet") and not Path(weights).is_file():
-            raise CliError(f"--weights {args.weights}: expected hed, imagenet, none or an existing state-dict file")
-        return VGG16Pyramid(levels=levels, weights=weights)
+            raise CliError(f"--weights {given}: expected hed, imagenet, none or an existing state-dict file")
+        precision = getattr(args, "precision", None) or DEFAULT_PRECISION
+        return VGG16Pyramid(levels=levels, weights=weights, precision=precision)
     count = DEFAULT_LEVELS
     if args.levels is not None:
         count = int(args.levels) if args.levels.strip().isdigit() else 0
