@@ -9,8 +9,9 @@ from torch import nn
 from torchvision.models import mobilenet_v3_small, resnet18
 
 import kornia_lk as kl
-from kornia_lk.pyramids import PyramidLevel, as_levels
+from kornia_lk.pyramids import DEFAULT_PRECISION, PyramidLevel, as_levels
 from kornia_lk.pyramids.backbone import TorchvisionPyramid, imagenet_normalize
+from kornia_lk.pyramids.precision import bf16_unsupported_reason
 
 RESNET_LAYERS = ["layer1", "layer2", "layer3", "layer4"]
 
@@ -183,3 +184,66 @@ class TestAlignment:
         loss.backward()
         grad = model.conv1.weight.grad
         assert grad is not None and torch.isfinite(grad).all() and grad.abs().sum() > 0
+
+
+needs_bf16 = pytest.mark.skipif(
+    bf16_unsupported_reason(torch.device("cpu")) is not None, reason="no bfloat16 convolutions on this CPU"
+)
+
+
+class TestPrecision:
+    @pytest.mark.parametrize("precision", ["fp16", "BF16", None, 16])
+    def test_bad_precision(self, resnet, precision):
+        with pytest.raises(ValueError, match="precision must be one of 'fp32', 'bf16'"):
+            TorchvisionPyramid(resnet, ["layer1"], precision=precision)
+
+    def test_default_and_repr(self, resnet):
+        assert TorchvisionPyramid(resnet, ["layer1"]).precision == DEFAULT_PRECISION
+        assert "precision='bf16'" in repr(TorchvisionPyramid(resnet, ["layer1"], precision="bf16"))
+
+    @needs_bf16
+    def test_bf16_levels_are_fp32_nchw_and_close(self, resnet):
+        nodes = ["relu", "layer1", "layer2", "layer3"]
+        fp32, bf16 = (TorchvisionPyramid(resnet, nodes, precision=p) for p in ("fp32", "bf16"))
+        images = torch.rand(2, 3, 64, 96, generator=torch.Generator().manual_seed(0))
+        with torch.no_grad():
+            reference, levels = fp32(images), bf16(images)
+        for a, b in zip(reference, levels, strict=True):
+            assert b.features.dtype == torch.float32 and b.features.is_contiguous(), b.name
+            assert (b.name, b.stride, b.offset, b.features.shape) == (a.name, a.stride, a.offset, a.features.shape)
+            assert not torch.equal(a.features, b.features)
+            assert float((b.features - a.features).norm() / a.features.norm()) < 0.03, b.name
+
+    def test_float64_stays_float64(self):
+        torch.manual_seed(0)
+        model = resnet18(weights=None).double().eval()
+        fp32, bf16 = (TorchvisionPyramid(model, ["layer1"], precision=p) for p in ("fp32", "bf16"))
+        images = torch.rand(1, 3, 32, 32, dtype=torch.float64)
+        with torch.no_grad():
+            a, b = fp32(images)[0].features, bf16(images)[0].features
+        assert b.dtype == torch.float64 and torch.equal(a, b)
+
+    def test_fallback_warns_and_computes_fp32(self, resnet, monkeypatch):
+        from kornia_lk.pyramids import precision as module
+
+        monkeypatch.setattr(module, "bf16_unsupported_reason", lambda device: "no bfloat16 here (test)")
+        images = torch.rand(1, 3, 32, 32)
+        with pytest.warns(UserWarning, match=r"precision='bf16': no bfloat16 here \(test\)"):
+            levels = TorchvisionPyramid(resnet, ["layer1"], precision="bf16")(images)
+        assert torch.equal(levels[0].features, TorchvisionPyramid(resnet, ["layer1"])(images)[0].features)
+
+    @needs_bf16
+    def test_bf16_features_align_and_train(self):
+        torch.manual_seed(0)
+        model = resnet18(weights=None).eval()
+        image = bundled_image("graf1.jpg")[..., 80:144, 100:164].contiguous()
+        truth = torch.tensor([[[1.0, 0.0, 0.6], [0.0, 1.0, -0.4], [0.0, 0.0, 1.0]]])
+        reference = render(image, truth)
+        pyramid = TorchvisionPyramid(model, ["relu", "layer1"], precision="bf16")
+        result = kl.LucasKanade("translation", pyramid=pyramid, iterations=10)(image, reference)
+        assert torch.isfinite(result.params).all()
+        (result.params - truth[:, :2, 2]).square().sum().backward()
+        for name in ("conv1", "layer1.0.conv1"):
+            grad = model.get_parameter(f"{name}.weight").grad
+            assert grad is not None and grad.dtype == torch.float32, name
+            assert torch.isfinite(grad).all() and grad.abs().sum() > 0, name

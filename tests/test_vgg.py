@@ -12,11 +12,13 @@ import kornia
 import numpy as np
 import pytest
 import torch
-from helpers import bundled_image
+from helpers import bundled_image, perturbed_corners, render
 
 import kornia_lk as kl
 from kornia_lk import weights as kw
+from kornia_lk.geometry import corner_error
 from kornia_lk.io import load_image
+from kornia_lk.pyramids.precision import bf16_unsupported_reason
 from kornia_lk.pyramids.vgg import VGG16_CHANNELS, VGG16_LEVEL_NAMES, VGG16Pyramid
 from kornia_lk.warps import intrinsics_from_fov
 
@@ -389,3 +391,199 @@ def test_recovers_a_small_rotation() -> None:
         warp, pyramid=VGG16Pyramid(normalize=None, levels=["relu2_2", "relu3_3", "relu4_3"]), iterations=30, detach=True
     )
     assert warp.error(fine(image, reference).params, truth).max() < 1e-3
+
+
+# ------------------------------------------------------------------------------------------------------ precision
+needs_bf16 = pytest.mark.skipif(
+    bf16_unsupported_reason(torch.device("cpu")) is not None,
+    reason=f"no bfloat16 convolutions on this CPU: {bf16_unsupported_reason(torch.device('cpu'))}",
+)
+#: How close bf16 features must align to fp32 ones (the rule of the default precision, docs/lighting.md).
+BF16_TOLERANCE_PX = 0.1
+BF16_TOLERANCE_RAD = 1e-3
+
+
+def _reference_forward(pyramid: VGG16Pyramid, images: torch.Tensor) -> list[torch.Tensor]:
+    """The 13 ReLU outputs written out with ``F.conv2d`` / ``F.max_pool2d``: what ``precision="fp32"`` computes."""
+    x, outputs = pyramid.preprocess(images), []
+    for index, (name, conv) in enumerate(pyramid.convs.items()):
+        if index > 0 and name.endswith("_1"):
+            x = torch.nn.functional.max_pool2d(x, 2, 2)
+        x = torch.nn.functional.conv2d(x, conv.weight, conv.bias, padding=1).relu()
+        outputs.append(x)
+    return outputs
+
+
+@pytest.mark.parametrize("precision", ["fp16", "FP32", "bfloat16", None, 32, True])
+def test_bad_precision(precision: object) -> None:
+    with pytest.raises(ValueError, match="precision must be one of 'fp32', 'bf16'"):
+        VGG16Pyramid(weights=None, precision=precision)
+
+
+def test_default_precision_and_repr() -> None:
+    pyramid = VGG16Pyramid(levels=["relu1_2"], weights=None)
+    assert pyramid.precision == kl.pyramids.DEFAULT_PRECISION in ("fp32", "bf16")
+    assert "precision='bf16'" in repr(VGG16Pyramid(levels=["relu1_2"], weights=None, precision="bf16"))
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_fp32_is_the_plain_network_bit_for_bit(random_pyramid: VGG16Pyramid, dtype: torch.dtype) -> None:
+    pyramid = VGG16Pyramid(weights=None, precision="fp32").to(dtype).eval()
+    pyramid.load_state_dict(random_pyramid.state_dict())
+    images = torch.rand(2, 3, 48, 40, dtype=dtype, generator=torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        levels, expected = pyramid(images), _reference_forward(pyramid, images)
+    for level, reference in zip(levels, expected, strict=True):
+        assert level.features.dtype == dtype and torch.equal(level.features, reference), level.name
+
+
+@needs_bf16
+@pytest.mark.parametrize("normalize", [None, "std"])
+def test_bf16_levels_are_fp32_nchw_and_close(random_pyramid: VGG16Pyramid, normalize: str | None) -> None:
+    fp32 = VGG16Pyramid(weights=None, normalize=normalize).eval()
+    bf16 = VGG16Pyramid(weights=None, normalize=normalize, precision="bf16").eval()
+    fp32.load_state_dict(random_pyramid.state_dict())
+    bf16.load_state_dict(random_pyramid.state_dict())
+    images = torch.nn.functional.interpolate(bundled_image("graf1.jpg"), size=(64, 80), mode="area")
+    with torch.no_grad():
+        reference, levels = fp32(images), bf16(images)
+    for a, b in zip(reference, levels, strict=True):
+        assert b.features.dtype == torch.float32 and b.features.is_contiguous(), b.name
+        assert (b.name, b.stride, b.offset, b.features.shape) == (a.name, a.stride, a.offset, a.features.shape)
+        assert not torch.equal(a.features, b.features)  # it did run in bfloat16
+        error = float((b.features - a.features).norm() / a.features.norm())
+        assert error < 0.03, (b.name, error)
+
+
+def test_bf16_leaves_float64_in_float64(random_pyramid: VGG16Pyramid) -> None:
+    """float64 images run in float64 whatever the precision (autocast leaves float64 alone; gradcheck needs it)."""
+    fp32 = VGG16Pyramid(weights=None, levels=["relu2_2", "relu3_1"]).double().eval()
+    bf16 = VGG16Pyramid(weights=None, levels=["relu2_2", "relu3_1"], precision="bf16").double().eval()
+    bf16.load_state_dict(fp32.state_dict())
+    images = torch.rand(1, 3, 32, 32, dtype=torch.float64)
+    with torch.no_grad():
+        for a, b in zip(fp32(images), bf16(images), strict=True):
+            assert b.features.dtype == torch.float64 and torch.equal(a.features, b.features)
+
+
+def test_bf16_falls_back_to_fp32_with_a_warning(monkeypatch: pytest.MonkeyPatch) -> None:
+    from kornia_lk.pyramids import precision as module
+
+    monkeypatch.setattr(module, "bf16_unsupported_reason", lambda device: "no bfloat16 here (test)")
+    fp32 = VGG16Pyramid(weights=None, levels=["relu2_1"]).eval()
+    bf16 = VGG16Pyramid(weights=None, levels=["relu2_1"], precision="bf16").eval()
+    bf16.load_state_dict(fp32.state_dict())
+    images = torch.rand(1, 3, 32, 32)
+    with pytest.warns(UserWarning, match=r"precision='bf16': no bfloat16 here \(test\); .* computed in fp32"):
+        levels = bf16(images)
+    assert torch.equal(levels[0].features, fp32(images)[0].features)
+
+
+@needs_bf16
+def test_trainable_bf16_pyramid_gets_finite_gradients() -> None:
+    torch.manual_seed(0)
+    pyramid = VGG16Pyramid(levels=["relu1_2", "relu2_2"], weights=None, precision="bf16")
+    image = bundled_image("graf1.jpg")[..., 80:144, 100:164].contiguous()
+    truth = torch.tensor([[[1.0, 0.0, 0.6], [0.0, 1.0, -0.4], [0.0, 0.0, 1.0]]])
+    reference = render(image, truth)
+    result = kl.LucasKanade("translation", pyramid=pyramid, iterations=5)(image, reference)
+    loss = (result.params - truth[:, :2, 2]).square().sum()
+    loss.backward()
+    for name, conv in pyramid.convs.items():
+        grad = conv.weight.grad
+        assert grad is not None and grad.dtype == torch.float32, name
+        assert torch.isfinite(grad).all() and grad.abs().sum() > 0, name
+
+
+def _align_both(warp, pyramid_options: dict, template, reference, init, iterations: int = 30):
+    estimates = []
+    for precision in ("fp32", "bf16"):
+        pyramid = VGG16Pyramid(precision=precision, **pyramid_options).eval()
+        lk = kl.LucasKanade(warp, pyramid=pyramid, iterations=iterations, detach=True)
+        with torch.no_grad():
+            estimates.append(lk(template, reference.expand(len(init), -1, -1, -1), init=init))
+    return estimates
+
+
+@needs_hed
+@needs_bf16
+@pytest.mark.slow
+@pytest.mark.parametrize("pair", ["graf", "leuven"])
+def test_bf16_aligns_the_bundled_homography_pairs_like_fp32(pair: str, graf, leuven) -> None:
+    """graf1 -> graf2 (viewpoint) and leuven1 -> leuven4 (lighting), all 13 raw levels (the command line's VGG-16),
+    from the ground truth with its corners moved by up to 8 px: bf16 ends within 0.1 px of fp32, start by start."""
+    template, reference, truth = {"graf": graf, "leuven": leuven}[pair]
+    height, width = template.shape[-2:]
+    init = perturbed_corners(truth[None].expand(4, -1, -1), height, width, 8.0, seed=0)
+    fp32, bf16 = _align_both("homography", {"normalize": None}, template, reference, init)
+    distance = corner_error(bf16.matrix, fp32.matrix, height, width)
+    error_fp32 = corner_error(fp32.matrix, truth, height, width)
+    error_bf16 = corner_error(bf16.matrix, truth, height, width)
+    print(pair, "fp32", error_fp32.tolist(), "bf16", error_bf16.tolist(), "distance", distance.tolist())
+    assert (error_fp32 < 2.0).all() and (error_bf16 < 2.0).all()
+    assert distance.max() < BF16_TOLERANCE_PX
+
+
+@needs_hed
+@needs_bf16
+@pytest.mark.slow
+def test_bf16_aligns_the_bundled_webcam_pair_like_fp32() -> None:
+    """courbevoie day -> night (rotation warp, truth the identity), all 13 raw levels, starts of 0.05-0.1 rad."""
+    template = bundled_image("webcam_courbevoie_20140405_112704.jpg")
+    reference = bundled_image("webcam_courbevoie_20140604_025707.jpg")
+    warp = kl.Rotation(intrinsics_from_fov(60.0, *template.shape[-2:]))
+    init = torch.tensor([[0.05, 0.0, 0.0], [0.0, -0.07, 0.01], [-0.06, 0.06, 0.0], [0.03, 0.09, -0.02]])
+    fp32, bf16 = _align_both(warp, {"normalize": None}, template, reference, init)
+    distance = warp.error(bf16.params, fp32.params)
+    print("fp32", warp.error(fp32.params, torch.zeros_like(init)).tolist(), "distance", distance.tolist())
+    assert (warp.error(fp32.params, torch.zeros_like(init)) < 0.02).all()
+    assert distance.max() < BF16_TOLERANCE_RAD
+
+
+# ------------------------------------------------------------------------------------------------- command line
+G1, G2 = (
+    str(Path(__file__).resolve().parents[1] / "data" / "graf1.jpg"),
+    str(Path(__file__).resolve().parents[1] / "data" / "graf2.jpg"),
+)
+
+
+def _cli_error(argv: list[str], capsys: pytest.CaptureFixture) -> str:
+    from kornia_lk.cli import main
+
+    assert main(argv) == 2
+    lines = capsys.readouterr().err.splitlines()
+    assert len(lines) == 1 and lines[0].startswith("kornia-lk: error: "), lines
+    return lines[0]
+
+
+@pytest.mark.parametrize(
+    ("options", "match"),
+    [
+        (["--pyramid", "rgb", "--weights", "hed"], "--weights hed: applies to --pyramid vgg16 only, not rgb"),
+        (["--pyramid", "sift", "--weights", "none"], "--weights none: applies to --pyramid vgg16 only, not sift"),
+        (["--weights", "imagenet"], "--weights imagenet: applies to --pyramid vgg16 only, not rgb"),
+        (["--pyramid", "gray", "--precision", "bf16"], "--precision bf16: applies to --pyramid vgg16 only"),
+        (["--pyramid", "vgg16", "--precision", "fp16"], "argument --precision: invalid choice: 'fp16'"),
+    ],
+)
+@pytest.mark.parametrize("command", ["align", "mosaic"])
+def test_cli_refuses_cnn_options_for_other_pyramids(command, options, match, tmp_path, capsys) -> None:
+    argv = [command, G1, G2] if command == "align" else [command, G1, "--fov", "60", "--out", str(tmp_path / "p.png")]
+    assert match in _cli_error(argv + options, capsys)
+    assert not (tmp_path / "p.png").exists()
+
+
+@pytest.mark.parametrize(
+    ("options", "precision"),
+    [([], kl.pyramids.DEFAULT_PRECISION), (["--precision", "bf16"], "bf16"), (["--precision", "fp32"], "fp32")],
+)
+def test_cli_precision_reaches_the_pyramid(options, precision) -> None:
+    from kornia_lk.cli import build_parser
+    from kornia_lk.cli.features import make_pyramid
+
+    for command in (["align", G1, G2], ["mosaic", G1, "--fov", "60", "--out", "p.png"]):
+        args = build_parser().parse_args([*command, "--pyramid", "vgg16", "--weights", "none", *options])
+        pyramid = make_pyramid(args)
+        assert isinstance(pyramid, VGG16Pyramid) and pyramid.precision == precision
+    args = build_parser().parse_args(["align", G1, G2, "--pyramid", "gray", "--precision", "fp32"])
+    assert not isinstance(make_pyramid(args), VGG16Pyramid)
