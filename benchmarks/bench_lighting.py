@@ -27,21 +27,31 @@ from __future__ import annotations
 import argparse
 import math
 import os
+import statistics
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
 import torch
 from _common import DATA_ROOT, Report, environment, format_fine, write_outputs
 from kornia.geometry.transform import get_perspective_transform
-from torch import Tensor
+from torch import Tensor, nn
 from tqdm import tqdm
 
 from kornia_lk import LucasKanade
 from kornia_lk.geometry import apply_matrix, corner_error, image_corners, input_from_level
 from kornia_lk.io import load_image, load_matrix
-from kornia_lk.pyramids import DenseSIFTPyramid, ImagePyramid, VGG16Pyramid, fit_size, resize_geometry, resize_images
+from kornia_lk.pyramids import (
+    PRECISIONS,
+    DenseSIFTPyramid,
+    ImagePyramid,
+    VGG16Pyramid,
+    fit_size,
+    resize_geometry,
+    resize_images,
+)
 from kornia_lk.warps import Homography, Rotation, intrinsics_from_fov
 
 SCENES = ("chamonix", "courbevoie", "mexico")
@@ -62,8 +72,16 @@ VGG_SUBSET = ("relu3_3", "relu4_3", "relu5_3")
 class Method:
     key: str
     label: str
-    build: object  # () -> pyramid module
+    build: Callable[..., nn.Module]  # (precision) -> pyramid module; the image and SIFT pyramids take none
     iterations: int
+
+    @property
+    def cnn(self) -> bool:
+        """Whether the pyramid is a CNN's, which runs at every precision of ``--precisions``."""
+        return self.key.startswith("vgg")
+
+    def make(self, precision: str) -> nn.Module:
+        return self.build(precision) if self.cnn else self.build()
 
 
 def webcam_methods(iterations: int) -> dict[str, Method]:
@@ -74,23 +92,33 @@ def webcam_methods(iterations: int) -> dict[str, Method]:
         Method(
             "vgg345",
             "VGG-16 hed relu3_3,4_3,5_3, raw",
-            lambda: VGG16Pyramid(levels=VGG_SUBSET, normalize=None),
+            lambda precision: VGG16Pyramid(levels=VGG_SUBSET, normalize=None, precision=precision),
             iterations,
         ),
         Method(
             "vgg345std",
             "VGG-16 hed relu3_3,4_3,5_3, std",
-            lambda: VGG16Pyramid(levels=VGG_SUBSET, normalize="std"),
+            lambda precision: VGG16Pyramid(levels=VGG_SUBSET, normalize="std", precision=precision),
             iterations,
         ),
         Method(
             "vgg345std50",
             "VGG-16 hed relu3_3,4_3,5_3, std, 50 it",
-            lambda: VGG16Pyramid(levels=VGG_SUBSET, normalize="std"),
+            lambda precision: VGG16Pyramid(levels=VGG_SUBSET, normalize="std", precision=precision),
             50,
         ),
-        Method("vggall", "VGG-16 hed all 13, raw", lambda: VGG16Pyramid(normalize=None), iterations),
-        Method("vggallstd", "VGG-16 hed all 13, std", lambda: VGG16Pyramid(normalize="std"), iterations),
+        Method(
+            "vggall",
+            "VGG-16 hed all 13, raw",
+            lambda precision: VGG16Pyramid(normalize=None, precision=precision),
+            iterations,
+        ),
+        Method(
+            "vggallstd",
+            "VGG-16 hed all 13, std",
+            lambda precision: VGG16Pyramid(normalize="std", precision=precision),
+            iterations,
+        ),
     ]
     return {m.key: m for m in methods}
 
@@ -105,10 +133,15 @@ def leuven_methods(iterations: int) -> dict[str, Method]:
         Method(
             "vgg345std",
             "VGG-16 hed relu3_3,4_3,5_3, std",
-            lambda: VGG16Pyramid(levels=VGG_SUBSET, normalize="std"),
+            lambda precision: VGG16Pyramid(levels=VGG_SUBSET, normalize="std", precision=precision),
             iterations,
         ),
-        Method("vggallstd", "VGG-16 hed all 13, std", lambda: VGG16Pyramid(normalize="std"), iterations),
+        Method(
+            "vggallstd",
+            "VGG-16 hed all 13, std",
+            lambda precision: VGG16Pyramid(normalize="std", precision=precision),
+            iterations,
+        ),
     ]
     return {m.key: m for m in methods}
 
@@ -170,12 +203,12 @@ def webcam(args: argparse.Namespace, report: Report, rows: list[dict], bar: tqdm
         template = resize_images(load_image(folder / f1), (SIZE, SIZE))
         reference = resize_images(load_image(folder / f2), (SIZE, SIZE))
         keys = args.swap_methods if swapped else args.methods
-        for key in keys:
+        for key, precision in runs(methods, keys, args.precisions):
             method = methods[key]
-            if key not in cache:
-                cache[key] = method.build().eval()
-            lk = LucasKanade(warp, cache[key], iterations=method.iterations, detach=True)
-            bar.set_postfix_str(f"{scene} {kind}{' swapped' if swapped else ''} {key}")
+            if (key, precision) not in cache:
+                cache[key, precision] = method.make(precision).eval()
+            lk = LucasKanade(warp, cache[key, precision], iterations=method.iterations, detach=True)
+            bar.set_postfix_str(f"{scene} {kind}{' swapped' if swapped else ''} {key} {precision}")
             params, seconds, iterations = run_batch(lk, template, reference, init)
             error = warp.error(params, torch.zeros_like(params))
             for index in range(init.shape[0]):
@@ -187,9 +220,12 @@ def webcam(args: argparse.Namespace, report: Report, rows: list[dict], bar: tqdm
                         "template": f1,
                         "reference": f2,
                         "method": key,
+                        "precision": precision,
                         "label": method.label,
+                        "start": index,
                         "magnitude": float(magnitudes[index]),
                         "init": init[index].tolist(),
+                        "params": params[index].tolist(),
                         "error": float(error[index]),
                         "success": bool(error[index] < ROT_SUCCESS),
                         "iterations": iterations[index].tolist(),
@@ -197,6 +233,11 @@ def webcam(args: argparse.Namespace, report: Report, rows: list[dict], bar: tqdm
                     }
                 )
             bar.update(1)
+
+
+def runs(methods: dict[str, Method], keys: list[str], precisions: list[str]) -> list[tuple[str, str]]:
+    """``(method key, precision)`` of every batch: the CNN methods at each of ``precisions``, the others at fp32."""
+    return [(key, precision) for key in keys for precision in (precisions if methods[key].cnn else ["fp32"])]
 
 
 def leuven_pair(target: int) -> tuple[Tensor, Tensor, Tensor]:
@@ -225,10 +266,10 @@ def leuven(args: argparse.Namespace, report: Report, rows: list[dict], bar: tqdm
         height, width = template.shape[-2:]
         init = homography_starts(truth, height, width, args.leuven_starts, args.seed + target)
         initial_error = corner_error(init, truth[None].expand_as(init), height, width)
-        for key in args.leuven_methods:
+        for key, precision in runs(methods, args.leuven_methods, args.precisions):
             method = methods[key]
-            lk = LucasKanade(Homography(), method.build().eval(), iterations=method.iterations, detach=True)
-            bar.set_postfix_str(f"leuven 1->{target} {key}")
+            lk = LucasKanade(Homography(), method.make(precision).eval(), iterations=method.iterations, detach=True)
+            bar.set_postfix_str(f"leuven 1->{target} {key} {precision}")
             params, seconds, iterations = run_batch(lk, template, reference, init.float())
             matrices = lk.warp.matrix(params).double()
             error = corner_error(matrices, truth[None].expand_as(matrices), height, width)
@@ -239,8 +280,11 @@ def leuven(args: argparse.Namespace, report: Report, rows: list[dict], bar: tqdm
                         "scene": "leuven",
                         "pair": f"1->{target}",
                         "method": key,
+                        "precision": precision,
                         "label": method.label,
+                        "start": index,
                         "initial_error": float(initial_error[index]),
+                        "matrix": matrices[index].tolist(),
                         "error": float(error[index]),
                         "success": bool(error[index] < CORNER_SUCCESS),
                         "iterations": iterations[index].tolist(),
@@ -266,6 +310,20 @@ def _seconds(rows: list[dict]) -> float:
     return sum(seen.values())
 
 
+def _variants(rows: list[dict], labels: dict[str, Method]) -> list[tuple[str, str]]:
+    """The ``(method, precision)`` present in ``rows``, in the methods' order, fp32 first."""
+    present = {(r["method"], r["precision"]) for r in rows}
+    return [(k, p) for k in labels for p in ("fp32", "bf16") if (k, p) in present]
+
+
+def _label(labels: dict[str, Method], key: str, precision: str) -> str:
+    return labels[key].label + (", bf16" if precision == "bf16" else "")
+
+
+def _column(key: str, precision: str) -> str:
+    return key + (" bf16" if precision == "bf16" else "")
+
+
 def print_tables(rows: list[dict], args: argparse.Namespace, report: Report) -> None:
     web = [r for r in rows if r["part"] == "webcam"]
     if web:
@@ -273,10 +331,10 @@ def print_tables(rows: list[dict], args: argparse.Namespace, report: Report) -> 
         headers = ["method", *[f"{m:.2f} rad" for m in MAGNITUDES], "overall", "mean err ok (rad)", "time s"]
         direct = [r for r in web if not r["pair"].endswith("swapped")]
         table = []
-        for key in [k for k in labels if any(r["method"] == k for r in direct)]:
-            mine = [r for r in direct if r["method"] == key]
+        for key, precision in _variants(direct, labels):
+            mine = [r for r in direct if r["method"] == key and r["precision"] == precision]
             by_mag = [_rate([r for r in mine if abs(r["magnitude"] - m) < 1e-6]) for m in MAGNITUDES]
-            table.append([labels[key].label, *by_mag, _rate(mine), _mean_ok(mine), _seconds(mine)])
+            table.append([_label(labels, key, precision), *by_mag, _rate(mine), _mean_ok(mine), _seconds(mine)])
         report.table(
             f"Webcam, all scenes and pairs: successes (final error < {ROT_SUCCESS} rad) per start magnitude",
             headers,
@@ -284,32 +342,110 @@ def print_tables(rows: list[dict], args: argparse.Namespace, report: Report) -> 
         )
         pairs = sorted({(r["scene"], r["pair"]) for r in web}, key=lambda p: (SCENES.index(p[0]), p[1]))
         per_pair = []
-        keys = [k for k in labels if any(r["method"] == k for r in web)]
+        variants = _variants(web, labels)
         for scene, pair in pairs:
             cells = []
-            for key in keys:
-                mine = [r for r in web if r["method"] == key and r["scene"] == scene and r["pair"] == pair]
+            for key, precision in variants:
+                mine = [
+                    r
+                    for r in web
+                    if (r["method"], r["precision"], r["scene"], r["pair"]) == (key, precision, scene, pair)
+                ]
                 cells.append(_rate(mine))
             per_pair.append([f"{scene} {pair}", *cells])
-        report.table("Webcam, per pair: successes", ["pair", *keys], per_pair)
+        report.table("Webcam, per pair: successes", ["pair", *[_column(*v) for v in variants]], per_pair)
     leu = [r for r in rows if r["part"] == "leuven"]
     if leu:
         labels = leuven_methods(args.iterations)
-        keys = [k for k in labels if any(r["method"] == k for r in leu)]
+        variants = _variants(leu, labels)
         pairs = sorted({r["pair"] for r in leu})
         table = []
-        for key in keys:
-            mine = [r for r in leu if r["method"] == key]
+        for key, precision in variants:
+            mine = [r for r in leu if r["method"] == key and r["precision"] == precision]
             cells = [_rate([r for r in mine if r["pair"] == p]) for p in pairs]
             median = sorted(r["error"] for r in mine)[len(mine) // 2]
-            table.append([labels[key].label, *cells, _rate(mine), _mean_ok(mine), median, _seconds(mine)])
-        initial = [r["initial_error"] for r in leu if r["method"] == keys[0]]
+            label = _label(labels, key, precision)
+            table.append([label, *cells, _rate(mine), _mean_ok(mine), median, _seconds(mine)])
+        initial = [r["initial_error"] for r in leu if (r["method"], r["precision"]) == variants[0]]
         report.table(
             f"Leuven (320 px wide): successes (final mean corner error < {CORNER_SUCCESS} px); initial corner error "
             f"{min(initial):.1f}-{max(initial):.1f} px",
             ["method", *pairs, "overall", "mean err ok (px)", "median err (px)", "time s"],
             table,
         )
+    precision_table(rows, report)
+
+
+def precision_table(rows: list[dict], report: Report) -> None:
+    """bf16 against fp32, start by start, for every CNN method run at both precisions.
+
+    Per pair: successes at each precision, the mean error of the successful starts at each, and the largest
+    distance between the bf16 and the fp32 estimate of one start among the starts both got right (rotation angle
+    between the two estimates, or mean distance of the image corners mapped by the two homographies).
+    """
+    fp32 = {(r["part"], r["scene"], r["pair"], r["method"], r["start"]): r for r in rows if r["precision"] == "fp32"}
+    paired = [(fp32[key], r) for r in rows if r["precision"] == "bf16" and (key := _start_key(r)) in fp32]
+    if not paired:
+        return
+    table = []
+    groups = sorted({_start_key(a)[:4] for a, _ in paired}, key=lambda g: (g[0] != "webcam", g))
+    for group in groups:
+        mine = [(a, b) for a, b in paired if _start_key(a)[:4] == group]
+        both = [(a, b) for a, b in mine if a["success"] and b["success"]]
+        part, scene, pair, method = group
+        unit = "rad" if part == "webcam" else "px"
+        distance = max((_estimate_distance(a, b) for a, b in both), default=float("nan"))
+        median = statistics.median(_estimate_distance(a, b) for a, b in mine)
+        mean_fp32 = _mean_ok([a for a, _ in mine])
+        mean_bf16 = _mean_ok([b for _, b in mine])
+        table.append(
+            [
+                f"{scene} {pair}" if part == "webcam" else f"leuven {pair}",
+                method,
+                _rate([a for a, _ in mine]),
+                _rate([b for _, b in mine]),
+                mean_fp32,
+                mean_bf16,
+                _small(abs(mean_bf16 - mean_fp32)),
+                _small(distance),
+                _small(median),
+                unit,
+            ]
+        )
+    report.table(
+        "bf16 against fp32, start by start: successes, mean error of the successful starts, and the largest distance "
+        "between the two estimates of one start (starts both got right), and its median over all starts",
+        [
+            "pair",
+            "method",
+            "fp32 ok",
+            "bf16 ok",
+            "fp32 mean err",
+            "bf16 mean err",
+            "|difference|",
+            "max distance",
+            "unit",
+        ],
+        table,
+    )
+
+
+def _small(value: float) -> str:
+    """Two significant digits (differences and distances span several decades), ``-`` for NaN."""
+    return "-" if math.isnan(value) else f"{value:.2g}"
+
+
+def _start_key(row: dict) -> tuple:
+    return row["part"], row["scene"], row["pair"], row["method"], row["start"]
+
+
+def _estimate_distance(a: dict, b: dict) -> float:
+    """Rotation angle (rad) between two webcam estimates, or mean corner distance (px) of two leuven homographies."""
+    if a["part"] == "webcam":
+        warp = Rotation(intrinsics_from_fov(FOV_DEGREES, SIZE, SIZE))
+        return float(warp.error(torch.tensor([b["params"]]), torch.tensor([a["params"]]))[0])
+    height, width = a["size"]
+    return float(corner_error(torch.tensor([b["matrix"]]), torch.tensor([a["matrix"]]), height, width)[0])
 
 
 # -- main --------------------------------------------------------------------------------------------------------------
@@ -327,6 +463,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--leuven-starts", type=int, default=6, help="leuven starts per pair")
     parser.add_argument("--leuven-methods", default="rgb,rgbnorm,sift,vgg345std", help=",".join(leuven_methods(0)))
     parser.add_argument("--iterations", type=int, default=30, help="maximum iterations per level")
+    parser.add_argument(
+        "--precisions", default="fp32,bf16", help="feature precisions of the VGG-16 methods (comma-separated)"
+    )
     parser.add_argument("--only", choices=("webcam", "leuven"), default=None)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=min(2, os.cpu_count() or 1))
@@ -337,6 +476,9 @@ def main(argv: list[str] | None = None) -> int:
     args.methods = [m for m in args.methods.split(",") if m]
     args.swap_methods = [m for m in args.swap_methods.split(",") if m]
     args.leuven_methods = [m for m in args.leuven_methods.split(",") if m]
+    args.precisions = [p for p in args.precisions.split(",") if p]
+    if not args.precisions or any(p not in PRECISIONS for p in args.precisions):
+        parser.error(f"--precisions: expected a comma-separated subset of {','.join(PRECISIONS)}")
     for name, given, known in (
         ("--methods", args.methods, webcam_methods(0)),
         ("--swap-methods", args.swap_methods, webcam_methods(0)),
@@ -366,9 +508,11 @@ def main(argv: list[str] | None = None) -> int:
     rows: list[dict] = []
     total = 0
     if args.only in (None, "webcam"):
-        total += len(SCENES) * len(args.pairs) * len(args.methods) + (len(args.swap_methods) if args.swap else 0)
+        webcam_runs = len(runs(webcam_methods(0), args.methods, args.precisions))
+        swap_runs = len(runs(webcam_methods(0), args.swap_methods, args.precisions)) if args.swap else 0
+        total += len(SCENES) * len(args.pairs) * webcam_runs + swap_runs
     if args.only in (None, "leuven"):
-        total += len(LEUVEN_TARGETS) * len(args.leuven_methods)
+        total += len(LEUVEN_TARGETS) * len(runs(leuven_methods(0), args.leuven_methods, args.precisions))
     start = time.perf_counter()
     interrupted = False
     with tqdm(total=total, desc="batches", file=sys.stderr) as bar:
