@@ -20,6 +20,10 @@ read (template, sampled reference and two gradient channels per feature channel)
 lists its most expensive operators (torch.profiler).
 
 ``--json`` writes every measured row, ``--markdown`` the printed tables and notes as Markdown (for a results page).
+
+This script is longer than 400 lines because it is one results page's set of tables (accuracy and time per pair
+against two peers, where one call spends its time, one iteration against the bandwidth bound) built on shared data
+and one report; the code each table needs stays beside it.
 """
 
 from __future__ import annotations

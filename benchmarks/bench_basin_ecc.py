@@ -26,6 +26,10 @@ library's RGB pyramid (``ImagePyramid`` stops before a side drops below 20: 224 
 
 Writes ``DIR/ecc_basins.json`` (rewritten atomically after each pair, in the layout of ``kornia-lk basin`` with the
 method ``ecc``) and prints the mean basin area per scene, level and whole; ``--markdown`` writes the tables too.
+
+This script is longer than 400 lines because it runs the whole basin study for OpenCV ECC (grids and starts shared
+with the library's study, per-level and coarse-to-fine runs, worker processes, the JSON document and its tables) in
+one place, so that its settings can be read against the library's.
 """
 
 from __future__ import annotations

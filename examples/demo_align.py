@@ -19,6 +19,9 @@ level), and prints a table.
 
 Run: ``python examples/demo_align.py --out out/demo [--pyramids rgb,gray,rgb-normalised,vgg16]
 [--rotation-pyramids rgb,sift,vgg16]``.
+
+This example is longer than 400 lines because it is meant to be read and copied whole: the pairs, the alignment on
+each pyramid, the report and its figure are in one file.
 """
 
 from __future__ import annotations
