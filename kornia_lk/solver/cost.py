@@ -196,6 +196,9 @@ class LevelCost:
         """``(Bt,)`` weighted fraction of template pixels that can take part at all: finite in every channel and
         inside the border ramp (0 for an all-NaN template or a 2x2 level with a one-pixel ramp)."""
         state = self.state
+        if state.valid is None:  # every pixel finite: is there a pixel inside the ramp? (no pass over the image)
+            inside = self.options.border == 0 or min(self.height, self.width) >= 3
+            return state.template.new_full((state.template.shape[0],), 1.0 if inside else 0.0)
         xs, ys = normalized_grid(self.height, self.width, state.template)
         grid_y, grid_x = torch.meshgrid(ys, xs, indexing="ij")
         inside = self._border_weight(grid_x.reshape(1, -1), grid_y.reshape(1, -1), self.height, self.width)

@@ -153,7 +153,7 @@ class LevelSolver:
         opts = self.options
         state = LoopState.start(params, opts.damping)
         no_data = self.cost.template_support().expand(params.shape[0]) <= 0
-        if bool(no_data.any()):
+        if bool(no_data.any()):  # one device sync per level, not per iteration
             state = replace(state, status=state.status.masked_fill(no_data, int(Status.NO_DATA)), done=no_data)
         full = state
         index: Tensor | None = None  # None: all samples, in order
