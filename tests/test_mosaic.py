@@ -36,7 +36,7 @@ from kornia_lk.mosaic import (
 )
 from kornia_lk.mosaic.checks import check_image_batch
 from kornia_lk.mosaic.quality import QualityLevel
-from kornia_lk.mosaic.recovery import RecoveryPlanner, keyframe_order
+from kornia_lk.mosaic.recovery import RecoveryPlanner, RecoverySearch, keyframe_order, shift_pixels
 from kornia_lk.prepared import PreparedTemplate
 from kornia_lk.pyramids import VGG16_LEVEL_NAMES, PyramidLevel, VGG16Pyramid
 from kornia_lk.solver import Status
@@ -559,7 +559,7 @@ class TestRotationTracker:
 
     def test_recovery_with_two_candidates(self, camera, sweep):
         frames, rotations = sweep
-        tracker = RotationTracker(K=camera["K"], max_candidates=2)
+        tracker = RotationTracker(K=camera["K"], recovery_budget=2, recovery_batch=None)
         tracker.track_sequence(frames, progress=False)
         jumped = tracker.track(frames[1])
         assert jumped.tracked and jumped.attempts == 3 and jumped.keyframe_index == 0
@@ -714,7 +714,7 @@ class TestTrackerConfig:
         )
         assert config.quality_level == 1 and config.quality_source in QUALITY_SOURCES
         assert config.motion_model in MOTION_MODELS and config.lk_options == {}
-        assert len(TrackerConfig.field_names()) == 19
+        assert len(TrackerConfig.field_names()) == 20
 
     @pytest.mark.parametrize(
         ("field", "value"),
@@ -732,7 +732,9 @@ class TestTrackerConfig:
             ("quality_source", "depth"),
             ("motion_model", "teleport"),
             ("coast_frames", -1),
-            ("max_candidates", 0),
+            ("recovery_budget", -1),
+            ("recovery_budget", 2.0),
+            ("recovery_batch", 0),
             ("min_texture", -0.1),
             ("overlap_grid", 0),
             ("tol", -1e-3),
@@ -800,7 +802,7 @@ class TestTrackerParts:
         prediction = keyframes[0].rotation
         overlaps = keyframes.overlaps(prediction)
         order = keyframe_order(overlaps)
-        planner = RecoveryPlanner(max_candidates=3, min_view_overlap=0.3)
+        planner = RecoveryPlanner(budget=3, min_view_overlap=0.3)
         indices, inits = planner.candidates(keyframes, order, overlaps, prediction, last=None)
         assert len(indices) == len(inits) <= 3 and indices[0] == order[0]
         assert torch.equal(inits[0], keyframes[order[0]].rotation)
@@ -808,8 +810,88 @@ class TestTrackerParts:
         assert indices[-1] in far  # at least one slot for the keyframes away from the prediction
         later, _ = planner.candidates(keyframes, order, overlaps, prediction, last=None)
         assert later[-1] != indices[-1] or len(far) == 1  # the far keyframes are taken in turn
-        single, _ = RecoveryPlanner(max_candidates=1).candidates(keyframes, order, overlaps, prediction, None)
+        single, _ = RecoveryPlanner(budget=1).candidates(keyframes, order, overlaps, prediction, None)
         assert single == [order[0]]
+
+    def test_recovery_search_order_repeats_and_budget(self, tracked_sweep):
+        """Other keyframes from the prediction first (by promise), then restarts; a start that repeats an alignment
+        already run is skipped; the last alignment of the budget goes to a keyframe away from the prediction."""
+        tracker, _ = tracked_sweep
+        keyframes = tracker.map
+        prediction = keyframes[0].rotation
+        overlaps = keyframes.overlaps(prediction)
+        order = keyframe_order(overlaps)
+        near = [j for j in order[1:] if float(overlaps[j]) >= 0.3]
+        far = [j for j in order[1:] if float(overlaps[j]) < 0.3]
+        assert near and far
+        focal = float(keyframes.K[0, 0])
+        planner = RecoveryPlanner(budget=3, min_view_overlap=0.3, batch=1)
+        first_end = prediction @ pan_tilt_rotation(torch.tensor(math.radians(0.5)))[0]
+        search = planner.search(keyframes, order, overlaps, prediction, None, first_end, False, batch=1)
+        ((j, start),) = search.next_batch()
+        promise = {k: float(overlaps[k]) * keyframes[k].last_quality for k in near}
+        assert j == max(promise, key=promise.get) and torch.equal(start, prediction)
+        no = torch.tensor([False])
+        search.record([j], [start], start[None], no, no)
+        # The first keyframe from its own pose would repeat the first alignment (it started and ended near it).
+        assert float(shift_pixels(keyframes[order[0]].rotation, torch.stack([prediction, first_end]), focal).min()) < 16
+        taken = []
+        while chosen := search.next_batch():
+            taken += chosen
+            search.record([c[0] for c in chosen], [c[1] for c in chosen], torch.stack([c[1] for c in chosen]), no, no)
+        assert len(taken) == 2 and taken[-1][0] in far  # the budget: 3 alignments, the last one far
+        assert all(not (k == order[0] and torch.equal(init, keyframes[order[0]].rotation)) for k, init in taken)
+
+    def test_recovery_search_settles_on_strong_or_agreement(self, tracked_sweep):
+        tracker, _ = tracked_sweep
+        keyframes = tracker.map
+        prediction = keyframes[1].rotation
+        overlaps = keyframes.overlaps(prediction)
+        order = keyframe_order(overlaps)
+        yes, no = torch.tensor([True]), torch.tensor([False])
+        planner = RecoveryPlanner(budget=8, min_view_overlap=0.3, batch=1)
+        search = planner.search(keyframes, order, overlaps, prediction, None, prediction, True, batch=1)
+        ((j, start),) = search.next_batch()
+        nudge = pan_tilt_rotation(torch.tensor(0.5 / float(keyframes.K[0, 0])))[0]  # half a pixel
+        search.record([j], [start], (prediction @ nudge)[None], yes, no)
+        assert search.settled  # an accepted alignment to another keyframe agrees with the first
+        search = planner.search(keyframes, order, overlaps, prediction, None, prediction, True, batch=1)
+        ((j, start),) = search.next_batch()
+        far_off = pan_tilt_rotation(torch.tensor(math.radians(1.0)))[0]
+        search.record([j], [start], (prediction @ far_off)[None], yes, no)
+        assert not search.settled  # a degree apart: not confirmed
+        search.record([j], [start], prediction[None], no, yes)
+        assert search.settled  # strong
+        assert RecoverySearch([], [], budget=4, batch=2, focal=100.0).next_batch() == []
+
+    def test_budget_bounds_the_cost_of_a_lost_frame(self, camera, sweep):
+        """A frame of another scene runs at most 1 + recovery_budget alignments; the exhaustive search runs more."""
+        frames, _ = sweep
+        sequence = [*frames[:8], other_scene("graf2.jpg")[0]]
+        counts = {}
+        for budget, batch in ((4, 2), (2, 1), (8, None)):
+            tracker = RotationTracker(K=camera["K"], recovery_budget=budget, recovery_batch=batch)
+            lost = tracker.track_sequence(sequence, progress=False)[-1]
+            assert not lost.tracked and 1 < lost.attempts <= 1 + budget
+            counts[budget] = lost.attempts
+        assert counts[2] < counts[4] < counts[8]
+        off = RotationTracker(K=camera["K"], recovery_budget=0).track_sequence(sequence, progress=False)[-1]
+        assert not off.tracked and off.attempts == 1
+
+    def test_budgeted_recovery_keeps_the_exhaustive_poses_on_a_sweep(self, camera, sweep, tracked_sweep):
+        """Where every first alignment is strong the poses are those of the exhaustive search, bit for bit; after a
+        jump both recover the same pose, the budgeted search with fewer alignments."""
+        frames, _ = sweep
+        _, budgeted = tracked_sweep
+        exhaustive = RotationTracker(K=camera["K"], recovery_budget=8, recovery_batch=None)
+        for a, b in zip(budgeted, exhaustive.track_sequence(frames, progress=False), strict=True):
+            assert torch.equal(a.rotation, b.rotation) and a.attempts == b.attempts
+        tracker = RotationTracker(K=camera["K"])
+        tracker.track_sequence(frames, progress=False)
+        jumped, jumped_exhaustive = tracker.track(frames[1]), exhaustive.track(frames[1])
+        assert jumped.tracked and jumped_exhaustive.tracked
+        assert float(angle_degrees(jumped.rotation, jumped_exhaustive.rotation)) < 0.01
+        assert jumped.attempts < jumped_exhaustive.attempts
 
     def test_quality_level_is_zero_based(self):
         frame = torch.rand(1, 3, 32, 32)

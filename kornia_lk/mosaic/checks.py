@@ -20,6 +20,7 @@ __all__ = [
     "ROTATION_TOLERANCE",
     "Extent",
     "check_extent",
+    "check_frame",
     "check_frame_values",
     "check_image_batch",
     "check_intrinsics",
@@ -106,6 +107,20 @@ def check_frame_values(frame: Tensor, name: str = "frame") -> None:
         if float(torch.nan_to_num(frame, nan=0.0, posinf=0.0, neginf=0.0).amax()) > 1.0:
             raise ValueError(f"{error}: divide 8-bit (0-255) values by 255") from None
         raise
+
+
+def check_frame(frame: Tensor, name: str = "frame") -> Tensor:
+    """One RGB video frame: ``(1, 3, H, W)`` or ``(3, H, W)`` (returned as ``(1, 3, H, W)``), floating, at least 8x8
+    pixels, finite values in ``[0, 1]`` (:func:`check_frame_values`); errors name ``name``."""
+    if isinstance(frame, Tensor) and frame.ndim == 3:
+        frame = frame[None]
+    check_image_batch(frame, name, channels=3)
+    if frame.shape[0] != 1:
+        raise ValueError(f"{name} must be a (1, 3, H, W) or (3, H, W) RGB tensor, got {tuple(frame.shape)}")
+    if min(frame.shape[-2:]) < 8:
+        raise ValueError(f"{name} must be at least 8x8 pixels, got {tuple(frame.shape[-2:])}")
+    check_frame_values(frame, name)
+    return frame
 
 
 def check_intrinsics(K: Tensor, name: str = "K", batch: int | None = None) -> Tensor:

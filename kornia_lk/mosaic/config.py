@@ -45,7 +45,11 @@ class TrackerConfig:
         quality_source: ``"image"`` or ``"features"`` (:data:`QUALITY_SOURCES`).
         motion_model: ``"constant_velocity"`` or ``"constant_pose"`` (:data:`MOTION_MODELS`).
         coast_frames: lost frames in a row over which ``"constant_velocity"`` keeps predicting motion, ``>= 0``.
-        max_candidates: alignments tried at most in one recovery batch, ``>= 1``.
+        recovery_budget: recovery alignments per frame at most (besides the first alignment), ``>= 0``; 0 turns
+            recovery off. It bounds the cost of a hard frame: each costs about one alignment.
+        recovery_batch: recovery alignments run at once, in order of promise, stopping after the first batch that
+            holds a strong alignment, ``>= 1``; ``None`` runs all ``recovery_budget`` candidates in one batch (in a
+            fixed order, repeats included: the exhaustive search of earlier versions) and keeps the best.
         min_texture: smallest standard deviation of a frame's gray image (values in [0, 1]) for it to be tracked,
             ``>= 0``.
         overlap_grid: grid points per side on which view overlaps are measured, ``>= 1``.
@@ -81,7 +85,8 @@ class TrackerConfig:
     quality_source: str = "image"
     motion_model: str = "constant_velocity"
     coast_frames: int = 5
-    max_candidates: int = 8
+    recovery_budget: int = 4
+    recovery_batch: int | None = 2
     min_texture: float = 0.01
     overlap_grid: int = 16
     tol: float = 1e-3
@@ -124,8 +129,16 @@ class TrackerConfig:
             raise ValueError(f"motion_model must be one of {MOTION_MODELS}, got {self.motion_model!r}")
         if self.coast_frames < 0:
             raise ValueError(f"coast_frames must be >= 0, got {self.coast_frames}")
-        if self.max_candidates < 1:
-            raise ValueError(f"max_candidates must be >= 1, got {self.max_candidates}")
+        if isinstance(self.recovery_budget, bool) or not isinstance(self.recovery_budget, numbers.Integral):
+            raise ValueError(f"recovery_budget must be an int >= 0, got {self.recovery_budget!r}")
+        if self.recovery_budget < 0:
+            raise ValueError(f"recovery_budget must be an int >= 0, got {self.recovery_budget}")
+        if self.recovery_batch is not None and (
+            isinstance(self.recovery_batch, bool)
+            or not isinstance(self.recovery_batch, numbers.Integral)
+            or self.recovery_batch < 1
+        ):
+            raise ValueError(f"recovery_batch must be an int >= 1 or None, got {self.recovery_batch!r}")
         if not self.min_texture >= 0.0:
             raise ValueError(f"min_texture must be >= 0, got {self.min_texture}")
         if self.overlap_grid < 1:
@@ -158,7 +171,10 @@ class TrackerConfig:
         names = set(self.field_names())
         unknown = [name for name in overrides if name not in names]
         if unknown:
-            hints = {"min_overlap": " (the tracker's is min_view_overlap)"}
+            hints = {
+                "min_overlap": " (the tracker's is min_view_overlap)",
+                "max_candidates": " (now recovery_budget)",
+            }
             raise TypeError(
                 "unknown tracker setting "
                 + ", ".join(f"{name!r}{hints.get(name, '')}" for name in unknown)

@@ -71,6 +71,8 @@ class Keyframe:
         frame_index: index of the frame in the tracked sequence.
         score_level: the level on which alignments to this keyframe are scored (``None`` if none is kept).
         best_quality: highest quality of a frame tracked against this keyframe so far (0 before the first).
+        last_quality: quality of the last frame tracked against this keyframe (1 before the first: the keyframe
+            scores 1 against itself); recovery tries keyframes of high overlap and high last quality first.
         prepared: its levels prepared as an LK template (gradients and their products,
             :meth:`~kornia_lk.lk.LucasKanade.prepare`), kept so that alignments to this keyframe do not recompute
             them; ``None`` if not kept.
@@ -82,6 +84,7 @@ class Keyframe:
     frame_index: int
     score_level: PyramidLevel | None = None
     best_quality: float = 0.0
+    last_quality: float = 1.0
     prepared: PreparedTemplate | None = None
 
 

@@ -8,6 +8,7 @@ each frame as a :class:`~kornia_lk.mosaic.tracked.TrackedFrame`.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable, Iterable
 from typing import Any
 
@@ -17,7 +18,7 @@ from torch import Tensor, nn
 from tqdm.auto import tqdm
 
 from kornia_lk.lk import LucasKanade
-from kornia_lk.mosaic.checks import check_frame_values, check_image_batch, check_intrinsics, check_pose_guess
+from kornia_lk.mosaic.checks import check_frame, check_intrinsics, check_pose_guess
 from kornia_lk.mosaic.config import TrackerConfig
 from kornia_lk.mosaic.keyframes import Keyframe, KeyframeMap
 from kornia_lk.mosaic.prediction import PosePredictor
@@ -65,10 +66,12 @@ class RotationTracker:
        (0-based) of their Gaussian pyramid, whatever pyramid the alignment used
        (:class:`~kornia_lk.mosaic.quality.QualityLevel`), so that one threshold means the same for every pyramid.
     5. Recovery: an alignment is *strong* when it was accepted, converged and scores at least
-       ``keyframe_quality``. If the first is not, the frame is aligned again in one batch of at most
-       ``max_candidates`` alignments (:class:`~kornia_lk.mosaic.recovery.RecoveryPlanner`). The accepted attempt
-       of highest quality wins. If none is accepted the frame is lost: it keeps the last tracked pose and is not
-       added to the map.
+       ``keyframe_quality``. If the first is not, the frame is aligned again, at most ``recovery_budget`` times,
+       ``recovery_batch`` alignments at once, most promising first (other keyframes from the prediction, then other
+       starting poses: :class:`~kornia_lk.mosaic.recovery.RecoveryPlanner`), skipping starts that would repeat an
+       alignment already run, and stopping after the first batch that holds a strong alignment. The accepted
+       attempt of highest quality wins. If none is accepted the frame is lost: it keeps the last tracked pose and
+       is not added to the map.
     6. A tracked frame becomes a keyframe when its overlap with every keyframe is below ``keyframe_overlap``, or
        (``refresh_ratio``) when its quality fell below ``refresh_ratio`` times the best quality any frame scored
        against the same keyframe and the alignment is strong: the scene's appearance has drifted (lighting,
@@ -163,7 +166,8 @@ class RotationTracker:
         self.lk: LucasKanade | None = None
         self.history: list[TrackedFrame] = []
         self._motion = PosePredictor(self.config.motion_model, self.config.coast_frames)
-        self._recovery = RecoveryPlanner(self.config.max_candidates, self.config.min_view_overlap)
+        config = self.config
+        self._recovery = RecoveryPlanner(config.recovery_budget, config.min_view_overlap, config.recovery_batch)
 
     @property
     def keyframes(self) -> list[Keyframe]:
@@ -211,16 +215,8 @@ class RotationTracker:
             self.pyramid.to(self.device)
 
     def _check_frame(self, frame: Tensor) -> Tensor:
-        """The boundary check of a frame: ``(1, 3, H, W)`` or ``(3, H, W)`` floats, finite values in [0, 1], at
-        least 8x8, the first frame's size."""
-        if isinstance(frame, Tensor) and frame.ndim == 3:
-            frame = frame[None]
-        check_image_batch(frame, "frame", channels=3)
-        if frame.shape[0] != 1:
-            raise ValueError(f"frame must be a (1, 3, H, W) or (3, H, W) RGB tensor, got {tuple(frame.shape)}")
-        if min(frame.shape[-2:]) < 8:
-            raise ValueError(f"frame must be at least 8x8 pixels, got {tuple(frame.shape[-2:])}")
-        check_frame_values(frame, "frame")
+        """The boundary check of a frame (:func:`~kornia_lk.mosaic.checks.check_frame`), the first frame's size."""
+        frame = check_frame(frame, "frame")
         if self.size is None:
             self._setup(frame)
         elif tuple(frame.shape[-2:]) != self.size:
@@ -240,11 +236,10 @@ class RotationTracker:
         Args:
             frame: ``(1, 3, H, W)`` or ``(3, H, W)`` floating RGB image, finite values in [0, 1] (a 0-255 image is
                 refused; a frame that is not finite is reported lost), the size of the first frame.
-            rotation: optional guess of the frame's world-from-camera rotation (e.g. from an IMU or a coarse global
-                search): a ``(3, 3)`` rotation matrix (orthonormal within
-                :data:`~kornia_lk.mosaic.checks.ROTATION_TOLERANCE`, determinant +1) or a ``(3,)`` axis-angle
-                vector in radians. It is used instead of the motion model's prediction; recovery still tries the
-                keyframes' own poses. For the frame that starts the map it is that keyframe's pose.
+            rotation: optional guess of the frame's world-from-camera rotation (from an IMU, a global search): a
+                ``(3, 3)`` rotation matrix (:func:`~kornia_lk.mosaic.checks.check_pose_guess`) or a ``(3,)``
+                axis-angle vector in radians, used instead of the motion model's prediction (recovery still tries
+                the keyframes' own poses); for the frame that starts the map, that keyframe's pose.
 
         Returns:
             :class:`TrackedFrame`; it is also appended to :attr:`history`.
@@ -254,8 +249,7 @@ class RotationTracker:
         """
         guess = None if rotation is None else check_pose_guess(rotation, "rotation")
         frame = self._check_frame(frame)
-        if guess is not None:
-            guess = guess.to(self.device, self.dtype)
+        guess = None if guess is None else guess.to(self.device, self.dtype)
         index = len(self.history)
         assert self.map is not None and self.K is not None
         if not self._textured(frame):
@@ -264,19 +258,16 @@ class RotationTracker:
         score_level = self._quality_level(frame, levels)
         if not len(self.map):
             return self._start_map(frame, levels, score_level, index, guess)
-
         prediction = self._motion.predict() if guess is None else guess
         overlaps = self.map.overlaps(prediction)
         order = keyframe_order(overlaps)
         attempt = self._align(levels, score_level, [order[0]], [prediction])
-        attempts = 1
-        if not bool(attempt.strong[0]):
-            indices, inits = self._recovery.candidates(self.map, order, overlaps, prediction, self._motion.last)
-            attempt = attempt + self._align(levels, score_level, indices, inits)
-            attempts += len(indices)
+        if not bool(attempt.strong[0]) and self.config.recovery_budget > 0:
+            align = functools.partial(self._align, levels, score_level)
+            attempt = self._recovery.recover(align, attempt, self.map, order, overlaps, prediction, self._motion.last)
+        attempts = len(attempt.indices)
         k = attempt.best()
-        keyframe_index, rotation = attempt.indices[k], attempt.rotations[k]
-        status = int(attempt.status[k])
+        keyframe_index, rotation, status = attempt.indices[k], attempt.rotations[k], int(attempt.status[k])
         cost, quality = float(attempt.cost[k]), float(attempt.quality[k])
         if not bool(attempt.accepted[k]):
             return self._record_lost(index, keyframe_index, cost, quality, status, attempts)
@@ -284,6 +275,7 @@ class RotationTracker:
         map_overlap = float(all_overlaps.max())
         aligned_to = self.map[keyframe_index]
         aligned_to.best_quality = max(aligned_to.best_quality, quality)
+        aligned_to.last_quality = quality
         strong = bool(attempt.strong[k])
         refresh = self.config.refresh_ratio
         faded = refresh is not None and quality < refresh * aligned_to.best_quality
