@@ -4,8 +4,10 @@ Usage::
 
     .venv/bin/python benchmarks/bench_mosaic.py [--scene panorama|courbevoie] [--frames 40] [--pan 50] [--tilt 3]
                                                 [--pyramids rgb,vgg16] [--vgg-levels relu2_2,relu3_3,relu4_3,relu5_3]
-                                                [--lighting constant,sweep,relight] [--speed-frames 20] [--threads T]
-                                                [--plot FILE] [--json FILE] [--markdown FILE] [--only truth|speed]
+                                                [--precisions fp32,bf16] [--recovery budget,exhaustive]
+                                                [--lighting constant,sweep,relight,steps] [--speed-frames 20]
+                                                [--threads T] [--plot FILE] [--json FILE] [--markdown FILE]
+                                                [--only truth|speed]
 
 Part 1 (ground truth): a virtual pinhole camera (224x224, 60 degree horizontal field of view) turns in place in
 front of a real image of one webcam scene: it pans ``--pan`` degrees from left to right at constant speed while
@@ -17,10 +19,21 @@ hours and days, in file-name (date) order, linearly along the sequence (the firs
 frame the last); ``constant`` lighting shows the first only, which separates drift from lighting failures;
 ``relight`` shows the first only under :func:`kornia_lk.mosaic.relight` growing from none to its strongest along the
 sequence (darker, warmer, a shadow in one corner): a lighting change without the few pixels that the webcam itself
-moves between its frames, which limit how well ``sweep`` can be scored. Each
-pyramid tracks the sequence with :class:`kornia_lk.mosaic.RotationTracker` (its defaults, intrinsics known) and is
-scored by the angle between its world-from-camera rotation and the truth (world = the first camera) on every frame;
-a lost frame is scored at the pose the tracker reports for it (the last tracked pose).
+moves between its frames, which limit how well ``sweep`` can be scored; ``steps`` shows the scene's frames in
+turn, each for two frames of the sequence (frame ``t`` shows source ``(t // 2) mod S``): the light jumps every second
+frame, the hard case of the tracker's recovery (``--scene courbevoie --frames 24``: its twelve frames once each).
+Each pyramid tracks the sequence with :class:`kornia_lk.mosaic.RotationTracker` (its defaults, intrinsics known)
+and is scored by the angle between its world-from-camera rotation and the truth (world = the first camera) on every
+frame; a lost frame is scored at the pose the tracker reports for it (the last tracked pose). VGG-16 runs once per
+``--precisions`` entry (``bf16``: ``VGG16Pyramid(precision="bf16")``); ``--recovery`` lists the recovery settings
+to run: ``budget`` (the tracker's defaults: ``recovery_budget`` alignments at most, in order of promise) and
+``exhaustive`` (``recovery_budget=8, recovery_batch=None``: every candidate in one batch, the search of earlier
+versions), so that both are timed in one run. The fps of a run is its frames after the first (which only starts
+the map) over their wall time, recovery included.
+
+Part 3 (speed target): the runs of part 1 side by side: fps, alignments per frame, lost frames and errors, and for
+``bf16`` the largest angle between its pose and the ``fp32`` run's on the same frame; the target is VGG-16 at
+8 frames per second or more with poses within 0.1 degree of fp32.
 
 Part 2 (speed): the tracker on the first ``--speed-frames`` frames of the constant-lighting sequence, 224x224;
 the pyramid is wrapped in a timer, so the time of feature extraction inside :meth:`RotationTracker.track` is
@@ -64,7 +77,14 @@ from kornia_lk.warps import intrinsics_from_fov
 #: Scene folder under ``webcam`` -> (default pan in degrees, default source focal length in source pixels).
 SCENES = {"panorama": (50.0, 140.0), "courbevoie": (40.0, 200.0)}
 SIZE, FOV = (224, 224), 60.0
-LIGHTINGS = ("constant", "sweep", "relight")
+LIGHTINGS = ("constant", "sweep", "relight", "steps")
+PRECISIONS = ("fp32", "bf16")
+#: ``--recovery`` settings: TrackerConfig overrides.
+RECOVERY = {"budget": {}, "exhaustive": {"recovery_budget": 8, "recovery_batch": None}}
+#: The speed target of VGG-16 tracking (frames per second, 224x224) and its pose tolerance against fp32 (degrees).
+TARGET_FPS, TARGET_POSE = 8.0, 0.1
+#: Frames that show one source under ``steps`` lighting before the next takes over.
+STEP_FRAMES = 2
 DEFAULT_VGG_LEVELS = ",".join(TRACKER_VGG16_LEVELS)
 STATUS_SHORT = {"CONVERGED": "conv", "MAX_ITERATIONS": "max", "LEFT_IMAGE": "left", "NONE": "-"}
 
@@ -111,21 +131,26 @@ def trajectory(frames: int, pan: float, tilt: float) -> Tensor:
 
 
 def render(args: argparse.Namespace, sources: Tensor, names: list[str], lighting: str) -> Sequence:
-    """The sequence of ``args`` under ``lighting`` (``"constant"``, ``"sweep"`` or ``"relight"``)."""
+    """The sequence of ``args`` under ``lighting`` (one of :data:`LIGHTINGS`)."""
     count, _, height, width = sources.shape
     K_source = torch.tensor(
         [[args.source_focal, 0.0, (width - 1) / 2], [0.0, args.source_focal, (height - 1) / 2], [0.0, 0.0, 1.0]]
     )
     K = intrinsics_from_fov(FOV, *SIZE)
     rotations = trajectory(args.frames, args.pan, args.tilt).float()
-    light = torch.linspace(0.0, count - 1, args.frames) if lighting == "sweep" else torch.zeros(args.frames)
+    if lighting == "sweep":
+        light = torch.linspace(0.0, count - 1, args.frames)
+    elif lighting == "steps":
+        light = ((torch.arange(args.frames) // STEP_FRAMES) % count).float()
+    else:
+        light = torch.zeros(args.frames)
     frames, rotations, valid = render_rotation_sequence(
         sources, K_source, K, rotations, SIZE, lighting=light, return_valid=True
     )
     if lighting == "relight":
         frames = relight(frames, torch.linspace(0.0, 1.0, args.frames))
     truth = rotations[0].T.double() @ rotations.double()
-    used = names if lighting == "sweep" else names[:1]
+    used = names if lighting in ("sweep", "steps") else names[:1]
     return Sequence(frames, truth, light, used, float(valid.float().mean((1, 2, 3)).min()), K)
 
 
@@ -158,21 +183,37 @@ class TimedPyramid(nn.Module):
         return levels
 
 
+def methods(args: argparse.Namespace) -> list[str]:
+    """The methods to run: ``rgb`` and, for VGG-16, ``vgg16`` (fp32) and ``vgg16-bf16`` as ``--precisions`` asks."""
+    names = []
+    for pyramid in args.pyramids:
+        if pyramid == "vgg16":
+            names += ["vgg16" if precision == "fp32" else f"vgg16-{precision}" for precision in args.precisions]
+        else:
+            names.append(pyramid)
+    return names
+
+
 def make_pyramid(name: str, args: argparse.Namespace) -> nn.Module:
-    """The pyramid module of a method name: ``rgb`` (5 levels) or ``vgg16`` (hed weights, ``--vgg-levels``)."""
+    """The pyramid module of a method name: ``rgb`` (5 levels) or ``vgg16[-bf16]`` (hed weights, ``--vgg-levels``,
+    the precision after the dash, fp32 without)."""
     if name == "rgb":
         return ImagePyramid(mode="rgb")
-    if name == "vgg16":
-        return VGG16Pyramid(levels=[level.strip() for level in args.vgg_levels.split(",")], weights="hed")
+    pyramid, _, precision = name.partition("-")
+    if pyramid == "vgg16":
+        levels = [level.strip() for level in args.vgg_levels.split(",")]
+        return VGG16Pyramid(levels=levels, weights="hed", precision=precision or "fp32")
     raise ValueError(f"unknown pyramid {name!r}: choose rgb or vgg16")
 
 
-def method_label(name: str, args: argparse.Namespace) -> str:
-    """The pyramid's name with its non-default settings."""
-    label = name
-    if name == "vgg16" and args.vgg_levels != DEFAULT_VGG_LEVELS:
+def method_label(name: str, args: argparse.Namespace, recovery: str = "budget") -> str:
+    """The pyramid's name (``vgg16 bf16`` for the bf16 features) with its non-default settings."""
+    label = name.replace("-", " ")
+    if recovery != "budget":
+        label += f" {recovery}"
+    if name.startswith("vgg16") and args.vgg_levels != DEFAULT_VGG_LEVELS:
         label += " " + args.vgg_levels.replace("relu", "")
-    if name == "vgg16" and args.vgg_crop is not None:
+    if name.startswith("vgg16") and args.vgg_crop is not None:
         label += f" crop {args.vgg_crop}"
     if args.min_quality is not None:
         label += f" q>={args.min_quality:g}"
@@ -183,7 +224,7 @@ def method_label(name: str, args: argparse.Namespace) -> str:
 
 def border_crop(name: str, args: argparse.Namespace) -> int:
     """Level pixels cropped for a method: ``--vgg-crop`` for VGG-16 (the tracker's default when not given)."""
-    if name != "vgg16":
+    if not name.startswith("vgg16"):
         return 0
     return CNN_BORDER_CROP if args.vgg_crop is None else args.vgg_crop
 
@@ -194,6 +235,9 @@ class Track:
 
     method: str
     lighting: str
+    name: str = ""
+    recovery: str = "budget"
+    rotations: list[list[list[float]]] = field(default_factory=list)
     errors: list[float] = field(default_factory=list)
     tracked: list[bool] = field(default_factory=list)
     keyframe: list[bool] = field(default_factory=list)
@@ -201,31 +245,44 @@ class Track:
     attempts: list[int] = field(default_factory=list)
     status: list[str] = field(default_factory=list)
     frame_seconds: list[float] = field(default_factory=list)
+    frame_cpu_seconds: list[float] = field(default_factory=list)
     feature_seconds: list[float] = field(default_factory=list)
 
 
-def track(method: str, sequence: Sequence, lighting: str, args: argparse.Namespace, frames: int | None = None) -> Track:
-    """Track the first ``frames`` frames (all by default) with a fresh tracker; time each frame and its features."""
+def track(
+    method: str,
+    sequence: Sequence,
+    lighting: str,
+    args: argparse.Namespace,
+    frames: int | None = None,
+    recovery: str = "budget",
+) -> Track:
+    """Track the first ``frames`` frames (all by default) with a fresh tracker under the ``recovery`` setting
+    (:data:`RECOVERY`); time each frame and its features."""
     device = torch.device(args.device)
     pyramid = TimedPyramid(make_pyramid(method, args))
-    options = {} if args.min_quality is None else {"min_quality": args.min_quality}
+    options = dict(RECOVERY[recovery])
+    if args.min_quality is not None:
+        options["min_quality"] = args.min_quality
     if args.keyframe_overlap is not None:
         options["keyframe_overlap"] = args.keyframe_overlap
     # The timer hides the VGG-16 module from the tracker's border-crop default: pass it on.
     options["border_crop"] = border_crop(method, args)
     tracker = RotationTracker(pyramid=pyramid, K=sequence.K, device=device, **options)
-    run = Track(method_label(method, args), lighting)
+    run = Track(method_label(method, args, recovery), lighting, method, recovery)
     count = sequence.frames.shape[0] if frames is None else frames
     bar = tqdm(range(count), desc=f"{method}, {lighting} lighting", unit="frame", leave=False)
     for index in bar:
         frame = sequence.frames[index : index + 1].to(device)
         calls = len(pyramid.seconds)
         synchronize(device)
-        start = time.perf_counter()
+        start, cpu_start = time.perf_counter(), time.process_time()
         result = tracker.track(frame)
         synchronize(device)
         run.frame_seconds.append(time.perf_counter() - start)
+        run.frame_cpu_seconds.append(time.process_time() - cpu_start)
         run.feature_seconds.append(sum(pyramid.seconds[calls:]))
+        run.rotations.append(result.rotation.cpu().double().tolist())
         run.errors.append(rotation_angle(result.rotation.cpu(), sequence.truth[index]))
         run.tracked.append(bool(result.tracked))
         run.keyframe.append(bool(result.keyframe))
@@ -235,6 +292,29 @@ def track(method: str, sequence: Sequence, lighting: str, args: argparse.Namespa
         bar.set_postfix(error=f"{run.errors[-1]:.2f}", lost=run.tracked.count(False), refresh=False)
     bar.close()
     return run
+
+
+def sequence_fps(run: Track) -> float:
+    """Frames after the first over their wall time (the first frame only starts the map)."""
+    seconds = sum(run.frame_seconds[1:])
+    return (len(run.frame_seconds) - 1) / seconds if seconds > 0 else math.nan
+
+
+def sequence_cpu_fps(run: Track) -> float:
+    """Frames after the first over the process's CPU time for them (less sensitive than wall time to other jobs on
+    a shared machine, with one thread)."""
+    seconds = sum(run.frame_cpu_seconds[1:])
+    return (len(run.frame_cpu_seconds) - 1) / seconds if seconds > 0 else math.nan
+
+
+def error_stats(run: Track) -> tuple[int, object, float, float, float]:
+    """Lost frames, the first lost (``-`` for none), and the median and max error over tracked frames and the final
+    error, in degrees."""
+    lost = [i for i, ok in enumerate(run.tracked) if not ok]
+    tracked_errors = [e for e, ok in zip(run.errors, run.tracked, strict=True) if ok]
+    median = statistics.median(tracked_errors) if tracked_errors else math.nan
+    largest = max(tracked_errors) if tracked_errors else math.nan
+    return len(lost), lost[0] if lost else "-", median, largest, run.errors[-1]
 
 
 def summary_row(run: Track) -> list[object]:
@@ -253,6 +333,9 @@ def summary_row(run: Track) -> list[object]:
         max(tracked_errors) if tracked_errors else math.nan,
         run.errors[-1],
         "met" if run.errors[-1] < 0.5 else "missed",
+        sum(run.attempts),
+        max(run.attempts),
+        sequence_fps(run),
     ]
 
 
@@ -272,8 +355,9 @@ def save_plot(runs: list[Track], path: Path, title: str) -> None:
     for axis, lighting in zip(axes[0], lightings, strict=True):
         for run in (r for r in runs if r.lighting == lighting):
             colour = colours.get(run.method.split()[0], "gray")
+            style = ":" if run.recovery != "budget" else "--" if "bf16" in run.method else "-"
             errors = [max(e, 1e-3) for e in run.errors]
-            axis.plot(range(len(errors)), errors, color=colour, linewidth=1.2, label=run.method)
+            axis.plot(range(len(errors)), errors, color=colour, linestyle=style, linewidth=1.2, label=run.method)
             lost = [i for i, ok in enumerate(run.tracked) if not ok]
             axis.scatter(lost, [errors[i] for i in lost], marker="x", s=12, color=colour, linewidths=0.8)
             keys = [i for i, key in enumerate(run.keyframe) if key]
@@ -305,7 +389,7 @@ def tracker_settings(args: argparse.Namespace) -> str:
         f"{config.refresh_ratio}, keyframe_quality {config.keyframe_quality:g}, min_view_overlap "
         f"{config.min_view_overlap:g}, min_quality {quality:g} (quality_source {config.quality_source!r}, level "
         f"{config.quality_level}), require_convergence {config.require_convergence}, {config.motion_model} "
-        "prediction."
+        f"prediction, recovery_budget {config.recovery_budget}, recovery_batch {config.recovery_batch}."
     )
 
 
@@ -322,8 +406,9 @@ def part_truth(args: argparse.Namespace, sources: Tensor, names: list[str], repo
     runs, sequences = [], {}
     for lighting in args.lighting:
         sequences[lighting] = sequence = render(args, sources, names, lighting)
-        for method in args.pyramids:
-            runs.append(track(method, sequence, lighting, args))
+        for recovery in args.recovery:
+            for method in methods(args):
+                runs.append(track(method, sequence, lighting, args, recovery=recovery))
     sequence = next(iter(sequences.values()))
     report.line(
         f"Scene webcam/{args.scene}: {len(names)} source frames {sources.shape[-1]}x{sources.shape[-2]} "
@@ -346,6 +431,9 @@ def part_truth(args: argparse.Namespace, sources: Tensor, names: list[str], repo
             "max",
             "final",
             "target",
+            "alignments",
+            "max/frame",
+            "fps",
         ],
         [summary_row(run) for run in runs],
     )
@@ -354,8 +442,11 @@ def part_truth(args: argparse.Namespace, sources: Tensor, names: list[str], repo
         f"pyramids: rgb = ImagePyramid(mode='rgb'), 5 levels; vgg16 = VGG16Pyramid(levels={args.vgg_levels}, "
         "weights='hed'), raw activations"
         + f", {border_crop('vgg16', args)} level pixels cropped on every side"
-        + ". "
+        + "; vgg16 bf16: the same with precision='bf16'. "
         + tracker_settings(args),
+        "alignments: LK alignments run over the sequence (one per frame, more where recovery ran); max/frame: the most "
+        "in one frame; fps: frames 2.. over their wall time, recovery included. exhaustive: recovery_budget=8, "
+        "recovery_batch=None (every candidate in one batch, the best kept: the search of earlier versions).",
     )
     per_frame = [[index, *(frame_cell(run, index) for run in runs)] for index in range(len(runs[0].errors))]
     report.table(
@@ -367,7 +458,83 @@ def part_truth(args: argparse.Namespace, sources: Tensor, names: list[str], repo
     if args.plot is not None:
         save_plot(runs, args.plot, f"webcam/{args.scene}, {args.frames} frames, pan {args.pan:g} deg")
         report.line(f"figure: {args.plot}")
+    part_target(runs, args, report)
     return runs
+
+
+def pose_difference(run: Track, reference: Track) -> float:
+    """Largest angle in degrees between the poses two runs report for the same frames."""
+    return max(
+        rotation_angle(torch.tensor(a), torch.tensor(b))
+        for a, b in zip(run.rotations, reference.rotations, strict=True)
+    )
+
+
+def part_target(runs: list[Track], args: argparse.Namespace, report: Report) -> None:
+    """Part 3: fps, alignments, lost frames and errors of every run of part 1, and bf16 poses against fp32."""
+    rows = []
+    for run in runs:
+        lost, _, median, largest, final = error_stats(run)
+        fp32 = None
+        if run.name.startswith("vgg16-"):
+            fp32 = next(
+                (r for r in runs if r.name == "vgg16" and (r.lighting, r.recovery) == (run.lighting, run.recovery)),
+                None,
+            )
+        difference = pose_difference(run, fp32) if fp32 is not None else math.nan
+        fps = sequence_fps(run)
+        if run.name.startswith("vgg16"):
+            met = fps >= TARGET_FPS and (fp32 is None or difference <= TARGET_POSE)
+            target = "met" if met else "missed"
+        else:
+            target = "-"
+        attempts = run.attempts[1:]
+        rows.append(
+            [
+                run.method,
+                run.lighting,
+                fps,
+                sequence_cpu_fps(run),
+                statistics.median(run.frame_seconds[1:]) * 1e3,
+                max(run.frame_seconds[1:]) * 1e3,
+                sum(attempts) / len(attempts),
+                max(attempts),
+                lost,
+                median,
+                largest,
+                final,
+                difference if fp32 is not None else "-",
+                target,
+            ]
+        )
+    report.table(
+        f"Part 3: speed target, {SIZE[1]}x{SIZE[0]}, {args.device}, {torch.get_num_threads()} threads (fps: frames "
+        f"2..{args.frames} over their wall time, recovery included; target: VGG-16 >= {TARGET_FPS:g} fps with poses "
+        f"within {TARGET_POSE:g} degree of fp32)",
+        [
+            "pyramid",
+            "lighting",
+            "fps",
+            "cpu fps",
+            "median ms",
+            "max ms",
+            "alignments/frame",
+            "max/frame",
+            "lost",
+            "median",
+            "max",
+            "final",
+            "vs fp32",
+            "target",
+        ],
+        rows,
+    )
+    report.note(
+        "cpu fps: the same frames over the process's CPU time (with one thread, what other jobs on the machine "
+        "change least); median / max ms: wall time of one frame; alignments/frame: mean over frames 2..; errors in "
+        "degrees (median and max over tracked frames, final frame as reported); vs fp32: largest angle between this "
+        "run's pose and the fp32 run's on the same frame."
+    )
 
 
 def part_speed(args: argparse.Namespace, sources: Tensor, names: list[str], report: Report) -> list[dict]:
@@ -376,7 +543,7 @@ def part_speed(args: argparse.Namespace, sources: Tensor, names: list[str], repo
     frames = min(args.speed_frames, args.frames)
     device = torch.device(args.device)
     rows = []
-    for method in args.pyramids:
+    for method in methods(args):
         run = track(method, sequence, "constant", args, frames=frames)
         timed = run.frame_seconds[1:]  # the first frame only starts the map
         features = run.feature_seconds[1:]
@@ -459,10 +626,23 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--pyramids", type=lambda s: _names(s, ("rgb", "vgg16")), default=["rgb", "vgg16"])
     parser.add_argument("--vgg-levels", default=DEFAULT_VGG_LEVELS, help="VGG-16 levels (default: %(default)s)")
     parser.add_argument(
+        "--precisions",
+        type=lambda s: _names(s, PRECISIONS),
+        default=list(PRECISIONS),
+        help="VGG-16 feature precisions to run (default: fp32,bf16)",
+    )
+    parser.add_argument(
+        "--recovery",
+        type=lambda s: _names(s, tuple(RECOVERY)),
+        default=["budget"],
+        help="recovery settings to run: budget (the tracker's defaults), exhaustive (the former search); default: "
+        "budget",
+    )
+    parser.add_argument(
         "--lighting",
         type=lambda s: _names(s, LIGHTINGS),
         default=list(LIGHTINGS),
-        help="lightings (default: constant,sweep,relight)",
+        help="lightings (default: constant,sweep,relight,steps)",
     )
     parser.add_argument("--sources", type=int, default=None, help="use this many source frames, spread evenly")
     parser.add_argument("--min-quality", type=float, default=None, help="RotationTracker min_quality (default: its)")
