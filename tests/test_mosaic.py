@@ -511,6 +511,22 @@ class TestRotationTracker:
         rgb.track(frames[0])
         assert rgb.keyframes[0].levels[0].features.shape[-2:] == (SIZE[0] - 2, SIZE[1] - 2)
 
+    @pytest.mark.filterwarnings("ignore:.*bf16.*:UserWarning")  # a CPU without bfloat16 convolutions computes fp32
+    def test_bf16_features_through_pyramid_options(self, camera, sweep):
+        """pyramid_options reach the named pyramid: VGG-16 bf16 features track the sweep within 0.1 degree of fp32."""
+        frames, rotations = sweep
+        poses = {}
+        for precision in ("fp32", "bf16"):
+            torch.manual_seed(0)  # the same random weights for both
+            options = {"weights": None, "levels": ["relu1_2", "relu2_2"], "precision": precision}
+            tracker = RotationTracker(pyramid="vgg16", K=camera["K"], pyramid_options=options)
+            assert tracker.pyramid.precision == precision and tracker.border_crop == CNN_BORDER_CROP
+            results = tracker.track_sequence(frames[:5], progress=False)
+            assert all(r.tracked for r in results)
+            poses[precision] = torch.stack([r.rotation for r in results])
+        assert float(angle_degrees(poses["fp32"], relative_truth(rotations)[:5]).max()) < 0.2
+        assert float(angle_degrees(poses["bf16"], poses["fp32"]).max()) < 0.1
+
     @pytest.mark.parametrize("intruder", ["graf1.jpg", "leuven4.jpg"])
     def test_other_scene_is_lost_and_tracking_continues(self, camera, sweep, intruder):
         frames, rotations = sweep
