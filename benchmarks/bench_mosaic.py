@@ -5,9 +5,9 @@ Usage::
     .venv/bin/python benchmarks/bench_mosaic.py [--scene panorama|courbevoie] [--frames 40] [--pan 50] [--tilt 3]
                                                 [--pyramids rgb,vgg16] [--vgg-levels relu2_2,relu3_3,relu4_3,relu5_3]
                                                 [--precisions fp32,bf16] [--recovery budget,exhaustive]
-                                                [--lighting constant,sweep,relight,steps] [--speed-frames 20]
-                                                [--threads T] [--plot FILE] [--json FILE] [--markdown FILE]
-                                                [--only truth|speed]
+                                                [--lighting constant,sweep,relight,steps] [--rounds 1]
+                                                [--speed-frames 20] [--threads T] [--plot FILE] [--json FILE]
+                                                [--markdown FILE] [--only truth|speed]
 
 Part 1 (ground truth): a virtual pinhole camera (224x224, 60 degree horizontal field of view) turns in place in
 front of a real image of one webcam scene: it pans ``--pan`` degrees from left to right at constant speed while
@@ -29,7 +29,9 @@ frame; a lost frame is scored at the pose the tracker reports for it (the last t
 to run: ``budget`` (the tracker's defaults: ``recovery_budget`` alignments at most, in order of promise) and
 ``exhaustive`` (``recovery_budget=8, recovery_batch=None``: every candidate in one batch, the search of earlier
 versions), so that both are timed in one run. The fps of a run is its frames after the first (which only starts
-the map) over their wall time, recovery included.
+the map) over their wall time, recovery included; with ``--rounds R`` every run is repeated R times in turn and
+each frame timed by its median (the poses are the same every round), so that a run and the one it is compared with
+meet the same load.
 
 Part 3 (speed target): the runs of part 1 side by side: fps, alignments per frame, lost frames and errors, and for
 ``bf16`` the largest angle between its pose and the ``fp32`` run's on the same frame; the target is VGG-16 at
@@ -402,13 +404,22 @@ def frame_cell(run: Track, index: int) -> str:
 
 
 def part_truth(args: argparse.Namespace, sources: Tensor, names: list[str], report: Report) -> list[Track]:
-    """Part 1: every pyramid under every lighting."""
-    runs, sequences = [], {}
-    for lighting in args.lighting:
-        sequences[lighting] = sequence = render(args, sources, names, lighting)
-        for recovery in args.recovery:
-            for method in methods(args):
-                runs.append(track(method, sequence, lighting, args, recovery=recovery))
+    """Part 1: every pyramid under every lighting and recovery setting, ``--rounds`` times in turn (the tracker is
+    deterministic: the poses of every round are the same; each frame's time is its median over the rounds)."""
+    sequences = {lighting: render(args, sources, names, lighting) for lighting in args.lighting}
+    keys = [
+        (lighting, recovery, method)
+        for lighting in args.lighting
+        for recovery in args.recovery
+        for method in methods(args)
+    ]
+    rounds: dict[tuple[str, str, str], list[Track]] = {key: [] for key in keys}
+    for _ in range(args.rounds):
+        for lighting, recovery, method in keys:
+            rounds[lighting, recovery, method].append(
+                track(method, sequences[lighting], lighting, args, recovery=recovery)
+            )
+    runs = [median_times(rounds[key]) for key in keys]
     sequence = next(iter(sequences.values()))
     report.line(
         f"Scene webcam/{args.scene}: {len(names)} source frames {sources.shape[-1]}x{sources.shape[-2]} "
@@ -438,7 +449,8 @@ def part_truth(args: argparse.Namespace, sources: Tensor, names: list[str], repo
         [summary_row(run) for run in runs],
     )
     report.note(
-        "sweep lighting blends, in order: " + ", ".join(sequences.get("sweep", sequence).sources),
+        "sweep lighting blends, and steps lighting shows in turn: "
+        + ", ".join(sequences.get("sweep", sequences.get("steps", sequence)).sources),
         f"pyramids: rgb = ImagePyramid(mode='rgb'), 5 levels; vgg16 = VGG16Pyramid(levels={args.vgg_levels}, "
         "weights='hed'), raw activations"
         + f", {border_crop('vgg16', args)} level pixels cropped on every side"
@@ -460,6 +472,16 @@ def part_truth(args: argparse.Namespace, sources: Tensor, names: list[str], repo
         report.line(f"figure: {args.plot}")
     part_target(runs, args, report)
     return runs
+
+
+def median_times(rounds: list[Track]) -> Track:
+    """The first round's run with each frame's wall, CPU and feature times the median over ``rounds``."""
+    run = rounds[0]
+    for name in ("frame_seconds", "frame_cpu_seconds", "feature_seconds"):
+        setattr(
+            run, name, [statistics.median(times) for times in zip(*(getattr(r, name) for r in rounds), strict=True)]
+        )
+    return run
 
 
 def pose_difference(run: Track, reference: Track) -> float:
@@ -650,6 +672,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument(
         "--vgg-crop", type=int, default=None, help="crop VGG-16 levels by this many level pixels (default: tracker's)"
     )
+    parser.add_argument(
+        "--rounds", type=int, default=1, help="part 1: track every sequence this many times in turn, median times"
+    )
     parser.add_argument("--speed-frames", type=int, default=20, help="frames timed in part 2 (default: 20)")
     parser.add_argument("--repeats", type=int, default=5, help="timed calls of the pyramid alone (default: 5)")
     parser.add_argument("--device", choices=("cpu", "cuda"), default="cpu", help="device (default: cpu)")
@@ -664,6 +689,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     args.source_focal = default_focal if args.source_focal is None else args.source_focal
     if args.frames < 2 or args.speed_frames < 2:
         parser.error("--frames and --speed-frames must be >= 2")
+    if args.rounds < 1:
+        parser.error("--rounds must be >= 1")
     if args.sources is not None and args.sources < 1:
         parser.error("--sources must be >= 1")
     return args
