@@ -12,6 +12,7 @@ from torch import Tensor
 
 if TYPE_CHECKING:
     from kornia_lk.pyramids import PyramidLevel
+    from kornia_lk.warps import Warp
 
 __all__ = [
     "channel_subsets",
@@ -22,6 +23,7 @@ __all__ = [
     "check_number",
     "check_pair",
     "check_unit_range",
+    "initial_params",
 ]
 
 
@@ -123,16 +125,30 @@ def check_level_pair(
         )
 
 
-def check_images(images: Tensor, name: str) -> None:
-    """Boundary check: a floating ``(B, C, H, W)`` tensor of at least 2x2 pixels; errors name ``name``."""
+def check_images(
+    images: object,
+    name: str = "images",
+    *,
+    min_side: int = 2,
+    channels: Sequence[int] | None = None,
+    floating: bool = True,
+) -> None:
+    """Boundary check of images: a ``(B, C, H, W)`` tensor with ``B, C >= 1`` and sides of at least ``min_side``
+    pixels, floating-point unless ``floating=False``, with ``C`` one of ``channels`` where given; a ``ValueError``
+    naming ``name`` otherwise. Shapes and dtype only: no device sync."""
     if not isinstance(images, Tensor):
         raise ValueError(f"{name} must be a (B, C, H, W) tensor, got {type(images).__name__}")
     if images.ndim != 4:
         raise ValueError(f"{name} must be a (B, C, H, W) tensor, got shape {tuple(images.shape)}")
-    if not images.is_floating_point():
+    if floating and not images.is_floating_point():
         raise ValueError(f"{name} must be a floating-point tensor with values in [0, 1], got {images.dtype}")
-    if min(images.shape[-2:]) < 2:
-        raise ValueError(f"{name} must be at least 2x2 pixels, got {tuple(images.shape[-2:])}")
+    if min(images.shape[-2:]) < min_side:
+        raise ValueError(f"{name} must be at least {min_side}x{min_side} pixels, got {tuple(images.shape[-2:])}")
+    if images.shape[0] == 0 or images.shape[1] == 0:
+        raise ValueError(f"{name} must hold at least one image of at least one channel, got {tuple(images.shape)}")
+    if channels is not None and images.shape[1] not in channels:
+        expected = " or ".join(str(c) for c in channels)
+        raise ValueError(f"{name} must have {expected} channels, got shape {tuple(images.shape)}")
 
 
 def check_pair(template: Tensor, reference: Tensor) -> None:
@@ -140,6 +156,11 @@ def check_pair(template: Tensor, reference: Tensor) -> None:
     ``(C, H, W)``, and a template batch of 1 or that of the reference."""
     check_images(template, "template")
     check_images(reference, "reference")
+    if template.dtype != reference.dtype or template.device != reference.device:
+        raise ValueError(
+            f"template and reference must have one dtype and device, got {template.dtype} on {template.device} and "
+            f"{reference.dtype} on {reference.device}"
+        )
     if template.shape[-2:] != reference.shape[-2:]:
         raise ValueError(
             f"template and reference must have the same height and width, got {tuple(template.shape[-2:])} and "
@@ -185,3 +206,40 @@ def check_init_matrices(matrices: Tensor, name: str) -> None:
     singular = determinant.abs() < 1e-12
     if bool(singular.any()):
         raise ValueError(f"{name}: matrix {int(singular.nonzero()[0])} is singular (not an invertible warp)")
+
+
+def initial_params(warp: Warp, init: Tensor | None, batch_size: int, like: Tensor) -> Tensor:
+    """Starting parameters ``(batch_size, P)`` of ``warp`` from ``init`` on ``like``'s device and dtype.
+
+    Args:
+        warp: the warp model.
+        init: ``None`` (the identity), ``(B|1, P)`` finite parameters or ``(B|1, 3, 3)`` finite, invertible pixel
+            matrices (template -> reference; :func:`check_init_matrices`).
+        batch_size: the number of alignments.
+        like: a tensor of the device and dtype wanted.
+    """
+    if init is None:
+        return warp.identity(batch_size, device=like.device, dtype=like.dtype)
+    if not isinstance(init, Tensor):
+        raise ValueError(f"init must be a tensor, got {type(init).__name__}")
+    init = init.to(device=like.device, dtype=like.dtype)
+    if not init.is_floating_point():
+        raise TypeError(f"init must be a floating-point tensor, got {init.dtype}")
+    if init.ndim == 3 and init.shape[-2:] == (3, 3):
+        check_init_matrices(init, "init")
+        params = warp.from_matrix(init)
+    elif init.ndim == 2 and init.shape[-1] == warp.num_params:
+        params = init
+        if not torch.isfinite(params).all():
+            raise ValueError("init parameters must be finite")
+        check_init_matrices(warp.matrix(params), "init parameters")
+    else:
+        raise ValueError(
+            f"init must be (B, {warp.num_params}) parameters or (B, 3, 3) pixel matrices for the {warp.name} "
+            f"warp, got {tuple(init.shape)}"
+        )
+    if params.shape[0] not in (1, batch_size):
+        raise ValueError(f"init has batch size {params.shape[0]}, expected 1 or {batch_size}")
+    if not torch.isfinite(params).all():
+        raise ValueError(f"init is not a {warp.name} warp: its parameters are not finite")
+    return params.expand(batch_size, -1).clone()

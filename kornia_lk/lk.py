@@ -14,22 +14,21 @@ from torch import Tensor, nn
 from kornia_lk.checks import (
     channel_subsets,
     check_count,
-    check_init_matrices,
     check_level_pair,
-    check_number,
     check_pair,
+    initial_params,
 )
 from kornia_lk.geometry import pixel_from_normalized
 from kornia_lk.prepared import LevelCosts, PreparedTemplate
-from kornia_lk.pyramids import PyramidLevel, ResizedPyramid, as_levels, make_pyramid
+from kornia_lk.pyramids import PyramidLevel, ResizedPyramid, make_pyramid, pyramid_levels
 from kornia_lk.result import AlignmentResult
 from kornia_lk.robust import RobustLoss, make_robust
 from kornia_lk.solver.cost import TemplateState
 from kornia_lk.solver.loop import LevelSolver
 from kornia_lk.solver.options import SolverOptions, Status
-from kornia_lk.warps import Rotation, Warp, intrinsics_from_fov, make_warp
+from kornia_lk.warps import Rotation, Warp, make_warp, resolve_warp
 
-__all__ = ["LucasKanade", "align", "resolve_warp"]
+__all__ = ["LucasKanade", "align"]
 
 Pyramid = nn.Module | Callable[[Tensor], Sequence[Tensor | PyramidLevel]]
 Template = Sequence[PyramidLevel] | PreparedTemplate
@@ -107,20 +106,15 @@ class LucasKanade(nn.Module):
         self.iterations = iterations
         if detach is not None and not isinstance(detach, bool):
             raise TypeError(f"detach must be None (automatic), True or False, got {detach!r}")
+        robust = make_robust(robust, robust_scale)
         self.options = SolverOptions(
-            tol=tol,
-            damping=damping,
-            robust=make_robust(robust, robust_scale),
-            border=border,
-            min_overlap=min_overlap,
-            **options,
+            tol=tol, damping=damping, robust=robust, border=border, min_overlap=min_overlap, **options
         )
         self.channels = channel_subsets(channels)
-        self._channel_max = (
-            None if self.channels is None else [None if c is None else int(c.max()) for c in self.channels]
-        )
+        subsets = self.channels or []
+        self._channel_max = [None if c is None else int(c.max()) for c in subsets]  # known here: no sync per level
         self._channel_key = (
-            None if self.channels is None else tuple(None if c is None else tuple(c.tolist()) for c in self.channels)
+            None if self.channels is None else tuple(None if c is None else tuple(c.tolist()) for c in subsets)
         )
         self.detach = detach
 
@@ -137,56 +131,15 @@ class LucasKanade(nn.Module):
 
     def initial_params(self, init: Tensor | None, batch_size: int, like: Tensor, warp: Warp | None = None) -> Tensor:
         """Parameters ``(B, P)`` from ``init``: ``None`` (identity), ``(B|1, P)`` parameters or ``(B|1, 3, 3)``
-        pixel matrices (template -> reference)."""
-        warp = warp or self.warp
-        if init is None:
-            return warp.identity(batch_size, device=like.device, dtype=like.dtype)
-        if not isinstance(init, Tensor):
-            raise ValueError(f"init must be a tensor, got {type(init).__name__}")
-        init = init.to(device=like.device, dtype=like.dtype)
-        if not init.is_floating_point():
-            raise TypeError(f"init must be a floating-point tensor, got {init.dtype}")
-        if init.ndim == 3 and init.shape[-2:] == (3, 3):
-            check_init_matrices(init, "init")
-            params = warp.from_matrix(init)
-        elif init.ndim == 2 and init.shape[-1] == warp.num_params:
-            params = init
-            if not torch.isfinite(params).all():
-                raise ValueError("init parameters must be finite")
-            check_init_matrices(warp.matrix(params), "init parameters")
-        else:
-            raise ValueError(
-                f"init must be (B, {warp.num_params}) parameters or (B, 3, 3) pixel matrices for the {warp.name} "
-                f"warp, got {tuple(init.shape)}"
-            )
-        if params.shape[0] not in (1, batch_size):
-            raise ValueError(f"init has batch size {params.shape[0]}, expected 1 or {batch_size}")
-        if not torch.isfinite(params).all():
-            raise ValueError(f"init is not a {warp.name} warp: its parameters are not finite")
-        return params.expand(batch_size, -1).clone()
+        pixel matrices (template -> reference), checked by :func:`~kornia_lk.checks.initial_params`."""
+        return initial_params(warp or self.warp, init, batch_size, like)
 
     def levels(self, images: Tensor) -> list[PyramidLevel]:
-        """The pyramid of ``(B, C, H, W)`` images as :class:`PyramidLevel` objects, finest first.
-
-        Non-finite pixels (NaN marks pixels to ignore) never enter the pyramid: it runs on the images with those
-        pixels set to 0, and the features that depend on them (found by a gradient-free pass over the images as
-        given) are NaN, which the solver masks. So no NaN reaches a feature's gradient or the pyramid's weights.
-        """
+        """The pyramid of ``(B, C, H, W)`` images as :class:`PyramidLevel` objects, finest first; non-finite pixels
+        mark pixels to ignore (:func:`~kornia_lk.pyramids.pyramid_levels`)."""
         if self.pyramid is None:
             raise ValueError("this LucasKanade has no pyramid: pass one, or call align_levels with feature levels")
-        height, width = images.shape[-2:]
-        finite = torch.isfinite(images)
-        if bool(finite.all()):
-            return as_levels(self.pyramid(images), height, width)
-        with torch.no_grad():
-            probe = as_levels(self.pyramid(images), height, width)
-        levels = as_levels(self.pyramid(torch.where(finite, images, torch.zeros_like(images))), height, width)
-        return [
-            level.with_features(
-                torch.where(torch.isfinite(mark.features), level.features, torch.full_like(level.features, torch.nan))
-            )
-            for level, mark in zip(levels, probe, strict=True)
-        ]
+        return pyramid_levels(self.pyramid, images)
 
     def _graph(self) -> contextlib.AbstractContextManager:
         """No graph with ``detach=True``; otherwise autograd tracks whatever requires grad."""
@@ -204,6 +157,7 @@ class LucasKanade(nn.Module):
         return self.training and any(p.requires_grad for p in parameters)
 
     def _image_graph(self, *inputs: Tensor | None) -> contextlib.AbstractContextManager:
+        """A graph through the pyramid and the iterations only where :meth:`_tracks` says one is used."""
         return contextlib.nullcontext() if self._tracks(*inputs) else torch.no_grad()
 
     # -- the template side ----------------------------------------------------------------------------------------
@@ -285,11 +239,8 @@ class LucasKanade(nn.Module):
                     outcome = solver.run(warp.params_to_frame(params, input_from_normalized), schedule[level])
                 # A sample whose warp left the image (or became non-finite) on this level keeps the warp it
                 # entered the level with, so a failed coarse level does not hand a runaway warp to the finer ones.
-                failed = (
-                    (outcome.status == Status.LEFT_IMAGE)
-                    | (outcome.status == Status.NON_FINITE)
-                    | (outcome.status == Status.NO_DATA)
-                )
+                code = outcome.status
+                failed = (code == Status.LEFT_IMAGE) | (code == Status.NON_FINITE) | (code == Status.NO_DATA)
                 params = torch.where(
                     failed[:, None], params, warp.params_from_frame(outcome.params, input_from_normalized)
                 )
@@ -388,25 +339,6 @@ SOLVER_DTYPES = (torch.float32, torch.float64)
 def _solver_like(features: Tensor) -> Tensor:
     """A tensor of ``features``' device and batch in the dtype the solver uses for them (no copy of the data)."""
     return features if features.dtype in SOLVER_DTYPES else features[:, :1, :1, :1].float()
-
-
-def resolve_warp(warp: str | Warp, height: int, width: int, K: Tensor | None = None, fov: float | None = None) -> Warp:
-    """A warp model from a name or instance; ``"rotation"`` takes ``K`` (pixels of the input images) or a
-    horizontal field of view ``fov`` in degrees (principal point at the image centre)."""
-    rotation = warp == "rotation" if isinstance(warp, str) else False
-    if (K is not None or fov is not None) and not rotation:
-        given = "K" if K is not None else "fov"
-        what = f"warp={warp!r}" if isinstance(warp, str) else f"a {type(warp).__name__} instance (it holds its own K)"
-        raise ValueError(f"{given} applies to warp='rotation' only, not to {what}")
-    if K is not None and fov is not None:
-        raise ValueError("pass K or fov, not both: fov builds K (principal point at the image centre)")
-    if rotation and K is None:
-        if fov is None:
-            raise ValueError("warp='rotation' needs intrinsics: pass K=(3, 3) or (B, 3, 3) tensor, or fov=degrees")
-        K = intrinsics_from_fov(
-            check_number(fov, "fov", minimum=0.0, maximum=180.0, above=True, below=True), height, width
-        )
-    return make_warp(warp, K)
 
 
 def align(

@@ -58,9 +58,6 @@ class Bad:
 
 
 #: The LK layer's image check (kornia_lk.checks.check_pair / check_images) does not refuse these yet.
-PENDING_CHECK_PAIR = "kornia_lk.checks.check_pair: refuse empty batches, zero channels and mixed float dtypes"
-
-
 class Files:
     """The files the rows read: small images, matrices, weights, all in one folder (the current one)."""
 
@@ -158,21 +155,18 @@ ROWS: list[Bad] = [
         lambda f: kl.align(_image(0, 3, 32, 32), _image(0, 3, 32, 32)),
         ValueError,
         ("template",),
-        pending=PENDING_CHECK_PAIR,
     ),
     Bad(
         "zero channels",
         lambda f: kl.align(_image(1, 0, 32, 32), _image(1, 0, 32, 32)),
         ValueError,
         ("template",),
-        pending=PENDING_CHECK_PAIR,
     ),
     Bad(
         "mixed float dtypes",
         lambda f: kl.align(T, T.double()),
         (ValueError, TypeError),
         ("template", "reference", "dtype"),
-        pending=PENDING_CHECK_PAIR,
     ),
     # -- pyramids --------------------------------------------------------------------------------------------------
     Bad("ImagePyramid min_size 0", lambda f: ImagePyramid(min_size=0), ValueError, ("min_size",)),

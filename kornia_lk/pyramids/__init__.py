@@ -5,7 +5,7 @@ from __future__ import annotations
 from collections.abc import Callable
 
 from kornia_lk.pyramids.backbone import TorchvisionPyramid, imagenet_normalize
-from kornia_lk.pyramids.base import PyramidLevel, as_levels, compose_geometry
+from kornia_lk.pyramids.base import PyramidLevel, as_levels, compose_geometry, pyramid_levels
 from kornia_lk.pyramids.crop import CroppedPyramid
 from kornia_lk.pyramids.image import ImagePyramid
 from kornia_lk.pyramids.precision import DEFAULT_PRECISION, PRECISIONS, check_precision
@@ -33,6 +33,7 @@ __all__ = [
     "fit_size",
     "imagenet_normalize",
     "make_pyramid",
+    "pyramid_levels",
     "resize_geometry",
     "resize_images",
 ]

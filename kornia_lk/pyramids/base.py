@@ -3,51 +3,16 @@
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from numbers import Integral
 
+import torch
 from torch import Tensor
 
+from kornia_lk.checks import check_count
 from kornia_lk.geometry import input_from_level
 
-__all__ = ["PyramidLevel", "as_levels", "check_count", "check_images", "compose_geometry"]
-
-
-def check_count(value: object, name: str, minimum: int) -> int:
-    """An int (not a bool, not a float) ``>= minimum``: the pyramids' integer settings; ``TypeError`` or
-    ``ValueError`` naming ``name`` otherwise.
-
-    Example:
-        >>> check_count(0, "min_size", 1)
-        Traceback (most recent call last):
-        ...
-        ValueError: min_size must be an int >= 1, got 0
-    """
-    if isinstance(value, bool) or not isinstance(value, Integral):
-        raise TypeError(f"{name} must be an int >= {minimum}, got {value!r} ({type(value).__name__})")
-    if value < minimum:
-        raise ValueError(f"{name} must be an int >= {minimum}, got {value}")
-    return int(value)
-
-
-def check_images(
-    images: object, name: str = "images", channels: Sequence[int] | None = None, floating: bool = True
-) -> None:
-    """A pyramid's input: a ``(B, C, H, W)`` tensor with ``B, C, H, W >= 1``, floating-point unless ``floating`` is
-    off (``C`` one of ``channels`` where given); a ``ValueError`` naming ``name`` otherwise. Shapes and dtype only:
-    no device sync."""
-    if not isinstance(images, Tensor):
-        raise ValueError(f"{name} must be a (B, C, H, W) tensor, got {type(images).__name__}")
-    if images.ndim != 4:
-        raise ValueError(f"{name} must be a (B, C, H, W) tensor, got shape {tuple(images.shape)}")
-    if floating and not images.is_floating_point():
-        raise ValueError(f"{name} must be a floating-point tensor (values in [0, 1]), got {images.dtype}")
-    if min(images.shape) < 1:
-        raise ValueError(f"{name} must have at least one image, channel and pixel, got shape {tuple(images.shape)}")
-    if channels is not None and images.shape[1] not in channels:
-        expected = " or ".join(str(c) for c in channels)
-        raise ValueError(f"{name} must have {expected} channels, got shape {tuple(images.shape)}")
+__all__ = ["PyramidLevel", "as_levels", "compose_geometry", "pyramid_levels"]
 
 
 @dataclass
@@ -105,8 +70,8 @@ class PyramidLevel:
             >>> tuple(level.features.shape), level.offset
             ((1, 8, 16, 26), (9.5, 9.5))
         """
-        margin = check_count(margin, "margin", 0)
-        min_size = check_count(min_size, "min_size", 1)
+        margin = check_count(margin, "margin", minimum=0)
+        min_size = check_count(min_size, "min_size", minimum=1)
         height, width = self.features.shape[-2:]
         if margin == 0 or min(height, width) < max(min_size, 2 * margin + 1):
             return self
@@ -153,3 +118,33 @@ def as_levels(outputs: Sequence[Tensor | PyramidLevel], height: int, width: int)
         sx, sy = width / item.shape[-1], height / item.shape[-2]
         levels.append(PyramidLevel(item, (sx, sy), ((sx - 1) / 2, (sy - 1) / 2)))
     return levels
+
+
+def pyramid_levels(pyramid: Callable[[Tensor], Sequence[Tensor | PyramidLevel]], images: Tensor) -> list[PyramidLevel]:
+    """Run a pyramid on ``(B, C, H, W)`` images and return its levels (:func:`as_levels`), finest first.
+
+    Non-finite pixels (NaN marks pixels to ignore) never enter the pyramid: it runs on the images with those pixels
+    set to 0, and the features that depend on them (found by one gradient-free pass over the images as given) are
+    NaN, which the LK solver masks. So no NaN reaches a feature's gradient or the pyramid's weights; images that are
+    finite everywhere cost one pass, as a plain call.
+
+    Example:
+        >>> images = torch.rand(1, 3, 8, 8)
+        >>> images[..., 0, 0] = float("nan")
+        >>> level = pyramid_levels(lambda x: [torch.nn.functional.avg_pool2d(x, 2)], images)[0]
+        >>> torch.isnan(level.features[0, 0]).nonzero().tolist(), tuple(level.features.shape)
+        ([[0, 0]], (1, 3, 4, 4))
+    """
+    height, width = images.shape[-2:]
+    finite = torch.isfinite(images)
+    if bool(finite.all()):
+        return as_levels(pyramid(images), height, width)
+    with torch.no_grad():
+        probe = as_levels(pyramid(images), height, width)
+    levels = as_levels(pyramid(torch.where(finite, images, torch.zeros_like(images))), height, width)
+    return [
+        level.with_features(
+            torch.where(torch.isfinite(mark.features), level.features, torch.full_like(level.features, torch.nan))
+        )
+        for level, mark in zip(levels, probe, strict=True)
+    ]

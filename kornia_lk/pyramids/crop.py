@@ -6,7 +6,8 @@ from collections.abc import Callable
 
 from torch import Tensor, nn
 
-from kornia_lk.pyramids.base import PyramidLevel, as_levels, check_count
+from kornia_lk.checks import check_count
+from kornia_lk.pyramids.base import PyramidLevel, as_levels
 
 __all__ = ["CroppedPyramid"]
 
@@ -37,8 +38,8 @@ class CroppedPyramid(nn.Module):
         if not callable(pyramid):
             raise ValueError(f"pyramid must be a module or callable returning levels, got {type(pyramid).__name__}")
         self.pyramid = pyramid
-        self.margin = check_count(margin, "margin", 0)
-        self.min_size = check_count(min_size, "min_size", 1)
+        self.margin = check_count(margin, "margin", minimum=0)
+        self.min_size = check_count(min_size, "min_size", minimum=1)
 
     def forward(self, images: Tensor) -> list[PyramidLevel]:
         """The wrapped pyramid's levels of ``images`` ``(B, C, H, W)``, cropped."""

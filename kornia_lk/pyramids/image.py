@@ -6,7 +6,8 @@ from kornia.color import rgb_to_grayscale
 from kornia.geometry.transform import pyrdown
 from torch import Tensor, nn
 
-from kornia_lk.pyramids.base import PyramidLevel, check_count, check_images, compose_geometry
+from kornia_lk.checks import check_count, check_images
+from kornia_lk.pyramids.base import PyramidLevel, compose_geometry
 
 __all__ = ["ImagePyramid"]
 
@@ -48,8 +49,8 @@ class ImagePyramid(nn.Module):
         self, num_levels: int = 5, mode: str = "rgb", min_size: int = 20, normalize: str | None = None
     ) -> None:
         super().__init__()
-        num_levels = check_count(num_levels, "num_levels", 1)
-        min_size = check_count(min_size, "min_size", 1)
+        num_levels = check_count(num_levels, "num_levels", minimum=1)
+        min_size = check_count(min_size, "min_size", minimum=1)
         if mode not in ("rgb", "gray"):
             raise ValueError(f"mode must be 'rgb' or 'gray', got {mode!r}")
         if normalize not in ("std", None):
@@ -61,7 +62,7 @@ class ImagePyramid(nn.Module):
         self.normalize = normalize
 
     def forward(self, images: Tensor) -> list[PyramidLevel]:
-        check_images(images)
+        check_images(images, min_side=1)
         x = images
         if self.mode == "gray" and x.shape[1] == 3:
             x = rgb_to_grayscale(x)

@@ -9,7 +9,8 @@ from collections.abc import Callable, Sequence
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from kornia_lk.pyramids.base import PyramidLevel, as_levels, check_images, compose_geometry
+from kornia_lk.checks import check_images
+from kornia_lk.pyramids.base import PyramidLevel, as_levels, compose_geometry
 
 __all__ = ["MaxSize", "ResizedPyramid", "fit_size", "resize_geometry", "resize_images"]
 
@@ -96,7 +97,7 @@ def resize_images(images: Tensor, size: tuple[int, int]) -> Tensor:
         >>> resize_images(images, (40, 60)) is images
         True
     """
-    check_images(images, floating=False)
+    check_images(images, min_side=1, floating=False)
     if (
         not isinstance(size, Sequence)
         or isinstance(size, str)
@@ -162,7 +163,7 @@ class ResizedPyramid(nn.Module):
 
     def forward(self, images: Tensor) -> list[PyramidLevel]:
         """The wrapped pyramid's levels of ``images`` ``(B, C, H, W)`` resized, geometry in ``images``' pixels."""
-        check_images(images)
+        check_images(images, min_side=1)
         size_in = (images.shape[-2], images.shape[-1])
         size = fit_size(*size_in, self.max_size)
         outer = resize_geometry(size_in, size)

@@ -5,7 +5,8 @@ from __future__ import annotations
 from kornia.feature import DenseSIFTDescriptor
 from torch import Tensor, nn
 
-from kornia_lk.pyramids.base import PyramidLevel, check_count, check_images, compose_geometry
+from kornia_lk.checks import check_count, check_images
+from kornia_lk.pyramids.base import PyramidLevel, compose_geometry
 from kornia_lk.pyramids.image import ImagePyramid
 
 __all__ = ["DenseSIFTPyramid", "dense_sift_geometry"]
@@ -132,7 +133,7 @@ class DenseSIFTPyramid(nn.Module):
         if not isinstance(images, Tensor) or images.ndim != 4 or images.shape[1] not in (1, 3):
             shape = tuple(images.shape) if isinstance(images, Tensor) else type(images).__name__
             raise ValueError(f"images must be (B, 3, H, W) or (B, 1, H, W), got {shape}")
-        check_images(images)
+        check_images(images, min_side=1)
         if min(images.shape[-2:]) < self.footprint + 1:
             raise ValueError(
                 f"images must be at least {self.footprint + 1} pixels on each side for this descriptor, got "
