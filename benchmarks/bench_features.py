@@ -26,21 +26,43 @@ from __future__ import annotations
 
 import argparse
 import importlib.util
+import math
 import statistics
 import sys
 import time
+import zlib
 from collections.abc import Callable
 from pathlib import Path
 
 import torch
 import torch.nn.functional as F
-from _common import BUNDLED, Report, environment, load_resized, parse_sizes, synchronize, time_call, write_outputs
-from kornia.geometry.transform import pyrdown
+from _common import (
+    BUNDLED,
+    DATA_ROOT,
+    Report,
+    environment,
+    load_resized,
+    parse_sizes,
+    synchronize,
+    time_call,
+    write_outputs,
+)
+from kornia.geometry.transform import get_perspective_transform, pyrdown
 
 import kornia_lk
-from kornia_lk.io import load_image
-from kornia_lk.pyramids import VGG16_LEVEL_NAMES, DenseSIFTPyramid, ImagePyramid, VGG16Pyramid
-from kornia_lk.warps import Rotation, intrinsics_from_fov
+from kornia_lk.geometry import apply_matrix, corner_error, image_corners, input_from_level
+from kornia_lk.io import load_image, load_matrix
+from kornia_lk.pyramids import (
+    VGG16_LEVEL_NAMES,
+    DenseSIFTPyramid,
+    ImagePyramid,
+    VGG16Pyramid,
+    fit_size,
+    resize_geometry,
+    resize_images,
+)
+from kornia_lk.pyramids.precision import bf16_unsupported_reason, to_contiguous
+from kornia_lk.warps import Homography, Rotation, intrinsics_from_fov
 
 TEMPLATE = BUNDLED / "webcam_courbevoie_20140405_112704.jpg"
 REFERENCE = BUNDLED / "webcam_courbevoie_20140604_025707.jpg"
@@ -49,6 +71,27 @@ ANGLE = 0.1
 SEED = 0
 #: VGG-16 feature normalisation of the alignment part, as in the demo (raw activations).
 VGG_NORMALIZE = None
+#: Oxford scenes of the precision-accuracy part; the first two were used to settle the bf16 path, the last two
+#: were held out until its results were final.
+OXFORD_SCENES = ("graf", "boat", "leuven", "bikes")
+TUNED_SCENES = ("graf", "boat")
+#: Target images of each Oxford scene (image 1 -> N, ground truth ``H1toNp``). graf and boat 1 -> 3 (stronger
+#: viewpoint change, zoom and rotation) are out of reach from these starts at either precision.
+OXFORD_TARGETS = {"graf": (2,), "boat": (2,), "leuven": (2, 4), "bikes": (2, 4)}
+#: Oxford images are resized to this longer side.
+OXFORD_SIZE = 320
+#: Each corner coordinate of a start moves by a uniform offset in [-CORNER_NOISE, CORNER_NOISE] px.
+CORNER_NOISE = 8.0
+#: A start succeeds if its mean corner error is below this (px).
+CORNER_SUCCESS = 2.0
+#: The accuracy rule of the default precision: bf16 within this of fp32 (mean corner error, px).
+TOLERANCE_PX = 0.1
+#: VGG-16 configurations of the accuracy part: the command line's default (all 13 levels, raw) and the mosaic
+#: tracker's levels (raw). The lighting benchmark covers relu3_3-relu5_3 with std normalisation.
+ACCURACY_PYRAMIDS = {
+    "vgg16 all 13, raw": {"normalize": None},
+    "vgg16 relu2_2,3_3,4_3,5_3, raw": {"levels": ["relu2_2", "relu3_3", "relu4_3", "relu5_3"], "normalize": None},
+}
 
 
 def median_ms(fn: Callable[[], object], repeats: int, device: torch.device) -> float:
@@ -143,6 +186,183 @@ def image_rows(size, repeats, device) -> tuple[list[dict], float]:
     return rows, total
 
 
+def vgg_forward(pyramid: VGG16Pyramid, images: torch.Tensor, bf16: bool, channels_last: bool, contiguous: bool):
+    """VGG-16's levels computed as :class:`VGG16Pyramid` computes them, in any of the layouts compared here: the
+    convolutions under bf16 autocast or not, on channels_last or NCHW activations, the levels handed over as
+    contiguous NCHW float32 (what the solver gets) or left as they come out of the network."""
+    x = pyramid.preprocess(images)
+    if channels_last:
+        x = x.contiguous(memory_format=torch.channels_last)
+    outputs = []
+    with torch.autocast(images.device.type, dtype=torch.bfloat16, enabled=bf16):
+        for index, (name, conv) in enumerate(pyramid.convs.items()):
+            if index > 0 and name.endswith("_1"):
+                x = F.max_pool2d(x, kernel_size=2, stride=2)
+            x = F.relu(conv(x))
+            outputs.append(x)
+    return [to_contiguous(out, torch.float32) for out in outputs] if contiguous else outputs
+
+
+#: The layouts of the precision part: (label, bf16, channels_last, levels handed over as contiguous fp32 NCHW).
+LAYOUTS = (
+    ("fp32 NCHW", False, False, True),
+    ("fp32 channels_last", False, True, True),
+    ("bf16 channels_last", True, True, True),
+    ("bf16 channels_last, levels left as computed", True, True, False),
+)
+
+
+def precision_rows(size, repeats, device) -> dict:
+    """VGG-16 (hed, all 13 levels) forward time per layout, interleaved and median of ``repeats`` after a warm-up,
+    and the relative error of each bf16 level against fp32."""
+    pyramid = VGG16Pyramid(weights="hed").to(device).eval()
+    x = image(size, device)
+    times = {label: [] for label, *_ in LAYOUTS}
+    with torch.no_grad():
+        for run in range(max(repeats, 1) + 1):
+            for label, bf16, channels_last, contiguous in LAYOUTS:
+                synchronize(device)
+                start = time.perf_counter()
+                vgg_forward(pyramid, x, bf16, channels_last, contiguous)
+                synchronize(device)
+                if run > 0:
+                    times[label].append((time.perf_counter() - start) * 1e3)
+        reference = [level.features for level in pyramid(x)]
+        bf16 = [level.features for level in VGG16Pyramid(weights="hed", precision="bf16").to(device).eval()(x)]
+        # the timed layouts are the library's computation, value for value
+        for ours, library in (
+            (vgg_forward(pyramid, x, False, False, True), reference),
+            (vgg_forward(pyramid, x, True, True, True), bf16),
+        ):
+            assert all(torch.equal(a, b) for a, b in zip(ours, library, strict=True))
+    errors = [float((b - a).norm() / a.norm().clamp_min(1e-30)) for a, b in zip(reference, bf16, strict=True)]
+    ms = {label: statistics.median(values) for label, values in times.items()}
+    return {
+        "size": list(size),
+        "ms": ms,
+        "all_ms": times,
+        "speedup": {label: ms["fp32 NCHW"] / value for label, value in ms.items()},
+        "relative_error": dict(zip(VGG16_LEVEL_NAMES, errors, strict=True)),
+    }
+
+
+def oxford_pair(scene: str, target: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Image 1 and image ``target`` of an Oxford scene resized to :data:`OXFORD_SIZE`, and the ground truth
+    ``H1toNp`` in the resized pixels (float64)."""
+    folder = DATA_ROOT / "oxford" / scene
+    first, other = (next(folder.glob(f"img{index}.p?m")) for index in (1, target))
+    image1, image_n = load_image(first), load_image(other)
+    size = fit_size(*image1.shape[-2:], OXFORD_SIZE)
+    like = torch.zeros((), dtype=torch.float64)
+    original_from_resized = input_from_level(*resize_geometry(tuple(image1.shape[-2:]), size), like)
+    truth = torch.linalg.inv(original_from_resized) @ load_matrix(folder / f"H1to{target}p").double()
+    truth = truth @ original_from_resized
+    return resize_images(image1, size).clamp(0, 1), resize_images(image_n, size).clamp(0, 1), truth / truth[2, 2]
+
+
+def homography_starts(truth: torch.Tensor, height: int, width: int, count: int, seed: int) -> torch.Tensor:
+    """``count`` starts ``(count, 3, 3)``: the ground truth with each corner coordinate moved by up to
+    :data:`CORNER_NOISE` px (seeded)."""
+    generator = torch.Generator().manual_seed(seed)
+    corners = image_corners(height, width, dtype=torch.float64)
+    moved = apply_matrix(truth[None], corners[None])[0]
+    noise = (torch.rand(count, 4, 2, generator=generator, dtype=torch.float64) * 2 - 1) * CORNER_NOISE
+    source = corners[None].expand(count, -1, -1)
+    return get_perspective_transform(source.float(), (moved[None] + noise).float())
+
+
+def accuracy_rows(scenes, targets, starts, iterations, device) -> list[dict]:
+    """Homography alignment of Oxford pairs (``targets``: scene -> target images, or one tuple for every scene)
+    with VGG-16 features at fp32 and at bf16, start by start."""
+    rows = []
+    pyramids = {
+        (name, precision): VGG16Pyramid(weights="hed", precision=precision, **options).to(device).eval()
+        for name, options in ACCURACY_PYRAMIDS.items()
+        for precision in ("fp32", "bf16")
+    }
+    for scene in scenes:
+        for target in targets.get(scene, ()) if isinstance(targets, dict) else targets:
+            template, reference, truth = oxford_pair(scene, target)
+            height, width = template.shape[-2:]
+            seed = zlib.crc32(f"{scene}{target}".encode())
+            init = homography_starts(truth, height, width, starts, seed).to(device)
+            template, reference = template.to(device), reference.to(device)
+            for (name, precision), pyramid in pyramids.items():
+                lk = kornia_lk.LucasKanade(Homography(), pyramid, iterations=iterations, detach=True)
+                start = time.perf_counter()
+                with torch.no_grad():
+                    tpl = lk.levels(template)
+                    ref = [lv.with_features(lv.features.expand(starts, -1, -1, -1)) for lv in lk.levels(reference)]
+                    result = lk.align_levels(tpl, ref, init=init)
+                seconds = time.perf_counter() - start
+                print(f"  accuracy: {scene} 1->{target} {name} {precision}: {seconds:.1f} s", file=sys.stderr)
+                matrices = lk.warp.matrix(result.params).double().cpu()
+                error = corner_error(matrices, truth[None].expand_as(matrices), height, width)
+                for index in range(starts):
+                    rows.append(
+                        {
+                            "scene": scene,
+                            "pair": f"1->{target}",
+                            "held_out": scene not in TUNED_SCENES,
+                            "pyramid": name,
+                            "precision": precision,
+                            "start": index,
+                            "matrix": matrices[index].tolist(),
+                            "error": float(error[index]),
+                            "success": bool(error[index] < CORNER_SUCCESS),
+                            "iterations": int(result.iterations[index].sum()),
+                            "batch_seconds": seconds,
+                            "size": [int(height), int(width)],
+                        }
+                    )
+    return rows
+
+
+def accuracy_table(rows: list[dict]) -> list[list[object]]:
+    """Per pair and pyramid: successes and mean corner error of the successful starts at each precision, their
+    difference, and the largest and median distance between the two estimates of one start (mean distance of the
+    image corners mapped by the two homographies; the largest among the starts both got right)."""
+    table = []
+    groups = list(dict.fromkeys((r["scene"], r["pair"], r["pyramid"]) for r in rows))
+    for scene, pair, pyramid in groups:
+        mine = [r for r in rows if (r["scene"], r["pair"], r["pyramid"]) == (scene, pair, pyramid)]
+        fp32 = {r["start"]: r for r in mine if r["precision"] == "fp32"}
+        bf16 = {r["start"]: r for r in mine if r["precision"] == "bf16"}
+        both = [(fp32[i], bf16[i]) for i in fp32 if fp32[i]["success"] and bf16[i]["success"]]
+        means = [_mean_ok(list(group.values())) for group in (fp32, bf16)]
+        table.append(
+            [
+                f"{scene} {pair}" + (" (held out)" if mine[0]["held_out"] else ""),
+                pyramid,
+                _rate(list(fp32.values())),
+                _rate(list(bf16.values())),
+                means[0],
+                means[1],
+                abs(means[1] - means[0]),
+                max((_distance(a, b) for a, b in both), default=float("nan")),
+                statistics.median(_distance(fp32[i], bf16[i]) for i in fp32),
+                statistics.mean(r["iterations"] for r in fp32.values()),
+                statistics.mean(r["iterations"] for r in bf16.values()),
+            ]
+        )
+    return table
+
+
+def _distance(a: dict, b: dict) -> float:
+    """Mean distance (px) of the image corners mapped by the homographies of two rows."""
+    height, width = a["size"]
+    return float(corner_error(torch.tensor([b["matrix"]]), torch.tensor([a["matrix"]]), height, width)[0])
+
+
+def _rate(rows: list[dict]) -> str:
+    return f"{sum(r['success'] for r in rows)}/{len(rows)}"
+
+
+def _mean_ok(rows: list[dict]) -> float:
+    ok = [r["error"] for r in rows if r["success"]]
+    return sum(ok) / len(ok) if ok else float("nan")
+
+
 def load_demo():
     """The demo script as a module (for its starting rotation)."""
     path = Path(__file__).resolve().parents[1] / "examples" / "demo_align.py"
@@ -206,6 +426,80 @@ def align_rows(name: str, iterations: int, repeats: int, device: torch.device) -
     }
 
 
+def precision_report(args: argparse.Namespace, device: torch.device, output: dict, report: Report) -> None:
+    """Part 3: VGG-16 forward time per layout and the relative error of the bf16 levels, per size."""
+    entries = [precision_rows(size, args.repeats, device) for size in args.sizes]
+    output["precision"] = entries
+    sizes = ["x".join(map(str, entry["size"])) for entry in entries]
+    report.table(
+        f"VGG-16 (hed, all 13 levels) forward on one image, median of {args.repeats} interleaved runs: ms, and the "
+        "speed-up over fp32 NCHW",
+        ["layout", *[f"{size} ms" for size in sizes], *[f"{size} speed-up" for size in sizes]],
+        [
+            [
+                label,
+                *[entry["ms"][label] for entry in entries],
+                *[f"{entry['speedup'][label]:.2f}x" for entry in entries],
+            ]
+            for label, *_ in LAYOUTS
+        ],
+    )
+    report.table(
+        "Relative error of the bf16 levels, ||bf16 - fp32|| / ||fp32|| over the whole level",
+        ["level", *sizes],
+        [[name, *[f"{entry['relative_error'][name]:.2%}" for entry in entries]] for name in VGG16_LEVEL_NAMES],
+    )
+
+
+def accuracy_report(args: argparse.Namespace, device: torch.device, output: dict, report: Report) -> None:
+    """Part 4: Oxford homography alignment with VGG-16 features at fp32 and bf16, and the default's rule."""
+    rows = accuracy_rows(args.accuracy_scenes, args.accuracy_targets, args.accuracy_starts, args.iterations, device)
+    output["accuracy"] = rows
+    table = accuracy_table(rows)
+    report.table(
+        f"Oxford pairs ({OXFORD_SIZE} px longer side, homography, {args.accuracy_starts} starts per pair with the "
+        f"corners of the ground truth moved by up to {CORNER_NOISE:g} px, <= {args.iterations} iterations per "
+        f"level): successes (mean corner error < {CORNER_SUCCESS:g} px), mean corner error of the successful "
+        "starts (px), the distance between the bf16 and the fp32 estimate of one start (px), and the iterations of a "
+        "start (all levels)",
+        [
+            "pair",
+            "pyramid",
+            "fp32 ok",
+            "bf16 ok",
+            "fp32 mean err",
+            "bf16 mean err",
+            "|difference|",
+            "max distance (both ok)",
+            "median distance (all)",
+            "fp32 iterations",
+            "bf16 iterations",
+        ],
+        table,
+    )
+    for held_out, name in ((False, f"tuned on ({', '.join(TUNED_SCENES)})"), (True, "held out")):
+        mine = [row for row, source in zip(table, _groups(rows), strict=True) if source["held_out"] == held_out]
+        if not mine:
+            continue
+        worst_difference = max((row[6] for row in mine if not math.isnan(row[6])), default=float("nan"))
+        worst_distance = max((row[7] for row in mine if not math.isnan(row[7])), default=float("nan"))
+        same_successes = all(row[2] == row[3] for row in mine)
+        within = same_successes and worst_difference <= TOLERANCE_PX and worst_distance <= TOLERANCE_PX
+        report.note(
+            f"{name}: largest |difference| of the mean errors {worst_difference:.3g} px, largest distance between "
+            f"estimates {worst_distance:.3g} px, {'the same' if same_successes else 'different'} successes: "
+            f"{'within' if within else 'NOT within'} {TOLERANCE_PX:g} px of fp32"
+        )
+
+
+def _groups(rows: list[dict]) -> list[dict]:
+    """The first row of each (scene, pair, pyramid) group, in the order of :func:`accuracy_table`."""
+    first = {}
+    for row in rows:
+        first.setdefault((row["scene"], row["pair"], row["pyramid"]), row)
+    return list(first.values())
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the benchmark and print its tables."""
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -220,7 +514,22 @@ def main(argv: list[str] | None = None) -> int:
         default=["vgg16", "sift", "rgb"],
         help="pyramids of part 2 (default: vgg16,sift,rgb)",
     )
-    parser.add_argument("--only", choices=("features", "align"), default=None, help="run one part only")
+    parser.add_argument(
+        "--only", choices=("features", "align", "precision", "accuracy"), default=None, help="run one part only"
+    )
+    parser.add_argument(
+        "--accuracy-scenes",
+        type=lambda text: [name for name in text.split(",") if name],
+        default=list(OXFORD_SCENES),
+        help=f"Oxford scenes of the accuracy part (default: {','.join(OXFORD_SCENES)})",
+    )
+    parser.add_argument(
+        "--accuracy-targets",
+        type=lambda text: [int(name) for name in text.split(",") if name],
+        default=OXFORD_TARGETS,
+        help="target images N of every scene, image 1 -> N (default: 2 for graf and boat, 2,4 for leuven and bikes)",
+    )
+    parser.add_argument("--accuracy-starts", type=int, default=8, help="starts per pair of the accuracy part")
     parser.add_argument("--json", type=Path, default=None, help="write all measured rows to this JSON file")
     parser.add_argument("--markdown", type=Path, default=None, help="write the printed tables to this Markdown file")
     args = parser.parse_args(argv)
@@ -235,7 +544,7 @@ def main(argv: list[str] | None = None) -> int:
         torch.set_num_threads(args.threads)
     device = torch.device(args.device)
     meta = {**environment(device), "repeats": args.repeats}
-    output = {"meta": meta, "features": [], "align": []}
+    output = {"meta": meta, "features": [], "align": [], "precision": [], "accuracy": []}
     report = Report()
     report.heading("kornia_lk feature extraction and per-level alignment benchmark")
     report.note(
@@ -276,6 +585,17 @@ def main(argv: list[str] | None = None) -> int:
                     for r in entry["levels"]
                 ],
             )
+    unsupported = bf16_unsupported_reason(device)
+    if args.only in (None, "precision", "accuracy") and unsupported is not None:
+        report.line(f"Precision and accuracy parts skipped: {unsupported}.")
+    elif args.only in (None, "precision"):
+        precision_report(args, device, output, report)
+    if args.only in (None, "accuracy") and unsupported is None:
+        missing = [scene for scene in args.accuracy_scenes if not (DATA_ROOT / "oxford" / scene).is_dir()]
+        if missing:
+            report.line(f"Accuracy part skipped: Oxford scenes {missing} not found under {DATA_ROOT.resolve()}.")
+        else:
+            accuracy_report(args, device, output, report)
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
     write_outputs(output, report, args.json, args.markdown)
