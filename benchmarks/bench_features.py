@@ -4,22 +4,43 @@ Usage::
 
     .venv/bin/python benchmarks/bench_features.py [--sizes 224x224,480x640] [--repeats N] [--device cpu|cuda]
                                                   [--threads T] [--iterations 30] [--json FILE] [--markdown FILE]
+                                                  [--only features|align|precision|accuracy]
+                                                  [--accuracy-scenes graf,boat,leuven,bikes] [--accuracy-starts 8]
+
+Time with ``--threads 1`` on a shared machine: with two threads and another job on the second core, torch's
+threads wait on each other and a forward pass takes 2-3 times longer than with one.
 
 Part 1 times feature extraction of one image (the bundled webcam frame resized to each ``HxW``; median of
 ``--repeats`` runs after a warm-up) per level: for ``VGG16Pyramid`` (``hed`` weights, all 13 levels) each level's
 step (the max-pool before a block's first convolution, the convolution, the ReLU) and the cumulative time to reach
 it, i.e. the cost of a pyramid that stops at that level; for ``DenseSIFTPyramid`` the Gaussian image pyramid and
 the descriptor of each level; for ``ImagePyramid`` (RGB) each 2x reduction. The whole forward pass of each module
-(VGG-16 with its default feature normalisation) is timed as well.
+(VGG-16 with its default feature normalisation) is timed as well. VGG-16 runs at fp32 here (part 3 compares
+precisions).
 
 Part 2 aligns the bundled webcam pair (courbevoie, day -> night; ground truth the identity rotation) at 224x224 with
 the rotation warp (``K`` from a 60 degree horizontal field of view) from the demo's starting rotation (0.1 rad,
 seed 0) with :meth:`kornia_lk.LucasKanade.align_levels` on precomputed pyramids: the full 13-level VGG-16 schedule
 (raw activations, as in the demo; dense SIFT and RGB for comparison), one level at a time, coarsest first,
 ``--iterations`` per level at most (as in the demo). It reports the time and iterations of each level, the error
-after it, and the time of one ``align_levels`` call over all levels.
+after it, and the time of one ``align_levels`` call over all levels. VGG-16 runs at its default precision.
 
-Only the bundled images in ``data/`` are used, so it runs on a fresh clone.
+Part 3 (precision) times VGG-16's forward pass (``hed``, all 13 levels, one image) at each size in four layouts, in
+interleaved runs (median of ``--repeats`` after a warm-up): fp32 NCHW (``precision="fp32"``), fp32 channels_last,
+bf16 channels_last (``precision="bf16"``), each with its levels handed over as contiguous float32 NCHW maps as the
+solver gets them, and bf16 with the levels left as the network computes them (channels_last bfloat16: what the copy
+to NCHW costs). It reports the speed-up over fp32 NCHW and the relative error ``||bf16 - fp32|| / ||fp32||`` of
+each level.
+
+Part 4 (accuracy) aligns Oxford pairs (image 1 -> 2 of graf and boat, 1 -> 2 and 1 -> 4 of leuven and bikes; 320 px
+longer side; ground truth ``H1toNp``) with the homography warp from ``--accuracy-starts`` starts (the ground truth
+with each corner coordinate moved by up to 8 px), with VGG-16 features at fp32 and at bf16: the command line's
+13 raw levels and the mosaic tracker's relu2_2-relu5_3. It reports successes (< 2 px mean corner error), mean errors,
+and the distance between the bf16 and the fp32 estimate of each start, against the default's rule (bf16 within
+0.1 px of fp32). graf and boat settled the bf16 path; leuven and bikes were held out until it was final.
+
+Parts 1-3 use only the bundled images in ``data/``, so they run on a fresh clone; part 4 reads
+``../shared/data/oxford`` and is skipped without it.
 """
 
 from __future__ import annotations
@@ -121,7 +142,7 @@ def image(size: tuple[int, int], device: torch.device) -> torch.Tensor:
 
 
 def vgg_rows(size, repeats, device) -> tuple[list[dict], float]:
-    pyramid = VGG16Pyramid(weights="hed").to(device).eval()
+    pyramid = VGG16Pyramid(weights="hed", precision="fp32").to(device).eval()
     steps = [lambda x: pyramid.preprocess(x)]
     names = ["preprocess"]
     for index, (name, conv) in enumerate(pyramid.convs.items()):
@@ -215,7 +236,7 @@ LAYOUTS = (
 def precision_rows(size, repeats, device) -> dict:
     """VGG-16 (hed, all 13 levels) forward time per layout, interleaved and median of ``repeats`` after a warm-up,
     and the relative error of each bf16 level against fp32."""
-    pyramid = VGG16Pyramid(weights="hed").to(device).eval()
+    pyramid = VGG16Pyramid(weights="hed", precision="fp32").to(device).eval()
     x = image(size, device)
     times = {label: [] for label, *_ in LAYOUTS}
     with torch.no_grad():

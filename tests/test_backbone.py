@@ -9,7 +9,7 @@ from torch import nn
 from torchvision.models import mobilenet_v3_small, resnet18
 
 import kornia_lk as kl
-from kornia_lk.pyramids import DEFAULT_PRECISION, PyramidLevel, as_levels
+from kornia_lk.pyramids import PyramidLevel, as_levels
 from kornia_lk.pyramids.backbone import TorchvisionPyramid, imagenet_normalize
 from kornia_lk.pyramids.precision import bf16_unsupported_reason
 
@@ -198,7 +198,7 @@ class TestPrecision:
             TorchvisionPyramid(resnet, ["layer1"], precision=precision)
 
     def test_default_and_repr(self, resnet):
-        assert TorchvisionPyramid(resnet, ["layer1"]).precision == DEFAULT_PRECISION
+        assert TorchvisionPyramid(resnet, ["layer1"]).precision == "fp32"  # any model: bf16 is asked for
         assert "precision='bf16'" in repr(TorchvisionPyramid(resnet, ["layer1"], precision="bf16"))
 
     @needs_bf16

@@ -6,6 +6,7 @@ import importlib.util
 import subprocess
 import sys
 import textwrap
+import warnings
 from pathlib import Path
 
 import kornia
@@ -41,7 +42,7 @@ def random_pyramid() -> VGG16Pyramid:
 
 def _dot_pyramid() -> VGG16Pyramid:
     """Every convolution copies channel 0 through (centre tap 1): the network is then chained max-pools of it."""
-    pyramid = VGG16Pyramid(normalize=None, weights=None, preprocessing="imagenet").eval()
+    pyramid = VGG16Pyramid(normalize=None, weights=None, preprocessing="imagenet", precision="fp32").eval()
     with torch.no_grad():
         for conv in pyramid.convs.values():
             conv.weight.zero_()
@@ -113,7 +114,7 @@ def test_dot_lands_where_stride_and_offset_say(size: tuple[int, int]) -> None:
 @needs_hed
 def test_shift_by_stride_shifts_level_by_one_pixel() -> None:
     """Real (HED) weights: shifting the input by ``stride`` pixels shifts every level by exactly one pixel inside."""
-    pyramid = VGG16Pyramid(normalize=None, levels=["relu2_2", "relu3_3", "relu4_3"]).eval()
+    pyramid = VGG16Pyramid(normalize=None, levels=["relu2_2", "relu3_3", "relu4_3"], precision="fp32").eval()
     image = torch.nn.functional.interpolate(bundled_image("graf1.jpg"), size=(224, 224), mode="area")
     radius = {"relu2_2": 8, "relu3_3": 22, "relu4_3": 50}  # half the receptive field, input pixels
     with torch.no_grad():
@@ -305,7 +306,7 @@ _KERAS_SCRIPT = textwrap.dedent(
 def test_hed_matches_keras(tmp_path: Path) -> None:
     """Keras 3 (torch backend) loads the HED file by its own logic; its block outputs must match ours."""
     image = torch.nn.functional.interpolate(bundled_image("graf1.jpg"), size=(96, 80), mode="area")
-    pyramid = VGG16Pyramid(normalize=None, levels=["relu1_2", "relu3_3", "relu5_3"]).eval()
+    pyramid = VGG16Pyramid(normalize=None, levels=["relu1_2", "relu3_3", "relu5_3"], precision="fp32").eval()
     with torch.no_grad():
         ours = {level.name: level.features for level in pyramid(image)}
         nhwc = pyramid.preprocess(image).permute(0, 2, 3, 1).contiguous().numpy()
@@ -332,7 +333,7 @@ def test_hed_matches_keras(tmp_path: Path) -> None:
         key: value.transpose(-1, -2) if value.ndim == 4 else value for key, value in pyramid.state_dict().items()
     }
     wrong = VGG16Pyramid(
-        normalize=None, levels=["relu1_2", "relu3_3", "relu5_3"], weights=None, preprocessing="caffe"
+        normalize=None, levels=["relu1_2", "relu3_3", "relu5_3"], weights=None, preprocessing="caffe", precision="fp32"
     ).eval()
     wrong.load_vgg_state_dict(swapped)
     with torch.no_grad():
@@ -344,11 +345,11 @@ def test_hed_matches_keras(tmp_path: Path) -> None:
 # ----------------------------------------------------------------------------------------------------- normalise
 def test_std_normalisation(random_pyramid: VGG16Pyramid) -> None:
     """Live channels get unit standard deviation; weak ones are divided by the floor; dead ones stay 0."""
-    raw_pyramid = VGG16Pyramid(normalize=None, levels=["relu2_2"], weights=None).eval()
+    raw_pyramid = VGG16Pyramid(normalize=None, levels=["relu2_2"], weights=None, precision="fp32").eval()
     raw_pyramid.load_state_dict(random_pyramid.state_dict(), strict=False)
     with torch.no_grad():
         raw_pyramid.convs["conv2_2"].bias[:5] = -1e3  # 5 dead channels
-    pyramid = VGG16Pyramid(levels=["relu2_2"], weights=None, normalize="std", std_floor=0.5).eval()
+    pyramid = VGG16Pyramid(levels=["relu2_2"], weights=None, normalize="std", std_floor=0.5, precision="fp32").eval()
     pyramid.load_state_dict(raw_pyramid.state_dict())
     image = torch.rand(2, 3, 32, 32)
     with torch.no_grad():
@@ -414,7 +415,7 @@ def _reference_forward(pyramid: VGG16Pyramid, images: torch.Tensor) -> list[torc
     return outputs
 
 
-@pytest.mark.parametrize("precision", ["fp16", "FP32", "bfloat16", None, 32, True])
+@pytest.mark.parametrize("precision", ["fp16", "FP32", "bfloat16", "", 32, True])
 def test_bad_precision(precision: object) -> None:
     with pytest.raises(ValueError, match="precision must be one of 'fp32', 'bf16'"):
         VGG16Pyramid(weights=None, precision=precision)
@@ -422,8 +423,9 @@ def test_bad_precision(precision: object) -> None:
 
 def test_default_precision_and_repr() -> None:
     pyramid = VGG16Pyramid(levels=["relu1_2"], weights=None)
-    assert pyramid.precision == kl.pyramids.DEFAULT_PRECISION in ("fp32", "bf16")
-    assert "precision='bf16'" in repr(VGG16Pyramid(levels=["relu1_2"], weights=None, precision="bf16"))
+    assert pyramid.precision == kl.pyramids.DEFAULT_PRECISION == "bf16"
+    assert VGG16Pyramid(levels=["relu1_2"], weights=None, precision=None).precision == "bf16"
+    assert "precision='fp32'" in repr(VGG16Pyramid(levels=["relu1_2"], weights=None, precision="fp32"))
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
@@ -440,7 +442,7 @@ def test_fp32_is_the_plain_network_bit_for_bit(random_pyramid: VGG16Pyramid, dty
 @needs_bf16
 @pytest.mark.parametrize("normalize", [None, "std"])
 def test_bf16_levels_are_fp32_nchw_and_close(random_pyramid: VGG16Pyramid, normalize: str | None) -> None:
-    fp32 = VGG16Pyramid(weights=None, normalize=normalize).eval()
+    fp32 = VGG16Pyramid(weights=None, normalize=normalize, precision="fp32").eval()
     bf16 = VGG16Pyramid(weights=None, normalize=normalize, precision="bf16").eval()
     fp32.load_state_dict(random_pyramid.state_dict())
     bf16.load_state_dict(random_pyramid.state_dict())
@@ -457,7 +459,7 @@ def test_bf16_levels_are_fp32_nchw_and_close(random_pyramid: VGG16Pyramid, norma
 
 def test_bf16_leaves_float64_in_float64(random_pyramid: VGG16Pyramid) -> None:
     """float64 images run in float64 whatever the precision (autocast leaves float64 alone; gradcheck needs it)."""
-    fp32 = VGG16Pyramid(weights=None, levels=["relu2_2", "relu3_1"]).double().eval()
+    fp32 = VGG16Pyramid(weights=None, levels=["relu2_2", "relu3_1"], precision="fp32").double().eval()
     bf16 = VGG16Pyramid(weights=None, levels=["relu2_2", "relu3_1"], precision="bf16").double().eval()
     bf16.load_state_dict(fp32.state_dict())
     images = torch.rand(1, 3, 32, 32, dtype=torch.float64)
@@ -470,13 +472,18 @@ def test_bf16_falls_back_to_fp32_with_a_warning(monkeypatch: pytest.MonkeyPatch)
     from kornia_lk.pyramids import precision as module
 
     monkeypatch.setattr(module, "bf16_unsupported_reason", lambda device: "no bfloat16 here (test)")
-    fp32 = VGG16Pyramid(weights=None, levels=["relu2_1"]).eval()
+    fp32 = VGG16Pyramid(weights=None, levels=["relu2_1"], precision="fp32").eval()
     bf16 = VGG16Pyramid(weights=None, levels=["relu2_1"], precision="bf16").eval()
+    default = VGG16Pyramid(weights=None, levels=["relu2_1"]).eval()
     bf16.load_state_dict(fp32.state_dict())
+    default.load_state_dict(fp32.state_dict())
     images = torch.rand(1, 3, 32, 32)
     with pytest.warns(UserWarning, match=r"precision='bf16': no bfloat16 here \(test\); .* computed in fp32"):
         levels = bf16(images)
     assert torch.equal(levels[0].features, fp32(images)[0].features)
+    with warnings.catch_warnings():  # the default precision falls back silently, as documented
+        warnings.simplefilter("error")
+        assert torch.equal(default(images)[0].features, fp32(images)[0].features)
 
 
 @needs_bf16

@@ -84,13 +84,16 @@ def add_feature_options(
 
 def add_precision_option(parser: argparse.ArgumentParser) -> None:
     """Add ``--precision {fp32,bf16}`` (the CNN pyramids' feature precision) to ``parser``; default ``None``, the
-    library's :data:`~kornia_lk.pyramids.DEFAULT_PRECISION`, so that an explicit ``bf16`` can be told apart."""
+    library's :data:`~kornia_lk.pyramids.DEFAULT_PRECISION` (bf16 where the device has native bfloat16, silently
+    fp32 elsewhere), so that an explicit ``bf16`` can be told apart (it is refused for the other pyramids, and warns
+    where it falls back)."""
     parser.add_argument(
         "--precision",
         choices=PRECISIONS,
         default=None,
-        help="vgg16: feature precision; bf16 runs the convolutions in bfloat16 (several times faster on CPUs with "
-        f"AMX or AVX512-BF16 and on recent GPUs; alignments within 0.1 px of fp32) (default: {DEFAULT_PRECISION})",
+        help="vgg16: feature precision; bf16 runs the convolutions in bfloat16, 3-4x faster on CPUs with AMX or "
+        "AVX512-BF16 (and fast on Ampere or later GPUs), alignments within 0.002 px of fp32 (default: "
+        f"{DEFAULT_PRECISION} where the device has native bfloat16, else fp32)",
     )
 
 
@@ -139,8 +142,7 @@ def make_pyramid(args: argparse.Namespace, vgg_levels: Sequence[str] | None = No
         weights = None if given == "none" else given
         if weights not in (None, "hed", "imagenet") and not Path(weights).is_file():
             raise CliError(f"--weights {given}: expected hed, imagenet, none or an existing state-dict file")
-        precision = getattr(args, "precision", None) or DEFAULT_PRECISION
-        return VGG16Pyramid(levels=levels, weights=weights, precision=precision)
+        return VGG16Pyramid(levels=levels, weights=weights, precision=getattr(args, "precision", None))
     count = DEFAULT_LEVELS
     if args.levels is not None:
         count = int(args.levels) if args.levels.strip().isdigit() else 0

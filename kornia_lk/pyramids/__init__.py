@@ -52,13 +52,13 @@ def make_pyramid(pyramid: str | Callable, **kwargs) -> Callable:
         pyramid: ``"rgb"`` / ``"gray"`` (:class:`ImagePyramid`), ``"vgg16"`` (:class:`VGG16Pyramid`, ``hed``
             weights by default) or ``"sift"`` (:class:`DenseSIFTPyramid`), or a module.
         **kwargs: constructor arguments of the named pyramid (e.g. ``num_levels``, ``weights``, ``levels``,
-            ``precision``). ``precision="fp32"`` is accepted by every name (the image and SIFT pyramids compute in
-            the input's dtype); ``"bf16"`` only by the CNN pyramids.
+            ``precision``). ``precision="fp32"`` (or ``None``) is accepted by every name (the image and SIFT
+            pyramids compute in the input's dtype); ``"bf16"`` only by the CNN pyramids.
     """
     if isinstance(pyramid, str):
         if pyramid in PYRAMID_NAMES and pyramid not in CNN_PYRAMID_NAMES and "precision" in kwargs:
-            precision = check_precision(kwargs.pop("precision"))
-            if precision != "fp32":
+            precision = kwargs.pop("precision")
+            if precision is not None and check_precision(precision) != "fp32":
                 raise ValueError(
                     f"precision={precision!r} applies to the CNN pyramids ({', '.join(CNN_PYRAMID_NAMES)}), "
                     f"not {pyramid!r}, which computes in the input's dtype"

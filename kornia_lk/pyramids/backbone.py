@@ -14,7 +14,7 @@ from torch import Tensor, nn
 from torchvision.models.feature_extraction import create_feature_extractor
 
 from kornia_lk.pyramids.base import PyramidLevel
-from kornia_lk.pyramids.precision import DEFAULT_PRECISION, check_precision, low_precision, to_contiguous
+from kornia_lk.pyramids.precision import check_precision, low_precision, to_contiguous
 
 __all__ = ["IMAGENET_MEAN", "IMAGENET_STD", "TorchvisionPyramid", "imagenet_normalize"]
 
@@ -66,12 +66,13 @@ class TorchvisionPyramid(nn.Module):
         geometry: optional ``{level_name: (stride, offset)}`` overrides, each a number or an ``(x, y)`` pair in
             input pixels; levels not named keep the probed stride and the ``(stride - 1) / 2`` offset.
         probe_size: ``(height, width)`` of the probe image.
-        precision: ``"fp32"`` runs the model as it is; ``"bf16"`` runs it under
+        precision: ``"fp32"`` (default) runs the model as it is; ``"bf16"`` runs it under
             ``torch.autocast(device, torch.bfloat16)`` with a ``channels_last`` input (the model's own parameters
             are left as they are). Either way the levels come back in the input's dtype, contiguous. bf16 applies to
-            float32 images and a float32 model on a device with bfloat16 convolutions; float64 runs in float64, and
-            elsewhere fp32 is used with a warning (:mod:`kornia_lk.pyramids.precision`). The probe pass that
-            measures the strides always runs in fp32.
+            float32 images and a float32 model on a device with native bfloat16 convolutions; float64 runs in
+            float64, and elsewhere fp32 is used with a warning (:mod:`kornia_lk.pyramids.precision`). The default
+            stays fp32 here, unlike :class:`~kornia_lk.pyramids.VGG16Pyramid`'s: bf16's accuracy was measured for
+            VGG-16, not for every model this class wraps. The probe pass that measures the strides runs in fp32.
 
     Shape:
         - Input: ``(B, 3, H, W)`` RGB images in ``[0, 1]`` (a ``(B, 1, H, W)`` gray batch is repeated to 3 channels).
@@ -116,7 +117,7 @@ class TorchvisionPyramid(nn.Module):
         input_transform: Callable[[Tensor], Tensor] | None = None,
         geometry: Mapping[str, tuple[float | Sequence[float], float | Sequence[float]]] | None = None,
         probe_size: tuple[int, int] = (256, 256),
-        precision: str = DEFAULT_PRECISION,
+        precision: str = "fp32",
     ) -> None:
         super().__init__()
         self.precision = check_precision(precision)

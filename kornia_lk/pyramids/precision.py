@@ -9,10 +9,12 @@ the input's dtype as contiguous ``(B, C, H, W)`` maps, so that the solver sees t
 - **Which inputs.** bf16 applies to float32 images with a float32 network. float64 images run in float64 (as with
   ``"fp32"``, bit for bit: a float64 caller asks for precision, e.g. ``gradcheck``, and autocast itself leaves
   float64 alone); float16 / bfloat16 images run as they are.
-- **Which devices.** CPU: where oneDNN has bfloat16 convolutions (``torch.backends.mkldnn.is_available()``,
-  ``torch.backends.mkldnn.enabled`` and ``torch.ops.mkldnn._is_mkldnn_bf16_supported()``: AVX-512, fast with
-  AVX512-BF16 or AMX, or Arm BF16). CUDA: ``torch.cuda.is_bf16_supported()`` (Ampere and later). Elsewhere the
-  pyramid computes in fp32 and says so once with a :class:`UserWarning`: never a silent change of the numbers.
+- **Which devices.** Those with native bfloat16 convolutions. CPU: oneDNN available and enabled
+  (``torch.backends.mkldnn``) with bfloat16 convolutions (``torch.ops.mkldnn._is_mkldnn_bf16_supported()``), and on
+  x86 AVX512-BF16 or AMX (``torch.cpu._is_avx512_bf16_supported()`` / ``_is_amx_tile_supported()``; on a plain
+  AVX-512 CPU oneDNN emulates bfloat16, slower than fp32). CUDA: ``torch.cuda.is_bf16_supported()`` without
+  emulation (Ampere and later). Elsewhere the pyramid computes in fp32: silently for the default precision (which
+  is "bf16 where the device has it"), with a :class:`UserWarning` where ``"bf16"`` was asked for.
 - **What comes out.** Level features in the input's dtype, contiguous NCHW, whatever the precision.
 
 Gradients flow through autocast as usual (the convolutions' backward runs in bfloat16, the parameters' gradients
@@ -21,6 +23,7 @@ come back in float32), so a trainable pyramid can use ``"bf16"`` too.
 
 from __future__ import annotations
 
+import platform
 import warnings
 
 import torch
@@ -38,8 +41,9 @@ __all__ = [
 #: Values of ``precision=`` (and of the command line's ``--precision``).
 PRECISIONS = ("fp32", "bf16")
 
-#: The CNN pyramids' default precision (chosen by the alignment accuracy measured in ``docs/lighting.md``).
-DEFAULT_PRECISION = "fp32"
+#: :class:`~kornia_lk.pyramids.VGG16Pyramid`'s precision when none is given (and the command line's): bf16 aligns
+#: within 0.002 px / 1.1e-4 rad of fp32 on the Oxford and webcam benchmarks, 3-4x faster (``docs/lighting.md``).
+DEFAULT_PRECISION = "bf16"
 
 #: Elements of one block of :func:`to_contiguous`'s channels-last -> NCHW copy (fits the CPU's L2 cache).
 _BLOCK_ELEMENTS = 1 << 17
@@ -47,13 +51,13 @@ _BLOCK_ELEMENTS = 1 << 17
 
 def check_precision(precision: object) -> str:
     """``precision`` if it is one of :data:`PRECISIONS`, else a ``ValueError`` naming ``precision``."""
-    if not isinstance(precision, str) or precision not in PRECISIONS:
+    if not isinstance(precision, str) or precision not in PRECISIONS:  # a str subclass must be one of the two
         raise ValueError(f"precision must be one of {', '.join(map(repr, PRECISIONS))}, got {precision!r}")
     return precision
 
 
 def bf16_unsupported_reason(device: torch.device) -> str | None:
-    """Why ``device`` has no bfloat16 convolutions (the rule of this module), or ``None`` where it has them."""
+    """Why ``device`` has no native bfloat16 convolutions (the rule of this module), or ``None`` where it has them."""
     if device.type == "cpu":
         mkldnn = torch.backends.mkldnn
         if not (mkldnn.is_available() and mkldnn.enabled):
@@ -62,19 +66,35 @@ def bf16_unsupported_reason(device: torch.device) -> str | None:
             supported = bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
         except (AttributeError, RuntimeError):
             supported = False
-        return None if supported else "this CPU has no oneDNN bfloat16 convolutions (AVX-512 or Arm BF16 needed)"
+        if not supported:
+            return "oneDNN has no bfloat16 convolutions for this CPU"
+        if platform.machine().lower() in ("x86_64", "amd64", "i386", "i686") and not _x86_native_bf16():
+            return "this CPU has neither AVX512-BF16 nor AMX (oneDNN would emulate bfloat16, slower than fp32)"
+        return None
     if device.type == "cuda":
-        return None if torch.cuda.is_bf16_supported() else "this CUDA device has no bfloat16 support"
+        try:
+            supported = torch.cuda.is_bf16_supported(including_emulation=False)
+        except TypeError:  # older torch: no emulation argument
+            supported = torch.cuda.is_bf16_supported()
+        return None if supported else "this CUDA device has no native bfloat16 (Ampere or later needed)"
     return f"bfloat16 autocast is not supported here on {device.type} devices"
 
 
-def low_precision(precision: str, images: Tensor, weight: Tensor | None) -> bool:
+def _x86_native_bf16() -> bool:
+    """Whether this x86 CPU has AVX512-BF16 or AMX tiles (the instructions oneDNN's fast bf16 kernels use)."""
+    checks = [getattr(torch.cpu, name, None) for name in ("_is_avx512_bf16_supported", "_is_amx_tile_supported")]
+    return any(bool(check()) for check in checks if check is not None)
+
+
+def low_precision(precision: str, images: Tensor, weight: Tensor | None, warn: bool = True) -> bool:
     """Whether a pyramid of ``precision`` runs its network in bfloat16 on ``images`` (see the module's rules).
 
     Args:
         precision: ``"fp32"`` or ``"bf16"``.
         images: the pyramid's input.
         weight: a parameter of the network (its dtype decides with the images'), or ``None``.
+        warn: warn where ``"bf16"`` falls back to fp32 on this device (``False`` for the default precision, which
+            is documented to fall back).
     """
     if precision != "bf16" or images.dtype != torch.float32:
         return False
@@ -82,7 +102,8 @@ def low_precision(precision: str, images: Tensor, weight: Tensor | None) -> bool
         return False
     reason = bf16_unsupported_reason(images.device)
     if reason is not None:
-        warnings.warn(f"precision='bf16': {reason}; the features are computed in fp32", UserWarning, stacklevel=2)
+        if warn:
+            warnings.warn(f"precision='bf16': {reason}; the features are computed in fp32", UserWarning, stacklevel=2)
         return False
     return True
 

@@ -68,12 +68,13 @@ class VGG16Pyramid(nn.Module):
             ``(104.00699, 116.66877, 122.67892)`` in BGR order) or ``"imagenet"`` (torchvision's mean and
             standard deviation); ``None`` picks the one the weights were trained with (``"caffe"`` for ``"hed"``,
             ``"imagenet"`` otherwise).
-        precision: ``"fp32"`` runs the network in the input's dtype; ``"bf16"`` runs the convolutions in bfloat16
-            under :func:`torch.autocast` with ``channels_last`` activations (on this project's AMX CPU about 3-4x
-            faster, features within about 1% of fp32; figures in ``docs/lighting.md``). Either way the levels come
-            back in the input's dtype, contiguous. bf16 applies to float32 images on a device with bfloat16
-            convolutions; float64 images run in float64, and elsewhere fp32 is used with a warning (the rules:
-            :mod:`kornia_lk.pyramids.precision`).
+        precision: ``"bf16"`` runs the convolutions in bfloat16 under :func:`torch.autocast` with ``channels_last``
+            activations, ``"fp32"`` in the input's dtype; either way the levels come back in the input's dtype, as
+            contiguous NCHW maps. ``None`` (default) is :data:`~kornia_lk.pyramids.DEFAULT_PRECISION`, ``"bf16"``:
+            on this project's AMX CPU 3-4x faster than fp32, features within about 1% and alignments within
+            0.002 px / 1.1e-4 rad of fp32 (figures in ``docs/lighting.md``). bf16 applies to float32 images on a
+            device with native bfloat16 convolutions; float64 images run in float64, and elsewhere fp32 is used,
+            with a warning only where ``"bf16"`` was asked for (the rules: :mod:`kornia_lk.pyramids.precision`).
 
     Shape:
         - Input: ``(B, 3, H, W)`` RGB images in [0, 1], sides at least ``2 ** (block - 1)`` for the deepest block.
@@ -95,11 +96,12 @@ class VGG16Pyramid(nn.Module):
         normalize: str | None = None,
         std_floor: float = 0.1,
         preprocessing: str | None = None,
-        precision: str = DEFAULT_PRECISION,
+        precision: str | None = None,
     ) -> None:
         super().__init__()
         self.levels = _parse_levels(levels)
-        self.precision = check_precision(precision)
+        self.precision = check_precision(DEFAULT_PRECISION if precision is None else precision)
+        self._warn_fallback = precision is not None
         if normalize not in ("std", None):
             raise ValueError(f"normalize must be 'std' or None, got {normalize!r}")
         if not std_floor >= 0.0:
@@ -167,7 +169,7 @@ class VGG16Pyramid(nn.Module):
             )
         wanted = set(self.levels)
         x = self.preprocess(images)
-        low = low_precision(self.precision, images, next(iter(self.convs.values())).weight)
+        low = low_precision(self.precision, images, next(iter(self.convs.values())).weight, self._warn_fallback)
         if low:
             x = x.contiguous(memory_format=torch.channels_last)
         geometry = ((1.0, 1.0), (0.0, 0.0))
