@@ -66,6 +66,8 @@ LEUVEN_SIZE = 320
 CORNER_NOISE = 16.0  # px, per corner coordinate, uniform in [-16, 16]
 CORNER_SUCCESS = 2.0  # px
 VGG_SUBSET = ("relu3_3", "relu4_3", "relu5_3")
+#: Scenes whose bf16 results settled the bf16 feature path; mexico and leuven were held out until it was final.
+TUNED_SCENES = ("chamonix", "courbevoie")
 
 
 @dataclass
@@ -400,7 +402,8 @@ def precision_table(rows: list[dict], report: Report) -> None:
         mean_bf16 = _mean_ok([b for _, b in mine])
         table.append(
             [
-                f"{scene} {pair}" if part == "webcam" else f"leuven {pair}",
+                (f"{scene} {pair}" if part == "webcam" else f"leuven {pair}")
+                + ("" if scene in TUNED_SCENES else " (held out)"),
                 method,
                 _rate([a for a, _ in mine]),
                 _rate([b for _, b in mine]),
@@ -423,7 +426,8 @@ def precision_table(rows: list[dict], report: Report) -> None:
             "fp32 mean err",
             "bf16 mean err",
             "|difference|",
-            "max distance",
+            "max distance (both ok)",
+            "median distance (all)",
             "unit",
         ],
         table,
