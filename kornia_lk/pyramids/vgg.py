@@ -179,7 +179,7 @@ class VGG16Pyramid(nn.Module):
                 if index > 0 and name.endswith("_1"):
                     x = F.max_pool2d(x, kernel_size=2, stride=2)
                     geometry = compose_geometry(geometry, _POOL)
-                x = F.relu(conv(x))
+                x = F.relu(conv(x), inplace=low)  # bf16: one activation allocation less per convolution
                 if index in wanted:
                     outputs.append((index, geometry, x))
         levels = []
