@@ -26,11 +26,11 @@ seed 0) with :meth:`kornia_lk.LucasKanade.align_levels` on precomputed pyramids:
 after it, and the time of one ``align_levels`` call over all levels. VGG-16 runs at its default precision.
 
 Part 3 (precision) times VGG-16's forward pass (``hed``, all 13 levels, one image) at each size in four layouts, in
-interleaved runs (median of ``--repeats`` after a warm-up): fp32 NCHW (``precision="fp32"``), fp32 channels_last,
-bf16 channels_last (``precision="bf16"``), each with its levels handed over as contiguous float32 NCHW maps as the
-solver gets them, and bf16 with the levels left as the network computes them (channels_last bfloat16: what the copy
-to NCHW costs). It reports the speed-up over fp32 NCHW and the relative error ``||bf16 - fp32|| / ||fp32||`` of
-each level.
+interleaved rounds (each layout timed on its second call in a row; median of ``--repeats`` rounds): fp32 NCHW
+(``precision="fp32"``), fp32 channels_last, bf16 channels_last (``precision="bf16"``), each with its levels handed
+over as contiguous float32 NCHW maps as the solver gets them, and bf16 with the levels left as the network computes
+them (channels_last bfloat16: what the copy to NCHW costs). It reports the speed-up over fp32 NCHW and the relative
+error ``||bf16 - fp32|| / ||fp32||`` of each level.
 
 Part 4 (accuracy) aligns Oxford pairs (image 1 -> 2 of graf and boat, 1 -> 2 and 1 -> 4 of leuven and bikes; 320 px
 longer side; ground truth ``H1toNp``) with the homography warp from ``--accuracy-starts`` starts (the ground truth
@@ -219,50 +219,62 @@ def vgg_forward(pyramid: VGG16Pyramid, images: torch.Tensor, bf16: bool, channel
         for index, (name, conv) in enumerate(pyramid.convs.items()):
             if index > 0 and name.endswith("_1"):
                 x = F.max_pool2d(x, kernel_size=2, stride=2)
-            x = F.relu(conv(x))
+            x = F.relu(conv(x), inplace=bf16)
             outputs.append(x)
     return [to_contiguous(out, torch.float32) for out in outputs] if contiguous else outputs
 
 
-#: The layouts of the precision part: (label, bf16, channels_last, levels handed over as contiguous fp32 NCHW).
+#: The layouts of the precision part: fp32 NCHW and bf16 channels_last are the library's pyramids.
 LAYOUTS = (
-    ("fp32 NCHW", False, False, True),
-    ("fp32 channels_last", False, True, True),
-    ("bf16 channels_last", True, True, True),
-    ("bf16 channels_last, levels left as computed", True, True, False),
+    "fp32 NCHW (precision='fp32')",
+    "fp32 channels_last",
+    "bf16 channels_last (precision='bf16')",
+    "bf16 channels_last, levels left as computed",
 )
 
 
 def precision_rows(size, repeats, device) -> dict:
-    """VGG-16 (hed, all 13 levels) forward time per layout, interleaved and median of ``repeats`` after a warm-up,
-    and the relative error of each bf16 level against fp32."""
+    """VGG-16 (hed, all 13 levels) forward time per layout and the relative error of each bf16 level against fp32.
+
+    Each of ``repeats`` rounds runs every layout twice in a row and times the second call (the first one sets up
+    oneDNN's kernels and the allocator for that layout), so the layouts are interleaved against load drift and each
+    is timed in its steady state; the median over the rounds is reported."""
     pyramid = VGG16Pyramid(weights="hed", precision="fp32").to(device).eval()
+    low = VGG16Pyramid(weights="hed", precision="bf16").to(device).eval()
     x = image(size, device)
-    times = {label: [] for label, *_ in LAYOUTS}
+    calls = dict(
+        zip(
+            LAYOUTS,
+            (
+                lambda: pyramid(x),
+                lambda: vgg_forward(pyramid, x, False, True, True),
+                lambda: low(x),
+                lambda: vgg_forward(pyramid, x, True, True, False),
+            ),
+            strict=True,
+        )
+    )
+    times = {label: [] for label in LAYOUTS}
     with torch.no_grad():
-        for run in range(max(repeats, 1) + 1):
-            for label, bf16, channels_last, contiguous in LAYOUTS:
+        for _ in range(max(repeats, 1)):
+            for label, call in calls.items():
+                call()
                 synchronize(device)
                 start = time.perf_counter()
-                vgg_forward(pyramid, x, bf16, channels_last, contiguous)
+                call()
                 synchronize(device)
-                if run > 0:
-                    times[label].append((time.perf_counter() - start) * 1e3)
+                times[label].append((time.perf_counter() - start) * 1e3)
         reference = [level.features for level in pyramid(x)]
-        bf16 = [level.features for level in VGG16Pyramid(weights="hed", precision="bf16").to(device).eval()(x)]
-        # the timed layouts are the library's computation, value for value
-        for ours, library in (
-            (vgg_forward(pyramid, x, False, False, True), reference),
-            (vgg_forward(pyramid, x, True, True, True), bf16),
-        ):
-            assert all(torch.equal(a, b) for a, b in zip(ours, library, strict=True))
+        bf16 = [level.features for level in low(x)]
+        # the layout left as computed is the library's bf16 computation, value for value
+        assert all(torch.equal(a, b) for a, b in zip(vgg_forward(pyramid, x, True, True, True), bf16, strict=True))
     errors = [float((b - a).norm() / a.norm().clamp_min(1e-30)) for a, b in zip(reference, bf16, strict=True)]
     ms = {label: statistics.median(values) for label, values in times.items()}
     return {
         "size": list(size),
         "ms": ms,
         "all_ms": times,
-        "speedup": {label: ms["fp32 NCHW"] / value for label, value in ms.items()},
+        "speedup": {label: ms[LAYOUTS[0]] / value for label, value in ms.items()},
         "relative_error": dict(zip(VGG16_LEVEL_NAMES, errors, strict=True)),
     }
 
@@ -453,8 +465,8 @@ def precision_report(args: argparse.Namespace, device: torch.device, output: dic
     output["precision"] = entries
     sizes = ["x".join(map(str, entry["size"])) for entry in entries]
     report.table(
-        f"VGG-16 (hed, all 13 levels) forward on one image, median of {args.repeats} interleaved runs: ms, and the "
-        "speed-up over fp32 NCHW",
+        f"VGG-16 (hed, all 13 levels) forward on one image, median of {args.repeats} interleaved rounds (each layout "
+        "timed on its second call in a row): ms, and the speed-up over fp32 NCHW",
         ["layout", *[f"{size} ms" for size in sizes], *[f"{size} speed-up" for size in sizes]],
         [
             [
@@ -462,7 +474,7 @@ def precision_report(args: argparse.Namespace, device: torch.device, output: dic
                 *[entry["ms"][label] for entry in entries],
                 *[f"{entry['speedup'][label]:.2f}x" for entry in entries],
             ]
-            for label, *_ in LAYOUTS
+            for label in LAYOUTS
         ],
     )
     report.table(
