@@ -86,7 +86,7 @@ class RecoverySearch:
     """One frame's recovery alignments, handed out in batches in order of promise within a budget.
 
     The tracker asks for :meth:`next_batch`, aligns it and reports the outcome with :meth:`record` until
-    :attr:`settled` (a strong alignment, or two accepted alignments to different keyframes within ``agree`` pixels of
+    ``settled`` (a strong alignment, or two accepted alignments to different keyframes within ``agree`` pixels of
     each other: the pose is confirmed) or :meth:`next_batch` is empty. A start within ``same_start`` pixels
     (:func:`shift_pixels`) of the start or the end of an alignment already run to the same keyframe is skipped: it
     would converge to the same pose. While keyframes away from the prediction are queued, the last alignment of the
