@@ -91,8 +91,8 @@ def add_precision_option(parser: argparse.ArgumentParser) -> None:
         "--precision",
         choices=PRECISIONS,
         default=None,
-        help="vgg16: feature precision; bf16 runs the convolutions in bfloat16, 3-4x faster on CPUs with AMX or "
-        "AVX512-BF16 (and fast on Ampere or later GPUs), alignments within 0.002 px of fp32 (default: "
+        help="vgg16: feature precision; bf16 runs the convolutions in bfloat16, several times faster on CPUs with "
+        "AMX or AVX512-BF16 and on Ampere or later GPUs, with alignments well within 0.1 px of fp32 (default: "
         f"{DEFAULT_PRECISION} where the device has native bfloat16, else fp32)",
     )
 

@@ -15,7 +15,8 @@ the input's dtype as contiguous ``(B, C, H, W)`` maps, so that the solver sees t
   AVX-512 CPU oneDNN emulates bfloat16, slower than fp32). CUDA: ``torch.cuda.is_bf16_supported()`` without
   emulation (Ampere and later). Elsewhere the pyramid computes in fp32: silently for the default precision (which
   is "bf16 where the device has it"), with a :class:`UserWarning` where ``"bf16"`` was asked for.
-- **What comes out.** Level features in the input's dtype, contiguous NCHW, whatever the precision.
+- **What comes out.** Level features in the input's dtype. bf16 levels are copied to contiguous NCHW (the solver
+  needs that layout); fp32 levels are what the network computes, as before (NCHW for NCHW images).
 
 Gradients flow through autocast as usual (the convolutions' backward runs in bfloat16, the parameters' gradients
 come back in float32), so a trainable pyramid can use ``"bf16"`` too.
@@ -41,8 +42,8 @@ __all__ = [
 #: Values of ``precision=`` (and of the command line's ``--precision``).
 PRECISIONS = ("fp32", "bf16")
 
-#: :class:`~kornia_lk.pyramids.VGG16Pyramid`'s precision when none is given (and the command line's): bf16 aligns
-#: within 0.002 px / 1.1e-4 rad of fp32 on the Oxford and webcam benchmarks, 3-4x faster (``docs/lighting.md``).
+#: :class:`~kornia_lk.pyramids.VGG16Pyramid`'s precision when none is given (and the command line's), chosen by
+#: the alignment accuracy against fp32 on the lighting and Oxford benchmarks (the figures: ``docs/lighting.md``).
 DEFAULT_PRECISION = "bf16"
 
 #: Elements of one block of :func:`to_contiguous`'s channels-last -> NCHW copy (fits the CPU's L2 cache).
@@ -50,7 +51,12 @@ _BLOCK_ELEMENTS = 1 << 17
 
 
 def check_precision(precision: object) -> str:
-    """``precision`` if it is one of :data:`PRECISIONS`, else a ``ValueError`` naming ``precision``."""
+    """``precision`` if it is one of :data:`PRECISIONS`, else a ``ValueError`` naming ``precision``.
+
+    Example:
+        >>> check_precision("bf16")
+        'bf16'
+    """
     if not isinstance(precision, str) or precision not in PRECISIONS:  # a str subclass must be one of the two
         raise ValueError(f"precision must be one of {', '.join(map(repr, PRECISIONS))}, got {precision!r}")
     return precision
@@ -112,8 +118,14 @@ def to_contiguous(features: Tensor, dtype: torch.dtype) -> Tensor:
     """``features`` as a contiguous ``(B, C, H, W)`` tensor of ``dtype`` (values converted exactly, or rounded once).
 
     A channels-last CPU tensor is copied a block of rows at a time: the one-piece ``.to(memory_format=...)``
-    scatters every read over all ``C`` output planes and runs 3-6x slower on 64-channel 224x224 maps. The copy is
+    scatters every read over all ``C`` output planes and runs several times slower on 64-channel maps. The copy is
     the same either way; where autograd records it (a graph is being built) the one-piece copy is used.
+
+    Example:
+        >>> x = torch.rand(2, 8, 6, 5).to(torch.bfloat16).contiguous(memory_format=torch.channels_last)
+        >>> y = to_contiguous(x, torch.float32)
+        >>> y.dtype, y.is_contiguous(), torch.equal(y, x.float())
+        (torch.float32, True, True)
     """
     if features.is_contiguous():
         return features.to(dtype)

@@ -70,11 +70,11 @@ class VGG16Pyramid(nn.Module):
             ``"imagenet"`` otherwise).
         precision: ``"bf16"`` runs the convolutions in bfloat16 under :func:`torch.autocast` with ``channels_last``
             activations, ``"fp32"`` in the input's dtype; either way the levels come back in the input's dtype, as
-            contiguous NCHW maps. ``None`` (default) is :data:`~kornia_lk.pyramids.DEFAULT_PRECISION`, ``"bf16"``:
-            on this project's AMX CPU 3-4x faster than fp32, features within about 1% and alignments within
-            0.002 px / 1.1e-4 rad of fp32 (figures in ``docs/lighting.md``). bf16 applies to float32 images on a
-            device with native bfloat16 convolutions; float64 images run in float64, and elsewhere fp32 is used,
-            with a warning only where ``"bf16"`` was asked for (the rules: :mod:`kornia_lk.pyramids.precision`).
+            contiguous NCHW maps. ``None`` (default) is :data:`~kornia_lk.pyramids.DEFAULT_PRECISION`, ``"bf16"``,
+            several times faster on CPUs with AMX or AVX512-BF16, with alignments well within 0.1 px / 1e-3 rad of
+            fp32 (the measurements: ``docs/lighting.md``). bf16 applies to float32 images on a device with native
+            bfloat16 convolutions; float64 images run in float64, and elsewhere fp32 is used, with a warning only
+            where ``"bf16"`` was asked for (the rules: :mod:`kornia_lk.pyramids.precision`).
 
     Shape:
         - Input: ``(B, 3, H, W)`` RGB images in [0, 1], sides at least ``2 ** (block - 1)`` for the deepest block.
