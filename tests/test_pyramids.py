@@ -298,7 +298,7 @@ def _resized_pyramid() -> ResizedPyramid:
 
 
 def _vgg_pyramid() -> VGG16Pyramid:
-    return VGG16Pyramid(levels=["relu1_2", "relu2_2"], weights=None, normalize="std")
+    return VGG16Pyramid(levels=["relu1_2", "relu2_2"], weights=None, normalize="std", precision="fp32")
 
 
 PYRAMIDS = {
