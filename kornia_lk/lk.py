@@ -12,7 +12,6 @@ import torch
 from torch import Tensor, nn
 
 from kornia_lk.checks import (
-    channel_subsets,
     check_count,
     check_level_pair,
     check_pair,
@@ -23,6 +22,8 @@ from kornia_lk.prepared import LevelCosts, PreparedTemplate
 from kornia_lk.pyramids import PyramidLevel, ResizedPyramid, make_pyramid, pyramid_levels
 from kornia_lk.result import AlignmentResult
 from kornia_lk.robust import RobustLoss, make_robust
+from kornia_lk.selection.levels import Channels, LevelChannels
+from kornia_lk.selection.pyramid import SelectedPyramid
 from kornia_lk.solver.cost import TemplateState
 from kornia_lk.solver.loop import LevelSolver
 from kornia_lk.solver.options import SolverOptions, Status
@@ -55,8 +56,10 @@ class LucasKanade(nn.Module):
         robust_scale: scale of the robust loss in feature units; ``None`` estimates it per iteration (MAD).
         border: soft border ramp width in level pixels.
         min_overlap: smallest weighted overlap before a sample is stopped as having left the image.
-        channels: optional per-level channel subsets (finest first): a sequence of ``None`` or ``(C'_l,)`` index
-            tensors or lists, so that a chosen subset of each level's channels is aligned.
+        channels: optional channel subsets: per level (finest first) ``None`` or a ``(C'_l,)`` index tensor or list,
+            or a :class:`~kornia_lk.selection.ChannelSelection` with chosen channels (matched to levels by name;
+            the pyramid is wrapped in a :class:`~kornia_lk.selection.SelectedPyramid`, which computes only the
+            selected channels of VGG-16's last level).
         detach: whether to build an autograd graph through the pyramid and the iterations: ``True`` never,
             ``False`` whenever grad mode is on, ``None`` (default) only where it can be used — grad mode on and
             either an input (images, ``init``) requires grad or the layer is in training mode (``.train()``, the
@@ -91,7 +94,7 @@ class LucasKanade(nn.Module):
         robust_scale: float | None = None,
         border: float = 1.0,
         min_overlap: float = 0.1,
-        channels: Sequence[Tensor | Sequence[int] | None] | None = None,
+        channels: Channels = None,
         detach: bool | None = None,
         K: Tensor | None = None,
         **options,
@@ -110,12 +113,10 @@ class LucasKanade(nn.Module):
         self.options = SolverOptions(
             tol=tol, damping=damping, robust=robust, border=border, min_overlap=min_overlap, **options
         )
-        self.channels = channel_subsets(channels)
-        subsets = self.channels or []
-        self._channel_max = [None if c is None else int(c.max()) for c in subsets]  # known here: no sync per level
-        self._channel_key = (
-            None if self.channels is None else tuple(None if c is None else tuple(c.tolist()) for c in subsets)
-        )
+        self._channels = LevelChannels(channels)
+        self.channels = self._channels.selection or self._channels.subsets
+        if self._channels.selection is not None and self.pyramid is not None:
+            self.pyramid = SelectedPyramid(self.pyramid, self._channels.selection)  # computes only what is aligned
         self.detach = detach
 
     # -- inputs ---------------------------------------------------------------------------------------------------
@@ -304,24 +305,15 @@ class LucasKanade(nn.Module):
 
     # -- channels -------------------------------------------------------------------------------------------------
     def _signature(self) -> tuple:
-        return self._channel_key, self.options.gradient
+        return self._channels.key, self.options.gradient
 
     def _check_channel_count(self, num_levels: int) -> None:
-        if self.channels is not None and len(self.channels) != num_levels:
-            raise ValueError(f"channels has {len(self.channels)} entries, the pyramid {num_levels} levels")
+        self._channels.check_count(num_levels)
 
     def _used_level(self, level: PyramidLevel, index: int) -> PyramidLevel:
         """``level`` with only the aligned channels (``channels``), in a solver dtype (float32 for half and
         bfloat16 features), detached with ``detach=True``."""
-        features = level.features
-        subset = None if self.channels is None else self.channels[index]
-        if subset is not None:
-            largest = self._channel_max[index]  # known since construction: no device sync
-            if largest >= features.shape[1]:
-                raise ValueError(
-                    f"channels[{index}] indexes channel {largest}, but level {index} has {features.shape[1]} channels"
-                )
-            features = features.index_select(1, subset.to(features.device))
+        features = self._channels.features(level, index)
         if features.dtype not in SOLVER_DTYPES:
             features = features.float()  # half / bfloat16 features: the solver works in float32
         features = features.detach() if self.detach else features

@@ -20,22 +20,17 @@ from tqdm.auto import tqdm
 from kornia_lk.lk import LucasKanade
 from kornia_lk.mosaic.checks import check_frame, check_intrinsics, check_pose_guess
 from kornia_lk.mosaic.config import TrackerConfig
+from kornia_lk.mosaic.features import CNN_BORDER_CROP, TRACKER_VGG16_LEVELS, tracker_pyramid
 from kornia_lk.mosaic.keyframes import Keyframe, KeyframeMap
 from kornia_lk.mosaic.prediction import PosePredictor
 from kornia_lk.mosaic.quality import QualityLevel, warped_gradient_ncc
 from kornia_lk.mosaic.recovery import RecoveryPlanner, keyframe_order
 from kornia_lk.mosaic.tracked import Attempts, TrackedFrame
-from kornia_lk.pyramids import CroppedPyramid, PyramidLevel, TorchvisionPyramid, VGG16Pyramid, make_pyramid
+from kornia_lk.pyramids import PyramidLevel
+from kornia_lk.selection import ChannelSelection
 from kornia_lk.warps import Rotation, intrinsics_from_fov
 
 __all__ = ["CNN_BORDER_CROP", "TRACKER_VGG16_LEVELS", "RotationTracker"]
-
-#: VGG-16 levels of ``pyramid="vgg16"`` when ``pyramid_options`` names none: relu2_2 (112x112 on a 224x224 frame)
-#: makes the rotation precise, relu5_3 (14x14) gives the wide basin; the other levels are not computed.
-TRACKER_VGG16_LEVELS = ("relu2_2", "relu3_3", "relu4_3", "relu5_3")
-
-#: Level pixels cropped from every side of a convolutional backbone's levels when ``border_crop`` is ``None``.
-CNN_BORDER_CROP = 2
 
 
 class RotationTracker:
@@ -100,6 +95,8 @@ class RotationTracker:
         device: device of the map; ``None`` for the first frame's.
         dtype: floating dtype of the computations; ``None`` for the first frame's.
         pyramid_options: constructor arguments of a named pyramid (e.g. ``{"levels": [...]}`` for VGG-16).
+        channels: a :class:`~kornia_lk.selection.ChannelSelection` with chosen channels, scored on this pyramid:
+            frames are aligned on those channels only (:class:`~kornia_lk.selection.SelectedPyramid`).
         **overrides: :class:`~kornia_lk.mosaic.TrackerConfig` fields replacing those of ``config``
             (``RotationTracker(K, min_quality=0.4)``); any other name is a ``TypeError``.
 
@@ -124,6 +121,7 @@ class RotationTracker:
         device: torch.device | str | None = None,
         dtype: torch.dtype | None = None,
         pyramid_options: dict | None = None,
+        channels: ChannelSelection | None = None,
         **overrides: Any,
     ) -> None:
         if config is None:
@@ -138,17 +136,10 @@ class RotationTracker:
         self._K_given = None if K is None else check_intrinsics(K, batch=1)[0]
         if dtype is not None and not dtype.is_floating_point:
             raise ValueError(f"dtype must be a floating-point dtype, got {dtype}")
-        pyramid_options = dict(pyramid_options or {})
-        if isinstance(pyramid, str) and pyramid == "vgg16":
-            pyramid_options.setdefault("levels", list(TRACKER_VGG16_LEVELS))
-        self.pyramid = make_pyramid(pyramid, **pyramid_options)
-        if isinstance(self.pyramid, nn.Module):
-            self.pyramid.eval()
-        border_crop = self.config.border_crop
-        if border_crop is None:
-            border_crop = CNN_BORDER_CROP if isinstance(self.pyramid, (VGG16Pyramid, TorchvisionPyramid)) else 0
-        self.border_crop = border_crop
-        self._cropped = CroppedPyramid(self.pyramid, border_crop)
+        self.channels = channels
+        self.pyramid, self._cropped, self.border_crop = tracker_pyramid(
+            pyramid, pyramid_options, self.config.border_crop, channels
+        )
         self._quality_level = QualityLevel(self.config.quality_source, self.config.quality_level)
         self._device = torch.device(device) if device is not None else None
         self._dtype = dtype

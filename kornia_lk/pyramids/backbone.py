@@ -124,6 +124,7 @@ class TorchvisionPyramid(nn.Module):
         if not isinstance(model, nn.Module):
             raise ValueError(f"model must be an nn.Module, got {type(model).__name__}")
         nodes = _check_return_nodes(return_nodes)
+        self.model_name = type(model).__name__.lower()  # e.g. "resnet" (what a channel selection records)
         try:
             self.extractor = create_feature_extractor(model, return_nodes=dict(nodes))
         except (ValueError, KeyError) as error:

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import contextlib
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import torch
@@ -157,7 +157,11 @@ class VGG16Pyramid(nn.Module):
         x = images[:, self._order] * self._gain
         return (x - self._mean.to(x)) / self._scale.to(x)
 
-    def forward(self, images: Tensor) -> list[PyramidLevel]:
+    def forward(self, images: Tensor, channels: Mapping[str, Tensor] | None = None) -> list[PyramidLevel]:
+        """The levels of ``images`` ``(B, 3, H, W)``; with ``channels`` (level name -> ``(C',)`` indices, e.g. a
+        :class:`~kornia_lk.selection.ChannelSelection`'s ``subsets()``) each named level holds only those channels,
+        and the last level's convolution computes only them (the earlier levels feed the next convolution in full).
+        ``"std"`` normalisation then runs over the kept channels (its floor is their median)."""
         if images.ndim != 4 or images.shape[1] != 3:
             raise ValueError(f"images must be (B, 3, H, W) RGB, got {tuple(images.shape)}")
         last = self.levels[-1]
@@ -168,6 +172,7 @@ class VGG16Pyramid(nn.Module):
                 f"sides must be at least {2 ** (blocks - 1)}"
             )
         wanted = set(self.levels)
+        subsets = _level_subsets(channels, self.levels, images.device)
         x = self.preprocess(images)
         low = low_precision(self.precision, images, next(iter(self.convs.values())).weight, self._warn_fallback)
         if low:
@@ -179,9 +184,17 @@ class VGG16Pyramid(nn.Module):
                 if index > 0 and name.endswith("_1"):
                     x = F.max_pool2d(x, kernel_size=2, stride=2)
                     geometry = compose_geometry(geometry, _POOL)
+                if index == last and index in subsets:  # the last level: only its selected output channels
+                    weight, bias = (
+                        conv.weight.index_select(0, subsets[index]),
+                        conv.bias.index_select(0, subsets[index]),
+                    )
+                    x = F.relu(F.conv2d(x, weight, bias, padding=1), inplace=low)
+                    outputs.append((index, geometry, x))
+                    break
                 x = F.relu(conv(x), inplace=low)  # bf16: one activation allocation less per convolution
                 if index in wanted:
-                    outputs.append((index, geometry, x))
+                    outputs.append((index, geometry, x.index_select(1, subsets[index]) if index in subsets else x))
         levels = []
         for index, geometry, features in outputs:
             if low:
@@ -197,6 +210,31 @@ class VGG16Pyramid(nn.Module):
             f"levels={names}, weights={self.weights_name!r}, normalize={self.normalize!r}, "
             f"std_floor={self.std_floor}, preprocessing={self.preprocessing!r}, precision={self.precision!r}"
         )
+
+
+def _level_subsets(channels: Mapping[str, Tensor] | None, levels: list[int], device: torch.device) -> dict:
+    """``{level index: (C',) indices on device}`` of the levels computed, from ``{level name: indices}``."""
+    if channels is None:
+        return {}
+    subsets = {}
+    for name, subset in channels.items():
+        if name not in VGG16_LEVEL_NAMES:
+            raise ValueError(f"channels names level {name!r}, not one of {', '.join(VGG16_LEVEL_NAMES)}")
+        index = VGG16_LEVEL_NAMES.index(name)
+        if index not in levels:
+            continue
+        subset = torch.as_tensor(subset, dtype=torch.long, device="cpu")  # checked on the host: no device sync
+        if (
+            subset.ndim != 1
+            or subset.numel() == 0
+            or int(subset.min()) < 0
+            or int(subset.max()) >= VGG16_CHANNELS[index]
+        ):
+            raise ValueError(
+                f"channels of {name} must be a non-empty 1-D tensor of indices in [0, {VGG16_CHANNELS[index]})"
+            )
+        subsets[index] = subset.to(device)
+    return subsets
 
 
 def _parse_levels(levels: Sequence[str | int] | None) -> list[int]:
