@@ -1,8 +1,10 @@
-"""Command line interface: ``kornia-lk {align,basin,mosaic} ... [options]``.
+"""Command line interface: ``kornia-lk {align,basin,mosaic,select} ... [options]``.
 
 Each subcommand is one module of this package with ``add_parser(subparsers)`` and ``run(args) -> int``
-(:mod:`~kornia_lk.cli.align`, :mod:`~kornia_lk.cli.basin`, :mod:`~kornia_lk.cli.mosaic`); what they share is in
-:mod:`~kornia_lk.cli.common`. User errors (missing or unreadable files, bad option values, images of different
+(:mod:`~kornia_lk.cli.align`, :mod:`~kornia_lk.cli.basin`, :mod:`~kornia_lk.cli.mosaic`,
+:mod:`~kornia_lk.cli.select`: score channels and write the selection that the other three read with
+``--channels FILE``); what they share is in :mod:`~kornia_lk.cli.common`, the feature and ``--channels`` options
+in :mod:`~kornia_lk.cli.features`. User errors (missing or unreadable files, bad option values, images of different
 sizes, an unavailable device, an output that is one of the inputs, weights that cannot be had) print a single line
 ``kornia-lk: error: ...`` to stderr and exit with status 2; Ctrl-C exits with 130. Nothing in the library imports
 this package.
@@ -14,14 +16,14 @@ import argparse
 import sys
 
 from kornia_lk import __version__
-from kornia_lk.cli import align, basin, mosaic
+from kornia_lk.cli import align, basin, mosaic, select
 from kornia_lk.cli.common import EXIT_USAGE, PROG, CliError, Parser
 from kornia_lk.weights import WeightsUnavailableError
 
 __all__ = ["CliError", "build_parser", "main"]
 
 #: The subcommands, in the order ``--help`` lists them.
-COMMANDS = (align, basin, mosaic)
+COMMANDS = (align, basin, mosaic, select)
 
 
 def build_parser() -> argparse.ArgumentParser:

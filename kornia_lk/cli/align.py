@@ -31,7 +31,15 @@ from kornia_lk.cli.common import (
     weights_file,
     write_json,
 )
-from kornia_lk.cli.features import add_feature_options, make_pyramid
+from kornia_lk.cli.features import (
+    add_channels_option,
+    add_feature_options,
+    channels_record,
+    channels_summary,
+    check_channels,
+    make_pyramid,
+    read_channels,
+)
 from kornia_lk.result import AlignmentResult
 from kornia_lk.robust import ROBUST_NAMES
 from kornia_lk.solver import Status
@@ -58,6 +66,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         parser,
         "features: Gaussian image pyramid (rgb, gray), VGG-16 conv layers (vgg16) or dense SIFT (sift)",
     )
+    add_channels_option(parser, "")
     parser.add_argument(
         "--init",
         metavar="FILE",
@@ -156,6 +165,7 @@ def _summary(args: argparse.Namespace, report: dict[str, Any], height: int, widt
     cost = "n/a" if report["cost"] is None else f"{report['cost']:.6g}"
     lines = [
         f"{args.warp} alignment of {args.reference} to {args.template} ({width}x{height} px, {args.pyramid} pyramid)",
+        *([channels_summary(report["channels"])] if "channels" in report else []),
         f"converged: {'yes' if report['converged'] else 'no'}   cost: {cost}   time: {report['seconds']:.3f} s",
         f"iterations per level (finest first): {' '.join(map(str, report['iterations']))}",
         f"status per level (finest first): {' '.join(name.lower() for name in report['status'])}",
@@ -182,10 +192,11 @@ def run(args: argparse.Namespace) -> int:
         CliError, FileNotFoundError, ValueError: user errors, reported by :func:`kornia_lk.cli.main`.
     """
     inputs = [("TEMPLATE", args.template), ("REFERENCE", args.reference), ("--init", args.init)]
-    inputs += [("--K", args.intrinsics), ("--weights", weights_file(args.weights))]
+    inputs += [("--K", args.intrinsics), ("--weights", weights_file(args.weights)), ("--channels", args.channels)]
     check_distinct(inputs, [("--json", args.json)])
     check_writable(args.json, "--json")
     device = check_device(args.device)
+    selection = read_channels(args.channels)
     template = read_image(args.template, "TEMPLATE")
     reference = read_image(args.reference, "REFERENCE")
     if template.shape[-2:] != reference.shape[-2:]:
@@ -199,6 +210,8 @@ def run(args: argparse.Namespace) -> int:
     init = _initial_warp(args, K)
 
     pyramid = make_pyramid(args)
+    if selection is not None:
+        check_channels(pyramid, selection, args.channels)  # a mismatch is an error before the alignment
     template, reference = template.to(device), reference.to(device)
     if init is not None:
         init = init.to(device=device, dtype=template.dtype)
@@ -217,12 +230,15 @@ def run(args: argparse.Namespace) -> int:
         iterations=args.iterations,
         damping=args.damping,
         robust=args.robust,
+        channels=selection,
         detach=True,
     )
     synchronize(device)
     seconds = time.perf_counter() - start
 
     report = _report(result, seconds, K)
+    if selection is not None:
+        report["channels"] = channels_record(args.channels, selection)
     print(_summary(args, report, height, width), file=summary_stream(args.json))
     write_json(args.json, report, "--json")
     return 0

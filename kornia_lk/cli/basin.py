@@ -30,8 +30,10 @@ from kornia_lk.cli.common import (
     read_image,
     weights_file,
 )
-from kornia_lk.pyramids import PYRAMID_NAMES
+from kornia_lk.cli.features import add_channels_option, check_channels, read_channels, rule_text
+from kornia_lk.pyramids import PYRAMID_NAMES, CroppedPyramid
 from kornia_lk.pyramids.resize import fit_size, resize_images
+from kornia_lk.selection import ChannelSelection, describe_pyramid
 from kornia_lk.warps import Rotation, intrinsics_from_fov
 
 __all__ = ["add_parser", "run"]
@@ -101,6 +103,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         help="instead: each frame against a copy blurred by a Gaussian of SIGMA pixels, both ways (default: off)",
     )
     parser.add_argument("--weights", default="hed", help="VGG-16 weights: hed, imagenet, none or a file")
+    add_channels_option(parser, "; it replaces the pyramid of --pyramids it was scored on")
     parser.add_argument("--out", metavar="DIR", required=True, help="output folder")
     parser.set_defaults(handler=run)
 
@@ -131,6 +134,36 @@ def _pairs(frames: dict[str, Tensor], args: argparse.Namespace) -> list[tuple[st
     if args.blur is not None:
         return blurred_pairs(frames, args.blur)
     return [(t, r) for t in frames for r in frames if args.pairs == "all" or t != r]
+
+
+def _select(
+    pyramids: dict[str, Any], selection: ChannelSelection, path: str, frame: Tensor, given: str
+) -> dict[str, Any]:
+    """``pyramids`` with those of the selection's kind restricted to its channels (inside any border crop), each
+    run once on ``frame`` so that a level the selection lacks is an error before the study; a
+    :class:`~kornia_lk.cli.common.CliError` names ``--channels`` when none of them is of its kind."""
+    chosen = {}
+    for name, pyramid in pyramids.items():
+        if describe_pyramid(pyramid)[0] != selection.pyramid:
+            chosen[name] = pyramid
+        elif isinstance(pyramid, CroppedPyramid):
+            inner = check_channels(pyramid.pyramid, selection, path)
+            chosen[name] = CroppedPyramid(inner, pyramid.margin, pyramid.min_size)
+        else:
+            chosen[name] = check_channels(pyramid, selection, path)
+    if all(chosen[name] is pyramids[name] for name in pyramids):
+        raise CliError(
+            f"--channels {path}: the selection was scored on pyramid {selection.pyramid!r}, which is none of "
+            f"--pyramids {given}"
+        )
+    with torch.no_grad():
+        for name in pyramids:
+            if chosen[name] is not pyramids[name]:
+                try:
+                    chosen[name](frame)
+                except ValueError as error:
+                    raise CliError(f"--channels {path}: --pyramids {name}: {error}") from None
+    return chosen
 
 
 def _save_figures(document: dict[str, Any], out: Path) -> None:
@@ -193,13 +226,19 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     check_output_folder(args.out, "--out")
     inputs = [("FRAMES", path) for path in args.frames] + [("--weights", weights_file(args.weights))]
+    inputs += [("--channels", args.channels)]
     check_distinct(inputs, [("--out", str(out / "basins.json")), ("--out", str(out / "basins.png"))])
+    selection = read_channels(args.channels)
     weights = None if args.weights == "none" else args.weights
     frames = _frames(args)
     height, width = next(iter(frames.values())).shape[-2:]
     pairs = _pairs(frames, args)
     warp = Rotation(intrinsics_from_fov(args.fov, height, width))
     pyramids = study_pyramids(names, weights, crop=args.crop)
+    settings = {"fov": args.fov, "blur": args.blur, "crop": args.crop}
+    if selection is not None:
+        pyramids = _select(pyramids, selection, args.channels, next(iter(frames.values())), args.pyramids)
+        settings |= {"channels": args.channels, "channels_rule": rule_text(selection.rule)}
     total = len(pyramids) * len(pairs)
     bar = tqdm(total=total, desc="basins", unit="pair")
     record = out / "basins.json"
@@ -221,7 +260,7 @@ def run(args: argparse.Namespace) -> int:
             out,
             progress=step,
             pairs=pairs,
-            settings={"fov": args.fov, "blur": args.blur, "crop": args.crop},
+            settings=settings,
             extent=args.extent,
             n=args.grid,
             iterations=args.iterations,

@@ -1,5 +1,6 @@
 """The feature options of ``align`` and ``mosaic``: ``--pyramid``, ``--weights``, ``--levels``, ``--normalize``,
-``--precision``.
+``--precision``; and ``--channels FILE`` (a channel selection of ``kornia-lk select``) of ``align``, ``basin`` and
+``mosaic``.
 
 Options that do not apply to the chosen pyramid are refused, not ignored: ``--weights`` and ``--precision bf16``
 belong to the CNN pyramid (``vgg16``), ``--normalize`` to ``rgb`` and ``gray``. ``--precision fp32`` is accepted
@@ -25,15 +26,22 @@ from kornia_lk.pyramids import (
     ImagePyramid,
     VGG16Pyramid,
 )
+from kornia_lk.selection import ChannelSelection, SelectedPyramid
 
 __all__ = [
     "DEFAULT_LEVELS",
     "DEFAULT_WEIGHTS",
     "NORMALIZE_CHOICES",
+    "add_channels_option",
     "add_feature_options",
     "add_precision_option",
+    "channels_record",
+    "channels_summary",
+    "check_channels",
     "check_cnn_options",
     "make_pyramid",
+    "read_channels",
+    "rule_text",
 ]
 
 #: Levels of the ``rgb``, ``gray`` and ``sift`` pyramids without ``--levels``.
@@ -153,3 +161,75 @@ def make_pyramid(args: argparse.Namespace, vgg_levels: Sequence[str] | None = No
             raise CliError("--normalize applies to --pyramid rgb and gray, not sift")
         return DenseSIFTPyramid(num_levels=count)
     return ImagePyramid(num_levels=count, mode=args.pyramid, normalize=args.normalize)
+
+
+# -- --channels -----------------------------------------------------------------------------------------------------
+def add_channels_option(parser: argparse.ArgumentParser, applies_to: str) -> None:
+    """Add ``--channels FILE`` (default ``None``: every channel) to ``parser``; ``applies_to`` ends its help."""
+    parser.add_argument(
+        "--channels",
+        metavar="FILE",
+        default=None,
+        help="align on the channels of a channel selection file written by 'kornia-lk select' only, scored on the "
+        f"same pyramid and weights{applies_to} (default: every channel)",
+    )
+
+
+def read_channels(path: str | None) -> ChannelSelection | None:
+    """The selection of ``--channels FILE`` (``None`` without it); a missing file, one that is not a selection or
+    holds no chosen channels is a :class:`~kornia_lk.cli.common.CliError` naming it."""
+    if path is None:
+        return None
+    try:
+        selection = ChannelSelection.load(path)
+    except ValueError as error:
+        raise CliError(f"--channels {path}: {error}") from None
+    if selection.channels is None:
+        raise CliError(
+            f"--channels {path}: the file holds channel scores but no chosen channels; write one with "
+            "'kornia-lk select ... --out FILE'"
+        )
+    return selection
+
+
+def check_channels(pyramid: torch.nn.Module, selection: ChannelSelection, path: str) -> SelectedPyramid:
+    """``pyramid`` restricted to ``selection`` (:class:`~kornia_lk.selection.SelectedPyramid`), after checking
+    that the selection was scored on its kind and weights and, for VGG-16, covers its levels; a mismatch is a
+    :class:`~kornia_lk.cli.common.CliError` naming ``--channels``, both pyramids and both weights."""
+    try:
+        return SelectedPyramid(pyramid, selection)
+    except ValueError as error:
+        raise CliError(f"--channels {path}: {error}") from None
+
+
+def channels_record(path: str | None, selection: ChannelSelection | None) -> dict | None:
+    """What a command's JSON report records of ``--channels``: the file, its pyramid and rule, the channels kept per
+    level; ``None`` without a selection."""
+    if selection is None:
+        return None
+    return {
+        "file": path,
+        "pyramid": selection.pyramid,
+        "weights": selection.weights,
+        "rule": selection.rule,
+        "kept": {
+            name: int(chosen.numel()) for name, chosen in zip(selection.level_names, selection.channels, strict=True)
+        },
+    }
+
+
+def rule_text(rule: dict) -> str:
+    """A selection's rule in words, e.g. ``combined, fraction 0.1 per level``."""
+    if "fraction" in rule:
+        share = f"fraction {rule['fraction']:g} per level"
+    elif "count" in rule:
+        share = f"{rule['count']} per level"
+    else:
+        share = ", ".join(f"{key} {value}" for key, value in rule.items() if key != "criterion") or "as given"
+    return f"{rule['criterion']}, {share}" if "criterion" in rule else share
+
+
+def channels_summary(record: dict) -> str:
+    """The summary line of a :func:`channels_record`."""
+    kept = " ".join(str(count) for count in record["kept"].values())
+    return f"channels: {rule_text(record['rule'])} from {record['file']} (kept per level, finest first: {kept})"

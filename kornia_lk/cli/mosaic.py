@@ -43,7 +43,14 @@ from kornia_lk.cli.common import (
     weights_file,
     write_json,
 )
-from kornia_lk.cli.features import add_feature_options, make_pyramid
+from kornia_lk.cli.features import (
+    add_channels_option,
+    add_feature_options,
+    channels_record,
+    channels_summary,
+    make_pyramid,
+    read_channels,
+)
 from kornia_lk.io import save_image
 from kornia_lk.mosaic import RotationTracker, TrackedFrame, TrackerConfig, render_panorama
 from kornia_lk.mosaic.projection import footprint_extent
@@ -93,6 +100,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         "features to track: rgb or gray (Gaussian pyramids), vgg16 (VGG-16 ReLU outputs), sift (dense SIFT)",
         vgg_levels=TRACKER_VGG16_LEVELS,
     )
+    add_channels_option(parser, "; it must cover the tracked levels")
     parser.add_argument(
         "--max-size",
         metavar="N|HxW",
@@ -165,17 +173,19 @@ def _load_frame(path: str, size: tuple[int, int], device: torch.device) -> Tenso
 
 def _make_tracker(args: argparse.Namespace, K: Tensor, device: torch.device) -> RotationTracker:
     """The tracker of the options: a :class:`~kornia_lk.mosaic.TrackerConfig` with its defaults where none is
-    given."""
+    given, aligning on the channels of ``--channels`` where given."""
     options: dict[str, Any] = {}
     if args.iterations is not None:
         options["iterations"] = args.iterations
     if args.keyframe_overlap is not None:
         options["keyframe_overlap"] = args.keyframe_overlap
     pyramid = make_pyramid(args, vgg_levels=TRACKER_VGG16_LEVELS)
+    selection = read_channels(args.channels)
     try:
-        return RotationTracker(K.float(), pyramid, config=TrackerConfig(**options), device=device)
+        return RotationTracker(K.float(), pyramid, config=TrackerConfig(**options), device=device, channels=selection)
     except ValueError as error:
-        raise CliError(str(error)) from None
+        where = f"--channels {args.channels}: " if selection is not None and "channel selection" in str(error) else ""
+        raise CliError(f"{where}{error}") from None
 
 
 # -- tracking -------------------------------------------------------------------------------------------------------
@@ -186,6 +196,7 @@ class _Run:
     records: list[dict[str, Any]] = field(default_factory=list)
     images: list[Tensor] = field(default_factory=list)
     seconds: float = 0.0
+    channels: dict[str, Any] | None = None  #: the --channels record (channels_record)
 
 
 def _record(path: str, tracked: TrackedFrame) -> dict[str, Any]:
@@ -230,7 +241,7 @@ def _track(args: argparse.Namespace, tracker: RotationTracker, size: tuple[int, 
 
 
 def _document(args: argparse.Namespace, K: Tensor, size_in: tuple[int, int], size: tuple[int, int], run: _Run) -> dict:
-    """The ``--poses`` JSON document."""
+    """The ``--poses`` JSON document (``channels``: the ``--channels`` file, rule and channels kept, or ``null``)."""
     return {
         "convention": (
             "rotation: 3x3 world-from-camera (a ray r in the camera maps to R r in the world; world = the first "
@@ -242,6 +253,7 @@ def _document(args: argparse.Namespace, K: Tensor, size_in: tuple[int, int], siz
         "input_size": list(size_in),
         "size": list(size),
         "pyramid": args.pyramid,
+        "channels": run.channels,
         "frames_total": len(args.frames),
         "frames": run.records,
         "keyframes": [record["index"] for record in run.records if record["keyframe"]],
@@ -301,6 +313,7 @@ def _summary(document: dict, run: _Run, panorama: Any, out: str) -> str:
         f"{document['pyramid']} pyramid)",
         f"tracking: {run.seconds:.2f} s, {fps:.2f} frames/s (features included, loading excluded)",
     ]
+    lines += [channels_summary(document["channels"])] if document["channels"] is not None else []
     if panorama is None:
         lines.append(f"panorama: none written to {out} (no frame was tracked)")
     else:
@@ -334,7 +347,7 @@ def run(args: argparse.Namespace) -> int:
         CliError, FileNotFoundError, ValueError: user errors, reported by :func:`kornia_lk.cli.main`.
     """
     inputs = [("FRAMES", path) for path in args.frames]
-    inputs += [("--K", args.intrinsics), ("--weights", weights_file(args.weights))]
+    inputs += [("--K", args.intrinsics), ("--weights", weights_file(args.weights)), ("--channels", args.channels)]
     check_distinct(inputs, [("--out", args.out), ("--poses", args.poses)])
     check_image_output(args.out, "--out")
     check_writable(args.poses, "--poses")
@@ -345,7 +358,7 @@ def run(args: argparse.Namespace) -> int:
     tracker = _make_tracker(args, K, args.device)
     summary = summary_stream(args.poses)
 
-    run_ = _Run()
+    run_ = _Run(channels=channels_record(args.channels, tracker.channels))
     try:
         _track(args, tracker, size, run_)
     except KeyboardInterrupt:
