@@ -363,3 +363,16 @@ class TestAlignmentWithSelection:
         assert tracked.tracked
         with pytest.raises(TypeError, match="ChannelSelection"):
             RotationTracker(warp.K, channels=[[0]])
+
+
+def test_a_level_without_alive_channels_is_named():
+    selection = _selection(levels=("a", "b"))
+    selection.alive[1][:] = False
+    with pytest.raises(ValueError, match=r"level\(s\) b have no alive channel"):
+        selection.choose(fraction=0.1)
+
+
+def test_weights_files_are_recorded_by_name(tmp_path):
+    path = tmp_path / "vgg.pt"
+    torch.save(VGG16Pyramid(levels=["relu1_1"], weights=None).state_dict(), path)
+    assert describe_pyramid(VGG16Pyramid(levels=["relu1_1"], weights=path)) == ("vgg16", "vgg.pt")

@@ -90,6 +90,12 @@ class ChannelSelection:
             wanted = [max(1, round(fraction * c)) for c in self.level_channels]
         else:
             wanted = [check_count(count, "count", minimum=1)] * len(self.level_names)
+        empty = [name for name, alive in zip(self.level_names, self.alive, strict=True) if not bool(alive.any())]
+        if empty:
+            raise ValueError(
+                f"level(s) {', '.join(empty)} have no alive channel on the scored frames (all (near) zero): score "
+                "on more or larger frames, or leave those levels out of the pyramid"
+            )
         return [min(n, int(alive.sum())) for n, alive in zip(wanted, self.alive, strict=True)]
 
     def ranking(self, criterion: str = "combined") -> list[Tensor]:

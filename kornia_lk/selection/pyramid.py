@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+from pathlib import Path
 
 from torch import Tensor, nn
 
@@ -25,7 +26,7 @@ __all__ = ["SelectedPyramid", "describe_pyramid", "level_names", "select_levels"
 def describe_pyramid(pyramid: Callable) -> tuple[str, str | None]:
     """``(kind, weights)`` of a pyramid, as a :class:`~kornia_lk.selection.ChannelSelection` records it:
     ``("vgg16", "hed")``, ``("rgb", None)``, ``("torchvision:resnet", None)``, or the class name of any other
-    module; resize, crop and selection wrappers are looked through.
+    module (weights files by their file name); resize, crop and selection wrappers are looked through.
 
     Example:
         >>> describe_pyramid(ImagePyramid(3, mode="gray"))
@@ -34,7 +35,8 @@ def describe_pyramid(pyramid: Callable) -> tuple[str, str | None]:
     while isinstance(pyramid, (ResizedPyramid, CroppedPyramid, SelectedPyramid)):
         pyramid = pyramid.pyramid
     if isinstance(pyramid, VGG16Pyramid):
-        return "vgg16", pyramid.weights_name
+        weights = pyramid.weights_name
+        return "vgg16", weights if weights in (None, "hed", "imagenet") else Path(weights).name
     if isinstance(pyramid, ImagePyramid):
         return pyramid.mode, None
     if isinstance(pyramid, DenseSIFTPyramid):
