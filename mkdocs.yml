@@ -35,6 +35,7 @@ nav:
   - "Lighting: RGB vs SIFT vs VGG-16": lighting.md
   - "Convergence basins": basins.md
   - "Mosaicing: rotation tracking and panoramas": mosaic.md
+  - "Channel selection": selection.md
   - API reference:
       - kornia_lk: api/index.md
       - kornia_lk.lk: api/lk.md
@@ -46,6 +47,7 @@ nav:
       - kornia_lk.weights: api/weights.md
       - kornia_lk.evaluation: api/evaluation.md
       - kornia_lk.mosaic: api/mosaic.md
+      - kornia_lk.selection: api/selection.md
       - kornia_lk.robust: api/robust.md
       - kornia_lk.solver: api/solver.md
       - kornia_lk.geometry: api/geometry.md

@@ -6,12 +6,14 @@ from kornia_lk.lk import LucasKanade, align
 from kornia_lk.prepared import LevelCosts, PreparedTemplate
 from kornia_lk.pyramids import DenseSIFTPyramid, ImagePyramid, PyramidLevel, TorchvisionPyramid, VGG16Pyramid
 from kornia_lk.result import AlignmentResult
+from kornia_lk.selection import ChannelSelection, SelectedPyramid, score_channels
 from kornia_lk.solver import SolverOptions, Status
 from kornia_lk.warps import Affine, Homography, Rotation, Translation, Warp
 
 __all__ = [
     "Affine",
     "AlignmentResult",
+    "ChannelSelection",
     "DenseSIFTPyramid",
     "Homography",
     "ImagePyramid",
@@ -20,6 +22,7 @@ __all__ = [
     "PreparedTemplate",
     "PyramidLevel",
     "Rotation",
+    "SelectedPyramid",
     "SolverOptions",
     "Status",
     "TorchvisionPyramid",
@@ -27,6 +30,7 @@ __all__ = [
     "VGG16Pyramid",
     "Warp",
     "align",
+    "score_channels",
 ]
 
 __version__ = "0.1.0"
