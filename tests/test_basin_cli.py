@@ -84,6 +84,8 @@ def test_interrupted_study_keeps_finished_pairs_and_no_partial_file(twin_frames,
         (["basin", str(DAY), str(DAY), "--out", "x", "--pyramids", "hog"], "--pyramids"),
         (["basin", str(DAY), "missing.jpg", "--out", "x"], "missing.jpg"),
         (["basin", str(DAY), str(DAY), "--out", "x", "--crop", "-1"], "--crop"),
+        (["basin", str(DAY), str(DAY), "--out", "x", "--pyramids", "rgb", "--precision", "bf16"], "--precision"),
+        (["basin", str(DAY), str(DAY), "--out", "x", "--precision", "fp16"], "--precision"),
     ],
 )
 def test_bad_input(argv, word, capsys, tmp_path, monkeypatch):
@@ -117,3 +119,15 @@ def test_study_pyramids_crop_vgg16_levels():
         levels = pyramids["vgg16"](torch.rand(1, 3, 64, 64))
     sizes = [tuple(level.features.shape[-2:]) for level in levels]
     assert sizes[0] == (60, 60) and sizes[-1] == (4, 4)  # 64 px levels cropped, the 4 px ones kept whole
+
+
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_study_pyramids_take_the_feature_precision(precision):
+    pyramids = study.study_pyramids(["vgg16", "rgb"], weights=None, precision=precision)
+    assert pyramids["vgg16"].precision == precision
+
+
+def test_precision_is_recorded(twin_frames, tmp_path):
+    out = tmp_path / "fp32"
+    assert main(_basin_argv(twin_frames[:1], out, "--blur", "2", "--precision", "fp32")) == 0
+    assert json.loads((out / "basins.json").read_text())["settings"]["precision"] == "fp32"

@@ -30,7 +30,13 @@ from kornia_lk.cli.common import (
     read_image,
     weights_file,
 )
-from kornia_lk.cli.features import add_channels_option, check_channels, read_channels, rule_text
+from kornia_lk.cli.features import (
+    add_channels_option,
+    add_precision_option,
+    check_channels,
+    read_channels,
+    rule_text,
+)
 from kornia_lk.pyramids import PYRAMID_NAMES, CroppedPyramid
 from kornia_lk.pyramids.resize import fit_size, resize_images
 from kornia_lk.selection import ChannelSelection, describe_pyramid
@@ -103,6 +109,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         help="instead: each frame against a copy blurred by a Gaussian of SIGMA pixels, both ways (default: off)",
     )
     parser.add_argument("--weights", default="hed", help="VGG-16 weights: hed, imagenet, none or a file")
+    add_precision_option(parser)
     add_channels_option(parser, "; it replaces the pyramid of --pyramids it was scored on")
     parser.add_argument("--out", metavar="DIR", required=True, help="output folder")
     parser.set_defaults(handler=run)
@@ -223,6 +230,8 @@ def run(args: argparse.Namespace) -> int:
     unknown = [name for name in names if name not in PYRAMID_NAMES]
     if not names or unknown:
         raise CliError(f"--pyramids {args.pyramids}: expected a comma-separated subset of {', '.join(PYRAMID_NAMES)}")
+    if args.precision == "bf16" and "vgg16" not in names:
+        raise CliError(f"--precision bf16: applies to the vgg16 pyramid only; {', '.join(names)} compute in fp32")
     out = Path(args.out)
     check_output_folder(args.out, "--out")
     inputs = [("FRAMES", path) for path in args.frames] + [("--weights", weights_file(args.weights))]
@@ -234,8 +243,8 @@ def run(args: argparse.Namespace) -> int:
     height, width = next(iter(frames.values())).shape[-2:]
     pairs = _pairs(frames, args)
     warp = Rotation(intrinsics_from_fov(args.fov, height, width))
-    pyramids = study_pyramids(names, weights, crop=args.crop)
-    settings = {"fov": args.fov, "blur": args.blur, "crop": args.crop}
+    pyramids = study_pyramids(names, weights, crop=args.crop, precision=args.precision)
+    settings = {"fov": args.fov, "blur": args.blur, "crop": args.crop, "precision": args.precision}
     if selection is not None:
         pyramids = _select(pyramids, selection, args.channels, next(iter(frames.values())), args.pyramids)
         settings |= {"channels": args.channels, "channels_rule": rule_text(selection.rule)}

@@ -24,13 +24,16 @@ from kornia_lk.warps import Warp
 __all__ = ["basin_record", "basin_study", "blurred_pairs", "study_pyramids"]
 
 
-def study_pyramids(names: Sequence[str], weights: str | None = "hed", crop: int = 0) -> dict[str, Callable]:
+def study_pyramids(
+    names: Sequence[str], weights: str | None = "hed", crop: int = 0, precision: str | None = None
+) -> dict[str, Callable]:
     """The pyramids of a basin study by name: ``rgb`` / ``gray`` / ``sift`` with five levels down to 8 pixels (at
-    224x224: 224 ... 14, every resolution of VGG-16's levels) and ``vgg16`` with all 13 levels, whose levels of
-    at least 16 pixels lose ``crop`` pixels of border (:class:`~kornia_lk.pyramids.CroppedPyramid`) if given."""
+    224x224: 224 ... 14, every resolution of VGG-16's levels) and ``vgg16`` with all 13 levels at feature
+    ``precision`` (``None``: the library's default), whose levels of at least 16 pixels lose ``crop`` pixels of
+    border (:class:`~kornia_lk.pyramids.CroppedPyramid`) if given."""
+    vgg = {"weights": weights, "precision": precision}
     pyramids = {
-        name: make_pyramid(name, **({"weights": weights} if name == "vgg16" else {"num_levels": 5, "min_size": 8}))
-        for name in names
+        name: make_pyramid(name, **(vgg if name == "vgg16" else {"num_levels": 5, "min_size": 8})) for name in names
     }
     if crop and "vgg16" in pyramids:
         pyramids["vgg16"] = CroppedPyramid(pyramids["vgg16"], crop)
