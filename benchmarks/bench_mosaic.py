@@ -5,6 +5,7 @@ Usage::
     .venv/bin/python benchmarks/bench_mosaic.py [--scene panorama|courbevoie] [--frames 40] [--pan 50] [--tilt 3]
                                                 [--pyramids rgb,vgg16] [--vgg-levels relu2_2,relu3_3,relu4_3,relu5_3]
                                                 [--precisions fp32,bf16] [--recovery budget,exhaustive]
+                                                [--channels SELECTION.json]
                                                 [--lighting constant,sweep,relight,steps] [--rounds 1]
                                                 [--speed-frames 20] [--threads T] [--plot FILE] [--json FILE]
                                                 [--markdown FILE] [--only truth|speed]
@@ -31,16 +32,22 @@ to run: ``budget`` (the tracker's defaults: ``recovery_budget`` alignments at mo
 versions), so that both are timed in one run. The fps of a run is its frames after the first (which only starts
 the map) over their wall time, recovery included; with ``--rounds R`` every run is repeated R times in turn and
 each frame timed by its median (the poses are the same every round), so that a run and the one it is compared with
-meet the same load.
+meet the same load. With ``--channels FILE`` (a :class:`~kornia_lk.selection.ChannelSelection` with chosen
+channels, scored on VGG-16 with ``hed`` weights and covering ``--vgg-levels``, e.g. ``selection_webcam.json`` of
+``benchmarks/bench_selection.py`` or ``kornia-lk select``) every VGG-16 run is repeated on the selected channels
+(``RotationTracker(channels=...)``: the method ``vgg16-selected``, ``vgg16-bf16-selected``), in the same run and
+on the same sequences, so that part 3 compares their fps and poses with the all-channel run's.
 
 Part 3 (speed target): the runs of part 1 side by side: fps, alignments per frame, lost frames and errors, and for
-``bf16`` the largest angle between its pose and the ``fp32`` run's on the same frame; the target is VGG-16 at
-8 frames per second or more with poses within 0.1 degree of fp32.
+``bf16`` the largest angle between its pose and the ``fp32`` run's on the same frame, for a selected run the
+largest angle to the same precision's all-channel run; the target is VGG-16 at 8 frames per second or more with
+poses within 0.1 degree of fp32.
 
 Part 2 (speed): the tracker on the first ``--speed-frames`` frames of the constant-lighting sequence, 224x224;
-the pyramid is wrapped in a timer, so the time of feature extraction inside :meth:`RotationTracker.track` is
-measured on the same calls, and the rest (overlaps, alignment, checks) is the difference. The pyramid alone is
-also timed on one frame (median of repeats).
+the pyramid's calls are timed by hooks on the module, so the time of feature extraction inside
+:meth:`RotationTracker.track` is measured on the same calls, and the rest (overlaps, alignment, checks) is the
+difference. The pyramid alone (for a selected run, its :class:`~kornia_lk.selection.SelectedPyramid`) is also
+timed on one frame (median of repeats).
 
 ``--json`` writes every measured number, ``--markdown`` the printed tables as Markdown, ``--plot`` a figure of the
 error against the frame index. Skipped with a message when ``../shared/data/webcam`` is absent.
@@ -73,6 +80,7 @@ from kornia_lk.mosaic import (
     render_rotation_sequence,
 )
 from kornia_lk.pyramids import ImagePyramid, VGG16Pyramid
+from kornia_lk.selection import ChannelSelection, SelectedPyramid
 from kornia_lk.solver import Status
 from kornia_lk.warps import intrinsics_from_fov
 
@@ -89,6 +97,8 @@ TARGET_FPS, TARGET_POSE = 8.0, 0.1
 STEP_FRAMES = 2
 DEFAULT_VGG_LEVELS = ",".join(TRACKER_VGG16_LEVELS)
 STATUS_SHORT = {"CONVERGED": "conv", "MAX_ITERATIONS": "max", "LEFT_IMAGE": "left", "NONE": "-"}
+#: The suffix of a method that tracks on the ``--channels`` selection.
+SELECTED = "-selected"
 
 
 # ---------------------------------------------------------------------------------------------------------------------
@@ -167,41 +177,50 @@ def rotation_angle(estimate: Tensor, truth: Tensor) -> float:
 # ---------------------------------------------------------------------------------------------------------------------
 # tracking
 # ---------------------------------------------------------------------------------------------------------------------
-class TimedPyramid(nn.Module):
-    """A pyramid module that records the wall time of every call (after synchronising the device)."""
+class PyramidTimer:
+    """Records the wall time of every call of a pyramid module (after synchronising the device) through forward
+    hooks: the module stays what it is, so the tracker's defaults for it (the CNN border crop) and a channel
+    selection's check of its kind still apply."""
 
-    def __init__(self, inner: nn.Module) -> None:
-        super().__init__()
-        self.inner = inner
+    def __init__(self, module: nn.Module) -> None:
         self.seconds: list[float] = []
+        self._start = 0.0
+        module.register_forward_pre_hook(self._before)
+        module.register_forward_hook(self._after)
 
-    def forward(self, images: Tensor) -> list:
-        """The inner pyramid's levels of ``images``; the call's time is appended to :attr:`seconds`."""
-        synchronize(images.device)
-        start = time.perf_counter()
-        levels = self.inner(images)
-        synchronize(images.device)
-        self.seconds.append(time.perf_counter() - start)
-        return levels
+    def _before(self, module: nn.Module, inputs: tuple) -> None:
+        synchronize(inputs[0].device)
+        self._start = time.perf_counter()
+
+    def _after(self, module: nn.Module, inputs: tuple, output: object) -> None:
+        synchronize(inputs[0].device)
+        self.seconds.append(time.perf_counter() - self._start)
 
 
 def methods(args: argparse.Namespace) -> list[str]:
-    """The methods to run: ``rgb`` and, for VGG-16, ``vgg16`` (fp32) and ``vgg16-bf16`` as ``--precisions`` asks."""
+    """The methods to run: ``rgb`` and, for VGG-16, ``vgg16`` (fp32) and ``vgg16-bf16`` as ``--precisions`` asks,
+    then with ``--channels`` the same on the selected channels (``vgg16-selected``, ``vgg16-bf16-selected``)."""
     names = []
     for pyramid in args.pyramids:
         if pyramid == "vgg16":
-            names += ["vgg16" if precision == "fp32" else f"vgg16-{precision}" for precision in args.precisions]
+            vgg = ["vgg16" if precision == "fp32" else f"vgg16-{precision}" for precision in args.precisions]
+            names += vgg + ([name + SELECTED for name in vgg] if args.selection is not None else [])
         else:
             names.append(pyramid)
     return names
 
 
+def method_channels(name: str, args: argparse.Namespace) -> ChannelSelection | None:
+    """The ``--channels`` selection for a ``-selected`` method, ``None`` (all channels) otherwise."""
+    return args.selection if name.endswith(SELECTED) else None
+
+
 def make_pyramid(name: str, args: argparse.Namespace) -> nn.Module:
-    """The pyramid module of a method name: ``rgb`` (5 levels) or ``vgg16[-bf16]`` (hed weights, ``--vgg-levels``,
-    the precision after the dash, fp32 without)."""
+    """The pyramid module of a method name: ``rgb`` (5 levels) or ``vgg16[-bf16][-selected]`` (hed weights,
+    ``--vgg-levels``, the precision after the dash, fp32 without; all channels: the tracker applies a selection)."""
     if name == "rgb":
         return ImagePyramid(mode="rgb")
-    pyramid, _, precision = name.partition("-")
+    pyramid, _, precision = name.removesuffix(SELECTED).partition("-")
     if pyramid == "vgg16":
         levels = [level.strip() for level in args.vgg_levels.split(",")]
         return VGG16Pyramid(levels=levels, weights="hed", precision=precision or "fp32")
@@ -211,6 +230,8 @@ def make_pyramid(name: str, args: argparse.Namespace) -> nn.Module:
 def method_label(name: str, args: argparse.Namespace, recovery: str = "budget") -> str:
     """The pyramid's name (``vgg16 bf16`` for the bf16 features) with its non-default settings."""
     label = name.replace("-", " ")
+    if name.endswith(SELECTED):
+        label += " " + "/".join(str(c.numel()) for c in args.selection.channels)
     if recovery != "budget":
         label += f" {recovery}"
     if name.startswith("vgg16") and args.vgg_levels != DEFAULT_VGG_LEVELS:
@@ -262,28 +283,29 @@ def track(
     """Track the first ``frames`` frames (all by default) with a fresh tracker under the ``recovery`` setting
     (:data:`RECOVERY`); time each frame and its features."""
     device = torch.device(args.device)
-    pyramid = TimedPyramid(make_pyramid(method, args))
+    pyramid = make_pyramid(method, args)
+    timer = PyramidTimer(pyramid)
     options = dict(RECOVERY[recovery])
     if args.min_quality is not None:
         options["min_quality"] = args.min_quality
     if args.keyframe_overlap is not None:
         options["keyframe_overlap"] = args.keyframe_overlap
-    # The timer hides the VGG-16 module from the tracker's border-crop default: pass it on.
-    options["border_crop"] = border_crop(method, args)
-    tracker = RotationTracker(pyramid=pyramid, K=sequence.K, device=device, **options)
+    options["border_crop"] = border_crop(method, args)  # --vgg-crop, or the tracker's default
+    channels = method_channels(method, args)
+    tracker = RotationTracker(pyramid=pyramid, K=sequence.K, device=device, channels=channels, **options)
     run = Track(method_label(method, args, recovery), lighting, method, recovery)
     count = sequence.frames.shape[0] if frames is None else frames
     bar = tqdm(range(count), desc=f"{method}, {lighting} lighting", unit="frame", leave=False)
     for index in bar:
         frame = sequence.frames[index : index + 1].to(device)
-        calls = len(pyramid.seconds)
+        calls = len(timer.seconds)
         synchronize(device)
         start, cpu_start = time.perf_counter(), time.process_time()
         result = tracker.track(frame)
         synchronize(device)
         run.frame_seconds.append(time.perf_counter() - start)
         run.frame_cpu_seconds.append(time.process_time() - cpu_start)
-        run.feature_seconds.append(sum(pyramid.seconds[calls:]))
+        run.feature_seconds.append(sum(timer.seconds[calls:]))
         run.rotations.append(result.rotation.cpu().double().tolist())
         run.errors.append(rotation_angle(result.rotation.cpu(), sequence.truth[index]))
         run.tracked.append(bool(result.tracked))
@@ -358,6 +380,7 @@ def save_plot(runs: list[Track], path: Path, title: str) -> None:
         for run in (r for r in runs if r.lighting == lighting):
             colour = colours.get(run.method.split()[0], "gray")
             style = ":" if run.recovery != "budget" else "--" if "bf16" in run.method else "-"
+            style = "-." if run.name.endswith(SELECTED) else style
             errors = [max(e, 1e-3) for e in run.errors]
             axis.plot(range(len(errors)), errors, color=colour, linestyle=style, linewidth=1.2, label=run.method)
             lost = [i for i, ok in enumerate(run.tracked) if not ok]
@@ -492,17 +515,19 @@ def pose_difference(run: Track, reference: Track) -> float:
     )
 
 
+def sibling(runs: list[Track], run: Track, name: str) -> Track | None:
+    """The run of method ``name`` on the same sequence (lighting) with the same recovery setting, if any."""
+    return next((r for r in runs if r.name == name and (r.lighting, r.recovery) == (run.lighting, run.recovery)), None)
+
+
 def part_target(runs: list[Track], args: argparse.Namespace, report: Report) -> None:
-    """Part 3: fps, alignments, lost frames and errors of every run of part 1, and bf16 poses against fp32."""
+    """Part 3: fps, alignments, lost frames and errors of every run of part 1, bf16 poses against fp32 and selected
+    channels' poses against all channels'."""
     rows = []
     for run in runs:
         lost, _, median, largest, final = error_stats(run)
-        fp32 = None
-        if run.name.startswith("vgg16-"):
-            fp32 = next(
-                (r for r in runs if r.name == "vgg16" and (r.lighting, r.recovery) == (run.lighting, run.recovery)),
-                None,
-            )
+        fp32 = sibling(runs, run, "vgg16") if run.name.startswith("vgg16-") else None
+        full = sibling(runs, run, run.name.removesuffix(SELECTED)) if run.name.endswith(SELECTED) else None
         difference = pose_difference(run, fp32) if fp32 is not None else math.nan
         fps = sequence_fps(run)
         if run.name.startswith("vgg16"):
@@ -526,6 +551,7 @@ def part_target(runs: list[Track], args: argparse.Namespace, report: Report) -> 
                 largest,
                 final,
                 difference if fp32 is not None else "-",
+                *([pose_difference(run, full) if full is not None else "-"] if args.selection is not None else []),
                 target,
             ]
         )
@@ -547,6 +573,7 @@ def part_target(runs: list[Track], args: argparse.Namespace, report: Report) -> 
             "max",
             "final",
             "vs fp32",
+            *(["vs all ch."] if args.selection is not None else []),
             "target",
         ],
         rows,
@@ -556,6 +583,27 @@ def part_target(runs: list[Track], args: argparse.Namespace, report: Report) -> 
         "change least); median / max ms: wall time of one frame; alignments/frame: mean over frames 2..; errors in "
         "degrees (median and max over tracked frames, final frame as reported); vs fp32: largest angle between this "
         "run's pose and the fp32 run's on the same frame."
+        + (
+            " vs all ch.: largest angle between a selected run's pose and the same precision's all-channel run's."
+            if args.selection is not None
+            else ""
+        )
+    )
+    if args.selection is not None:
+        report.note(channels_note(args))
+
+
+def channels_note(args: argparse.Namespace) -> str:
+    """What ``--channels`` selected: the file, its rule, the channels per level and the frames it was scored on."""
+    selection = args.selection
+    counts = ", ".join(
+        f"{name} {chosen.numel()}/{total}"
+        for name, chosen, total in zip(selection.level_names, selection.channels, selection.level_channels, strict=True)
+    )
+    frames = sum(len(names) for names in selection.frames)
+    return (
+        f"selected runs: --channels {args.channels} ({selection.rule or 'no rule recorded'}; {counts}; scored on "
+        f"{frames} frames), tracked with RotationTracker(channels=...)."
     )
 
 
@@ -570,7 +618,9 @@ def part_speed(args: argparse.Namespace, sources: Tensor, names: list[str], repo
         timed = run.frame_seconds[1:]  # the first frame only starts the map
         features = run.feature_seconds[1:]
         rest = [total - feature for total, feature in zip(timed, features, strict=True)]
-        pyramid = make_pyramid(method, args).to(device).eval()
+        pyramid = make_pyramid(method, args)
+        channels = method_channels(method, args)
+        pyramid = (pyramid if channels is None else SelectedPyramid(pyramid, channels)).to(device).eval()
         frame = sequence.frames[:1].to(device)
         with torch.no_grad():
             alone_ms, _ = time_call(lambda p=pyramid, f=frame: p(f), args.repeats, device, warmup=1)
@@ -618,8 +668,9 @@ def part_speed(args: argparse.Namespace, sources: Tensor, names: list[str], repo
         ],
     )
     report.note(
-        "features ms: the tracker's own pyramid calls on each frame (one per frame), timed by a wrapper; rest: "
-        "overlaps, alignment and checks. pyramid alone: one frame, median of --repeats calls after a warm-up.",
+        "features ms: the tracker's own pyramid calls on each frame (one per frame), timed by hooks on the pyramid "
+        "module; rest: overlaps, alignment and checks. pyramid alone: one frame, median of --repeats calls after a "
+        "warm-up.",
         "The paper reports 15-20 fps on a 2017 GPU with the whole VGG pyramid.",
     )
     return rows
@@ -666,6 +717,12 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         default=list(LIGHTINGS),
         help="lightings (default: constant,sweep,relight,steps)",
     )
+    parser.add_argument(
+        "--channels",
+        type=Path,
+        default=None,
+        help="a channel selection (JSON with chosen channels): every VGG-16 run is repeated on its channels",
+    )
     parser.add_argument("--sources", type=int, default=None, help="use this many source frames, spread evenly")
     parser.add_argument("--min-quality", type=float, default=None, help="RotationTracker min_quality (default: its)")
     parser.add_argument("--keyframe-overlap", type=float, default=None, help="RotationTracker keyframe_overlap")
@@ -693,7 +750,22 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         parser.error("--rounds must be >= 1")
     if args.sources is not None and args.sources < 1:
         parser.error("--sources must be >= 1")
+    args.selection = None if args.channels is None else load_selection(parser, args)
     return args
+
+
+def load_selection(parser: argparse.ArgumentParser, args: argparse.Namespace) -> ChannelSelection:
+    """The ``--channels`` selection, checked: chosen channels, scored on VGG-16 (hed) and covering ``--vgg-levels``
+    (the parser's error, naming the option, otherwise)."""
+    if "vgg16" not in args.pyramids:
+        parser.error("--channels selects VGG-16 channels: --pyramids must include vgg16")
+    try:
+        selection = ChannelSelection.load(args.channels)
+        selection.subsets()
+        selection.check_pyramid("vgg16", "hed", [level.strip() for level in args.vgg_levels.split(",")])
+    except ValueError as error:
+        parser.error(f"--channels: {error}")
+    return selection
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -719,7 +791,13 @@ def main(argv: list[str] | None = None) -> int:
         f"average at start {load[0]:.2f} / {load[1]:.2f} / {load[2]:.2f} (1 / 5 / 15 min)",
     )
     sources, names = load_sources(args.scene, args.sources)
-    output: dict = {"settings": {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()}, "meta": meta}
+    settings = {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items() if k != "selection"}
+    output: dict = {"settings": settings, "meta": meta}
+    if args.selection is not None:
+        output["channels"] = {
+            "rule": args.selection.rule,
+            "subsets": {k: v.tolist() for k, v in args.selection.subsets().items()},
+        }
     try:
         with torch.no_grad():
             if args.only in (None, "truth"):
