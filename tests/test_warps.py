@@ -302,3 +302,49 @@ class TestCheckedOnce:
 
     def test_no_check_params(self):
         assert not hasattr(Homography(), "check_params")
+
+
+class TestClosedFormSO3:
+    """kornia_lk.warps.so3 against kornia's So3, the reference it replaces in the solver's loop."""
+
+    @staticmethod
+    def _axis_angles(dtype):
+        generator = torch.Generator().manual_seed(0)
+        scales = [1e-9, 1e-5, 1e-3, 1e-2, 0.1, 1.0, 2.5]
+        samples = [torch.randn(200, 3, generator=generator, dtype=dtype) * s for s in scales]
+        axes = torch.randn(50, 3, generator=generator, dtype=dtype)
+        samples.append(axes / axes.norm(dim=-1, keepdim=True) * (torch.pi - 1e-3))  # near pi
+        samples.append(torch.zeros(1, 3, dtype=dtype))
+        return torch.cat(samples)
+
+    @pytest.mark.parametrize(("dtype", "tol"), [(torch.float64, 1e-12), (torch.float32, 5e-6)])
+    def test_matches_kornia_so3(self, dtype, tol):
+        from kornia.geometry.liegroup import So3
+
+        from kornia_lk.warps import so3
+
+        w = self._axis_angles(dtype)
+        delta = 0.1 * torch.randn(w.shape, generator=torch.Generator().manual_seed(1), dtype=dtype)
+        torch.testing.assert_close(so3.rotation_matrix(w), So3.exp(w).matrix(), atol=tol, rtol=0)
+        ours = so3.compose_inverse(w, delta)
+        theirs = (So3.exp(w) * So3.exp(delta).inverse()).log()
+        torch.testing.assert_close(so3.rotation_matrix(ours), So3.exp(theirs).matrix(), atol=tol, rtol=0)
+        inside = w.norm(dim=-1) < 3.0
+        torch.testing.assert_close(so3.log_quaternion(so3.exp_quaternion(w))[inside], w[inside], atol=tol, rtol=0)
+
+    def test_gradients_are_finite_and_correct_at_and_near_identity(self):
+        from kornia_lk.warps import so3
+
+        for w in (torch.zeros(2, 3), 1e-6 * torch.ones(2, 3), torch.tensor([[0.3, -0.2, 0.1], [1.0, 2.0, -0.5]])):
+            w = w.double().requires_grad_()
+            assert torch.autograd.gradcheck(so3.rotation_matrix, (w,))
+            delta = (0.5 * w.detach() + 0.01).requires_grad_()
+            assert torch.autograd.gradcheck(so3.compose_inverse, (w, delta))
+
+    def test_rotation_warp_uses_it(self):
+        from kornia.geometry.liegroup import So3
+
+        warp = Rotation(intrinsics_from_fov(60.0, 32, 32).double())
+        params, delta = torch.tensor([[0.1, 0.2, -0.3]]).double(), torch.tensor([[0.01, -0.02, 0.0]]).double()
+        expected = (So3.exp(params) * So3.exp(delta).inverse()).log()
+        torch.testing.assert_close(warp.compose_inverse(params, delta), expected)

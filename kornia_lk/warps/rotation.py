@@ -9,6 +9,7 @@ import torch
 from kornia.geometry.liegroup import So3
 from torch import Tensor
 
+from kornia_lk.warps import so3
 from kornia_lk.warps.base import Warp
 
 __all__ = ["Rotation", "check_intrinsics", "intrinsics_from_fov", "scale_intrinsics"]
@@ -185,8 +186,9 @@ class Rotation(Warp):
         return self.K.to(device=like.device, dtype=like.dtype).reshape(-1, 3, 3)
 
     def rotation_matrix(self, params: Tensor) -> Tensor:
-        """Rotation matrices ``R(w)`` ``(B, 3, 3)`` of axis-angle parameters ``(B, 3)``."""
-        return So3.exp(params).matrix()
+        """Rotation matrices ``R(w)`` ``(B, 3, 3)`` of axis-angle parameters ``(B, 3)`` (``So3.exp(w).matrix()``,
+        in closed form: :mod:`kornia_lk.warps.so3`)."""
+        return so3.rotation_matrix(params)
 
     def matrix(self, params: Tensor) -> Tensor:
         k = self._k(params)
@@ -226,7 +228,8 @@ class Rotation(Warp):
         return projection @ neg_hat
 
     def compose_inverse(self, params: Tensor, delta: Tensor) -> Tensor:
-        return (So3.exp(params) * So3.exp(delta).inverse()).log()
+        """``(So3.exp(params) * So3.exp(delta).inverse()).log()``, in closed form (:mod:`kornia_lk.warps.so3`)."""
+        return so3.compose_inverse(params, delta)
 
     def in_frame(self, input_from_frame: Tensor) -> Rotation:
         return Rotation._unchecked(torch.linalg.inv(input_from_frame).to(self.K) @ self.K)
