@@ -21,7 +21,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from kornia_lk.io import load_image, write_atomic
+from kornia_lk.io import load_image, load_matrix, write_atomic
 from kornia_lk.pyramids import fit_size, resize_images
 
 __all__ = [
@@ -34,6 +34,7 @@ __all__ = [
     "format_cell",
     "format_fine",
     "load_average",
+    "load_oxford_pair",
     "load_resized",
     "parse_sizes",
     "synchronize",
@@ -153,6 +154,18 @@ def load_resized(path: Path, max_size: int | tuple[int, int] | None) -> Tensor:
     then clamped to [0, 1]."""
     image = load_image(path)
     return resize_images(image, fit_size(*image.shape[-2:], max_size)).clamp(0, 1)
+
+
+def load_oxford_pair(scene: str, index: int, size: tuple[int, int]) -> tuple[Tensor, Tensor, Tensor]:
+    """Image 1 and image ``index`` of ``oxford/<scene>`` resized to ``size`` ``(h, w)`` (:func:`load_resized`), and
+    the ground truth ``H1to<index>p`` ``(3, 3)`` float32 scaled by the ratio of the sizes (corners to corners, not
+    pixel centres: as the basin studies ran)."""
+    folder = DATA_ROOT / "oxford" / scene
+    full_height, full_width = load_image(folder / "img1.ppm").shape[-2:]
+    height, width = size
+    scale = torch.diag(torch.tensor([width / full_width, height / full_height, 1.0], dtype=torch.float64))
+    truth = (scale @ load_matrix(folder / f"H1to{index}p") @ torch.linalg.inv(scale)).float()
+    return load_resized(folder / "img1.ppm", size), load_resized(folder / f"img{index}.ppm", size), truth
 
 
 def parse_sizes(text: str) -> list[tuple[int, int]]:

@@ -37,6 +37,7 @@ from _common import (
     BASIN,
     DATA_ROOT,
     load_average,
+    load_oxford_pair,
     load_resized,
 )
 from torch import Tensor
@@ -51,7 +52,7 @@ from kornia_lk.evaluation import (
     study_markdown,
     study_pyramids,
 )
-from kornia_lk.io import load_image, load_matrix, write_atomic
+from kornia_lk.io import write_atomic
 from kornia_lk.warps import Homography, Rotation, intrinsics_from_fov
 
 
@@ -104,13 +105,8 @@ def speed_study(args: argparse.Namespace, bar: tqdm) -> dict:
 
 def bikes_study(args: argparse.Namespace, bar: tqdm) -> dict:
     """oxford/bikes 1 -> 6 with the homography warp, starts offsetting the truth's translation."""
-    folder = DATA_ROOT / "oxford" / "bikes"
-    full_height, full_width = load_image(folder / "img1.ppm").shape[-2:]
-    height, width = BASIN.bikes_size
-    # The ground truth scaled by the ratio of the sizes (corners to corners, not pixel centres: as the study ran).
-    scale = torch.diag(torch.tensor([width / full_width, height / full_height, 1.0], dtype=torch.float64))
-    truth = (scale @ load_matrix(folder / "H1to6p") @ torch.linalg.inv(scale)).float()
-    frames = {f"bikes{i}": load_resized(folder / f"img{i}.ppm", BASIN.bikes_size) for i in (1, 6)}
+    first, sixth, truth = load_oxford_pair("bikes", 6, BASIN.bikes_size)
+    frames = {"bikes1": first, "bikes6": sixth}
     warp = Homography()
     return basin_study(
         frames,

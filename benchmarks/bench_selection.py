@@ -84,12 +84,23 @@ from typing import Any
 
 import numpy as np
 import torch
-from _common import BASIN, BUNDLED, DATA_ROOT, Report, environment, load_average, load_resized, time_call, write_outputs
+from _common import (
+    BASIN,
+    BUNDLED,
+    DATA_ROOT,
+    Report,
+    environment,
+    load_average,
+    load_oxford_pair,
+    load_resized,
+    time_call,
+    write_outputs,
+)
 from torch import Tensor
 from tqdm import tqdm
 
 from kornia_lk.evaluation import ConvergenceBasin, convergence_basin, grid_values, save_figure
-from kornia_lk.io import load_image, load_matrix, write_atomic
+from kornia_lk.io import write_atomic
 from kornia_lk.lk import LucasKanade
 from kornia_lk.mosaic import TRACKER_VGG16_LEVELS
 from kornia_lk.pyramids import PyramidLevel, VGG16Pyramid
@@ -671,13 +682,7 @@ def plot_study(document: dict[str, Any], path: Path) -> None:
 def oxford_pair(scene: str, index: int) -> tuple[Tensor, Tensor, Tensor]:
     """Image 1 and image ``index`` of an Oxford scene at ``BASIN.bikes_size`` and the ground truth scaled to it
     (corners to corners, as the basin benchmark scales it)."""
-    folder = DATA_ROOT / "oxford" / scene
-    full_height, full_width = load_image(folder / "img1.ppm").shape[-2:]
-    height, width = BASIN.bikes_size
-    scale = torch.diag(torch.tensor([width / full_width, height / full_height, 1.0], dtype=torch.float64))
-    truth = (scale @ load_matrix(folder / f"H1to{index}p") @ torch.linalg.inv(scale)).float()
-    images = [load_resized(folder / f"img{i}.ppm", BASIN.bikes_size) for i in (1, index)]
-    return images[0], images[1], truth
+    return load_oxford_pair(scene, index, BASIN.bikes_size)
 
 
 def part_oxford(

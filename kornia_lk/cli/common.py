@@ -50,6 +50,7 @@ __all__ = [
     "field_of_view",
     "finite_or_none",
     "fraction",
+    "fraction_up_to_one",
     "image_size",
     "int_at_least",
     "intrinsics",
@@ -135,6 +136,14 @@ def fraction(text: str) -> float:
     value = _number(text, "a number in (0, 1)")
     if not 0.0 < value < 1.0:
         raise argparse.ArgumentTypeError(f"must be in (0, 1), got {text}")
+    return value
+
+
+def fraction_up_to_one(text: str) -> float:
+    """The option type of a share in ``(0, 1]`` (e.g. of a level's channels)."""
+    value = _number(text, "a number in (0, 1]")
+    if not 0.0 < value <= 1.0:
+        raise argparse.ArgumentTypeError(f"must be in (0, 1], got {text}")
     return value
 
 

@@ -27,6 +27,7 @@ from kornia_lk.cli.common import (
     check_distinct,
     check_writable,
     device_option,
+    fraction_up_to_one,
     image_size,
     int_at_least,
     max_size,
@@ -44,17 +45,6 @@ DEFAULT_FRACTION = 0.1
 
 #: Frame size without ``--max-size`` (that of ``kornia-lk basin``).
 DEFAULT_MAX_SIZE = "224x224"
-
-
-def _share(text: str) -> float:
-    """The option type of ``--fraction``: a number in ``(0, 1]``."""
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number in (0, 1], got {text!r}") from None
-    if not 0.0 < value <= 1.0:
-        raise argparse.ArgumentTypeError(f"must be in (0, 1], got {text}")
-    return value
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
@@ -98,7 +88,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     share.add_argument(
         "--fraction",
         metavar="F",
-        type=_share,
+        type=fraction_up_to_one,
         default=None,
         help=f"share of each level's channels to keep, in (0, 1], at least one (default: {DEFAULT_FRACTION:g})",
     )

@@ -19,12 +19,11 @@ from kornia_lk.evaluation.landscape import (
     axis_labels,
     detached,
     grid_values,
-    level_names,
     parameter_grid,
 )
 from kornia_lk.geometry import apply_matrix, image_corners
 from kornia_lk.lk import LucasKanade
-from kornia_lk.pyramids import PyramidLevel
+from kornia_lk.pyramids import PyramidLevel, level_names
 from kornia_lk.warps import Warp
 
 __all__ = ["ConvergenceBasin", "Progress", "check_basin_settings", "convergence_basin"]

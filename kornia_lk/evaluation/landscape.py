@@ -11,7 +11,7 @@ import torch
 from torch import Tensor
 
 from kornia_lk.lk import LucasKanade
-from kornia_lk.pyramids import PyramidLevel
+from kornia_lk.pyramids import PyramidLevel, level_names
 from kornia_lk.solver.options import SolverOptions
 from kornia_lk.warps import Warp
 
@@ -225,11 +225,6 @@ def _center(warp: Warp, center: Tensor | None, like: Tensor, name: str = "center
     if not bool(torch.isfinite(center).all()):
         raise ValueError(f"{name} must be finite parameters, got {center.tolist()}")
     return center
-
-
-def level_names(levels: Sequence[PyramidLevel]) -> list[str]:
-    """The levels' names, ``"level<i>"`` (``i`` 0-based, finest first) where a level has none."""
-    return [level.name or f"level{index}" for index, level in enumerate(levels)]
 
 
 def detached(levels: Sequence[PyramidLevel]) -> list[PyramidLevel]:

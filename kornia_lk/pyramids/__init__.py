@@ -5,7 +5,14 @@ from __future__ import annotations
 from collections.abc import Callable
 
 from kornia_lk.pyramids.backbone import TorchvisionPyramid, imagenet_normalize
-from kornia_lk.pyramids.base import PyramidLevel, as_levels, compose_geometry, pyramid_levels
+from kornia_lk.pyramids.base import (
+    PyramidLevel,
+    as_levels,
+    compose_geometry,
+    level_label,
+    level_names,
+    pyramid_levels,
+)
 from kornia_lk.pyramids.crop import CroppedPyramid
 from kornia_lk.pyramids.image import ImagePyramid
 from kornia_lk.pyramids.precision import DEFAULT_PRECISION, PRECISIONS, check_precision
@@ -32,6 +39,8 @@ __all__ = [
     "dense_sift_geometry",
     "fit_size",
     "imagenet_normalize",
+    "level_label",
+    "level_names",
     "make_pyramid",
     "pyramid_levels",
     "resize_geometry",

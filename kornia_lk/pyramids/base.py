@@ -12,7 +12,7 @@ from torch import Tensor
 from kornia_lk.checks import check_count
 from kornia_lk.geometry import input_from_level
 
-__all__ = ["PyramidLevel", "as_levels", "compose_geometry", "pyramid_levels"]
+__all__ = ["PyramidLevel", "as_levels", "compose_geometry", "level_label", "level_names", "pyramid_levels"]
 
 
 @dataclass
@@ -78,6 +78,21 @@ class PyramidLevel:
         features = self.features[..., margin : height - margin, margin : width - margin]
         offset = (self.offset[0] + margin * self.stride[0], self.offset[1] + margin * self.stride[1])
         return PyramidLevel(features, self.stride, offset, self.name)
+
+
+def level_label(level: PyramidLevel, index: int) -> str:
+    """A level's name, or ``level{index}`` (``index`` 0-based, finest first) where it has none."""
+    return level.name or f"level{index}"
+
+
+def level_names(levels: Sequence[PyramidLevel]) -> list[str]:
+    """The levels' names (:func:`level_label`), finest first.
+
+    Example:
+        >>> level_names([PyramidLevel(torch.zeros(1, 1, 4, 4), name="fine"), PyramidLevel(torch.zeros(1, 1, 2, 2))])
+        ['fine', 'level1']
+    """
+    return [level_label(level, index) for index, level in enumerate(levels)]
 
 
 def compose_geometry(

@@ -12,7 +12,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from kornia_lk.checks import check_count, check_number
+from kornia_lk.checks import channel_subsets, check_count, check_number
 from kornia_lk.io import write_atomic
 
 __all__ = ["CRITERIA", "FORMAT", "ChannelSelection"]
@@ -161,17 +161,17 @@ class ChannelSelection:
         return replace(self, channels=self._checked_channels(channels), rule=dict(rule))
 
     def _checked_channels(self, channels: Sequence[Tensor | Sequence[int]]) -> list[Tensor]:
+        """Per-level indices checked by :func:`~kornia_lk.checks.channel_subsets`, then against each level's
+        channel count; sorted, each once."""
         if len(channels) != len(self.level_names):
             raise ValueError(f"channels has {len(channels)} entries for {len(self.level_names)} levels")
         checked = []
-        for name, count, subset in zip(self.level_names, self.level_channels, channels, strict=True):
-            values = torch.as_tensor(subset).detach().cpu()
-            if values.ndim != 1 or values.numel() == 0 or values.is_floating_point() or values.dtype == torch.bool:
-                raise ValueError(f"channels of level {name} must be a non-empty 1-D integer tensor, got {subset!r}")
-            values = values.to(torch.long).unique()  # sorted, each once
-            if int(values.min()) < 0 or int(values.max()) >= count:
-                raise ValueError(f"channels of level {name} must be indices in [0, {count}), got {values.tolist()}")
-            checked.append(values)
+        for name, count, subset in zip(self.level_names, self.level_channels, channel_subsets(channels), strict=True):
+            if subset is None:
+                raise ValueError(f"channels of level {name} must be a non-empty 1-D integer tensor, got None")
+            if int(subset.max()) >= count:
+                raise ValueError(f"channels of level {name} must be indices in [0, {count}), got {subset.tolist()}")
+            checked.append(subset.unique())
         return checked
 
     # -- use ------------------------------------------------------------------------------------------------------

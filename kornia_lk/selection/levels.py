@@ -7,7 +7,7 @@ from collections.abc import Sequence
 from torch import Tensor
 
 from kornia_lk.checks import channel_subsets
-from kornia_lk.pyramids import PyramidLevel
+from kornia_lk.pyramids import PyramidLevel, level_label
 from kornia_lk.selection.channels import ChannelSelection
 
 __all__ = ["LevelChannels"]
@@ -46,7 +46,7 @@ class LevelChannels:
         """The aligned channels of ``level``, level ``index`` (0-based, finest first) of its pyramid."""
         features = level.features
         if self.selection is not None:
-            subset = self.selection.level_subset(level.name or f"level{index}", features.shape[1])
+            subset = self.selection.level_subset(level_label(level, index), features.shape[1])
         else:
             subset = None if self.subsets is None else self.subsets[index]
             if subset is not None and self._largest[index] >= features.shape[1]:

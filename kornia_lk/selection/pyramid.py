@@ -17,10 +17,11 @@ from kornia_lk.pyramids import (
     TorchvisionPyramid,
     VGG16Pyramid,
     as_levels,
+    level_names,
 )
 from kornia_lk.selection.channels import ChannelSelection
 
-__all__ = ["SelectedPyramid", "describe_pyramid", "level_names", "select_levels"]
+__all__ = ["SelectedPyramid", "describe_pyramid", "select_levels"]
 
 
 def describe_pyramid(pyramid: Callable) -> tuple[str, str | None]:
@@ -44,11 +45,6 @@ def describe_pyramid(pyramid: Callable) -> tuple[str, str | None]:
     if isinstance(pyramid, TorchvisionPyramid):
         return f"torchvision:{pyramid.model_name}", None
     return type(pyramid).__name__, None
-
-
-def level_names(levels: Sequence[PyramidLevel]) -> list[str]:
-    """Each level's name, ``level{i}`` (0-based, finest first) where it has none."""
-    return [level.name or f"level{index}" for index, level in enumerate(levels)]
 
 
 def select_levels(levels: Sequence[PyramidLevel], selection: ChannelSelection) -> list[PyramidLevel]:

@@ -14,6 +14,12 @@ from kornia_lk.solver.gradients import image_gradient
 __all__ = ["channel_energy", "instability", "level_instability", "texturedness"]
 
 
+def _float_features(level: PyramidLevel | Tensor) -> Tensor:
+    """A level's ``(B, C, H, W)`` features in float32, or float64 where they are (the solver's dtypes)."""
+    features = level.features if isinstance(level, PyramidLevel) else level
+    return features if features.dtype in (torch.float32, torch.float64) else features.float()
+
+
 def _finite_mean(values: Tensor, valid: Tensor) -> Tensor:
     """Mean over the last two axes of ``values`` where ``valid``; ``NaN`` where nothing is valid."""
     total = torch.where(valid, values, torch.zeros_like(values)).sum(dim=(-2, -1))
@@ -46,10 +52,9 @@ def texturedness(levels: Sequence[PyramidLevel] | Sequence[Tensor], gradient: st
     """
     scores = []
     for level in levels:
-        features = level.features if isinstance(level, PyramidLevel) else level
+        features = _float_features(level)
         if features.ndim != 4:
             raise ValueError(f"levels must hold (B, C, H, W) features, got {tuple(features.shape)}")
-        features = features.float() if features.dtype not in (torch.float32, torch.float64) else features
         valid = torch.isfinite(features)
         grad = image_gradient(torch.where(valid, features, torch.zeros_like(features)), gradient)
         # A pixel's gradient is valid where it and its 3x3 neighbours are (the Sobel support).
@@ -67,8 +72,7 @@ def channel_energy(levels: Sequence[PyramidLevel] | Sequence[Tensor]) -> list[Te
     """Per level ``(B, C)``: each channel's root mean square over the image (finite pixels only; 0 where none)."""
     energies = []
     for level in levels:
-        features = level.features if isinstance(level, PyramidLevel) else level
-        features = features.float() if features.dtype not in (torch.float32, torch.float64) else features
+        features = _float_features(level)
         valid = torch.isfinite(features)
         energies.append(torch.nan_to_num(_finite_mean(features.square(), valid), nan=0.0).sqrt())
     return energies
@@ -92,9 +96,8 @@ def level_instability(first: PyramidLevel, others: PyramidLevel, warps: Tensor |
     Returns:
         ``(N, C)`` scores.
     """
-    tpl, ref = first.features, others.features
-    tpl = tpl.float() if tpl.dtype not in (torch.float32, torch.float64) else tpl
-    ref = ref.to(tpl.dtype)
+    tpl = _float_features(first)
+    ref = others.features.to(tpl.dtype)
     if tpl.shape[0] != 1 or tpl.shape[1:] != ref.shape[1:]:
         raise ValueError(
             f"first must be one frame with the others' (C, H, W), got {tuple(tpl.shape)} and {tuple(ref.shape)}"

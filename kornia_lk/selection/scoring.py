@@ -7,9 +7,9 @@ from collections.abc import Callable, Sequence
 import torch
 from torch import Tensor
 
-from kornia_lk.pyramids import PyramidLevel, pyramid_levels
+from kornia_lk.pyramids import PyramidLevel, level_names, pyramid_levels
 from kornia_lk.selection.channels import ChannelSelection
-from kornia_lk.selection.pyramid import describe_pyramid, level_names
+from kornia_lk.selection.pyramid import describe_pyramid
 from kornia_lk.selection.scores import channel_energy, level_instability, texturedness
 
 __all__ = ["DEAD_FRACTION", "score_channels"]
