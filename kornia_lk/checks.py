@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Sequence
 from numbers import Integral, Real
 from typing import TYPE_CHECKING
 
 import torch
-from torch import Tensor
+from torch import Tensor, nn
 
 if TYPE_CHECKING:
     from kornia_lk.pyramids import PyramidLevel
@@ -24,6 +25,8 @@ __all__ = [
     "check_pair",
     "check_unit_range",
     "initial_params",
+    "training_mode_layers",
+    "warn_training_mode",
 ]
 
 
@@ -243,3 +246,43 @@ def initial_params(warp: Warp, init: Tensor | None, batch_size: int, like: Tenso
     if not torch.isfinite(params).all():
         raise ValueError(f"init is not a {warp.name} warp: its parameters are not finite")
     return params.expand(batch_size, -1).clone()
+
+
+def training_mode_layers(pyramid: object) -> list[str]:
+    """The batch-norm and dropout layers of ``pyramid`` (an ``nn.Module``; anything else has none) that are in
+    training mode, by their names in ``pyramid.named_modules()`` (``""`` for the pyramid itself).
+
+    Example:
+        >>> pyramid = torch.nn.Sequential(torch.nn.Conv2d(3, 8, 3), torch.nn.BatchNorm2d(8))
+        >>> training_mode_layers(pyramid), training_mode_layers(pyramid.eval())
+        (['1'], [])
+    """
+    if not isinstance(pyramid, nn.Module):
+        return []
+    kinds = (nn.modules.batchnorm._BatchNorm, nn.modules.dropout._DropoutNd)
+    return [name for name, module in pyramid.named_modules() if isinstance(module, kinds) and module.training]
+
+
+def warn_training_mode(pyramid: object, stacklevel: int = 2) -> None:
+    """Warn (``UserWarning``) where an alignment that builds no graph, i.e. inference, runs ``pyramid`` with
+    batch-norm or dropout layers in training mode (:func:`training_mode_layers`): batch-norm would normalise with
+    each batch's own statistics (and update its running ones), dropout would zero features at random, so the
+    features, and the alignment, would depend on the batch and change from call to call.
+
+    Args:
+        pyramid: the pyramid of the alignment.
+        stacklevel: the frame the warning names, counted as :func:`warnings.warn` counts from the function
+            calling this one: 1 is the line calling it, 2 (default) that function's caller.
+    """
+    layers = training_mode_layers(pyramid)
+    if layers:
+        shown = ", ".join(repr(name) for name in layers[:3]) + (
+            f" and {len(layers) - 3} more" if len(layers) > 3 else ""
+        )
+        warnings.warn(
+            f"the pyramid's batch-norm/dropout layers are in training mode ({shown}): in an alignment that builds no "
+            "graph (inference) they normalise with the batch's statistics and drop features at random; call "
+            "pyramid.eval() for inference",
+            UserWarning,
+            stacklevel=stacklevel + 1,
+        )

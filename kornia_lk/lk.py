@@ -16,6 +16,7 @@ from kornia_lk.checks import (
     check_level_pair,
     check_pair,
     initial_params,
+    warn_training_mode,
 )
 from kornia_lk.geometry import pixel_from_normalized
 from kornia_lk.prepared import LevelCosts, PreparedTemplate
@@ -65,7 +66,8 @@ class LucasKanade(nn.Module):
             either an input (images, ``init``) requires grad or the layer is in training mode (``.train()``, the
             default of a new module) with a pyramid that has trainable parameters. Call ``.eval()`` (or use
             ``torch.no_grad()``) for inference with a pretrained CNN: then no graph is kept and memory does not grow
-            with the number of iterations.
+            with the number of iterations. Without a graph, a pyramid with batch-norm or dropout layers in
+            training mode is warned about (call ``pyramid.eval()``).
         K: intrinsics for ``warp="rotation"``.
         **options: further :class:`~kornia_lk.solver.SolverOptions` fields (``gradient``, ``min_eigenvalue``,
             ``check_every``, ``stall_window``, ``stall_tol``).
@@ -157,9 +159,13 @@ class LucasKanade(nn.Module):
         parameters = self.pyramid.parameters() if isinstance(self.pyramid, nn.Module) else ()
         return self.training and any(p.requires_grad for p in parameters)
 
-    def _image_graph(self, *inputs: Tensor | None) -> contextlib.AbstractContextManager:
-        """A graph through the pyramid and the iterations only where :meth:`_tracks` says one is used."""
-        return contextlib.nullcontext() if self._tracks(*inputs) else torch.no_grad()
+    def _image_graph(self, *inputs: Tensor | None, stacklevel: int = 5) -> contextlib.AbstractContextManager:
+        """A graph through the pyramid and the iterations only where :meth:`_tracks` says one is used; without
+        one (inference), a warning where the pyramid's batch-norm or dropout layers are in training mode."""
+        if self._tracks(*inputs):
+            return contextlib.nullcontext()
+        warn_training_mode(self.pyramid, stacklevel=stacklevel)  # 5: the caller of lk(...), through nn.Module
+        return torch.no_grad()
 
     # -- the template side ----------------------------------------------------------------------------------------
     def prepare(self, template_levels: Sequence[PyramidLevel]) -> PreparedTemplate:
@@ -365,7 +371,8 @@ def align(
             ``robust_scale``, ``border``, ``channels``, ``detach``, ...). With the default ``detach=None`` an
             autograd graph is built only when grad mode is on and ``template``, ``reference`` or ``init`` requires
             grad; pass ``detach=False`` to train a pyramid module through this call (the pyramid's own ``training``
-            flag is left as it is).
+            flag is left as it is: for inference call ``pyramid.eval()``, or batch-norm and dropout layers in
+            training mode are warned about).
 
     Returns:
         :class:`~kornia_lk.AlignmentResult` whose ``matrix`` ``(B, 3, 3)`` maps template pixels to reference
@@ -385,5 +392,5 @@ def align(
     if max_size is not None:
         lk.pyramid = ResizedPyramid(lk.pyramid, max_size)
     lk.training = False  # the pyramid is used, not trained, unless detach=False or an input requires grad
-    with lk._image_graph(template, reference, init):
+    with lk._image_graph(template, reference, init, stacklevel=3):
         return lk.align_levels(lk.levels(template), lk.levels(reference), init)

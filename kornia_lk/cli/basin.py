@@ -108,7 +108,12 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         default=None,
         help="instead: each frame against a copy blurred by a Gaussian of SIGMA pixels, both ways (default: off)",
     )
-    parser.add_argument("--weights", default="hed", help="VGG-16 weights: hed, imagenet, none or a file")
+    parser.add_argument(
+        "--weights",
+        default="hed",
+        help="VGG-16 weights: hed, imagenet, none or a state-dict or Lightning checkpoint file (.pt, .pth, "
+        ".safetensors, .ckpt)",
+    )
     add_precision_option(parser)
     add_channels_option(parser, "; it replaces the pyramid of --pyramids it was scored on")
     parser.add_argument("--out", metavar="DIR", required=True, help="output folder")

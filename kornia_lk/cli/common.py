@@ -312,7 +312,8 @@ def check_distinct(inputs: Sequence[tuple[str, str | None]], outputs: Sequence[t
 
 
 def weights_file(weights: str | None) -> str | None:
-    """The file a ``--weights`` value reads, ``None`` for the named weights (``hed``, ``imagenet``, ``none``)."""
+    """The file a ``--weights`` value reads (a state-dict or Lightning checkpoint file), ``None`` for the named
+    weights (``hed``, ``imagenet``, ``none``)."""
     return None if weights is None or weights in ("hed", "imagenet", "none") else weights
 
 

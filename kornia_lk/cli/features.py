@@ -69,8 +69,8 @@ def add_feature_options(
         "--weights",
         metavar="WEIGHTS",
         default=None,
-        help=f"VGG-16 weights for --pyramid vgg16: hed, imagenet, none or a state-dict file "
-        f"(default: {DEFAULT_WEIGHTS})",
+        help=f"VGG-16 weights for --pyramid vgg16: hed, imagenet, none or a state-dict or Lightning checkpoint file "
+        f"(.pt, .pth, .safetensors, .ckpt; default: {DEFAULT_WEIGHTS})",
     )
     vgg_default = "all 13" if vgg_levels is None else ",".join(vgg_levels)
     parser.add_argument(
@@ -133,12 +133,17 @@ def _vgg_levels(text: str) -> list[str]:
 
 
 def make_pyramid(args: argparse.Namespace, vgg_levels: Sequence[str] | None = None) -> torch.nn.Module:
-    """The pyramid module of ``--pyramid``, ``--levels``, ``--weights``, ``--normalize`` and ``--precision``.
+    """The pyramid module of ``--pyramid``, ``--levels``, ``--weights``, ``--normalize`` and ``--precision``, in
+    eval mode (the commands align, they do not train).
 
     Args:
         args: parsed options holding those of :func:`add_feature_options`.
         vgg_levels: the VGG-16 levels without ``--levels`` (default: all 13).
     """
+    return _make_pyramid(args, vgg_levels).eval()
+
+
+def _make_pyramid(args: argparse.Namespace, vgg_levels: Sequence[str] | None) -> torch.nn.Module:
     check_cnn_options(args, [args.pyramid])
     if args.pyramid == "vgg16":
         if args.normalize is not None:
@@ -149,7 +154,10 @@ def make_pyramid(args: argparse.Namespace, vgg_levels: Sequence[str] | None = No
         given = DEFAULT_WEIGHTS if args.weights is None else args.weights
         weights = None if given == "none" else given
         if weights not in (None, "hed", "imagenet") and not Path(weights).is_file():
-            raise CliError(f"--weights {given}: expected hed, imagenet, none or an existing state-dict file")
+            raise CliError(
+                f"--weights {given}: expected hed, imagenet, none or an existing state-dict or Lightning checkpoint "
+                "file (.pt, .pth, .safetensors, .ckpt)"
+            )
         return VGG16Pyramid(levels=levels, weights=weights, precision=getattr(args, "precision", None))
     count = DEFAULT_LEVELS
     if args.levels is not None:

@@ -30,14 +30,15 @@ def study_pyramids(
     """The pyramids of a basin study by name: ``rgb`` / ``gray`` / ``sift`` with five levels down to 8 pixels (at
     224x224: 224 ... 14, every resolution of VGG-16's levels) and ``vgg16`` with all 13 levels at feature
     ``precision`` (``None``: the library's default), whose levels of at least 16 pixels lose ``crop`` pixels of
-    border (:class:`~kornia_lk.pyramids.CroppedPyramid`) if given."""
+    border (:class:`~kornia_lk.pyramids.CroppedPyramid`) if given. Modules come in eval mode: a study aligns, it
+    does not train."""
     vgg = {"weights": weights, "precision": precision}
     pyramids = {
         name: make_pyramid(name, **(vgg if name == "vgg16" else {"num_levels": 5, "min_size": 8})) for name in names
     }
     if crop and "vgg16" in pyramids:
         pyramids["vgg16"] = CroppedPyramid(pyramids["vgg16"], crop)
-    return pyramids
+    return {name: p.eval() if isinstance(p, torch.nn.Module) else p for name, p in pyramids.items()}
 
 
 def blurred_pairs(frames: dict[str, Tensor], sigma: float) -> list[tuple[str, str]]:
