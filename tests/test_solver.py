@@ -168,3 +168,24 @@ def test_generic_and_cpu_tiled_residual_passes_agree(samples, reference_batch, m
     )
     torch.testing.assert_close(generic[0], (residual**2).sum(1).flatten(1))
     torch.testing.assert_close(generic[1], (gradient * residual[:, None]).sum(2).flatten(2))
+
+
+def test_a_tracked_pass_samples_whole_volumes_with_the_same_gradients(monkeypatch):
+    """With a graph, tiles would each cost a full-size zero gradient in the backward pass: the tracked pass samples
+    whole volumes, and its gradients equal those of the tiled computation."""
+    monkeypatch.setattr(sampling_module, "CPU_BLOCK_ELEMENTS", 16 * 18 * 3)  # blocks of 3 channels
+    generator = torch.Generator().manual_seed(4)
+    template = torch.rand(2, 10, 16, 18, generator=generator, dtype=torch.float64)
+    params = torch.full((2, 8), 1e-3, dtype=torch.float64)
+    gradients = []
+    for tiling in (None, True):
+        reference = template.roll(1, dims=-1).requires_grad_()
+        solver = LevelSolver(Homography(), template, reference, SolverOptions())
+        assert not solver.cost.cpu_tiling  # a tracked reference: whole volumes
+        if tiling:
+            solver.cost.cpu_tiling = True
+        solver.evaluate(params).cost.sum().backward()
+        gradients.append(reference.grad)
+    torch.testing.assert_close(gradients[0], gradients[1])
+    with torch.no_grad():
+        assert LevelSolver(Homography(), template, template, SolverOptions()).cost.cpu_tiling

@@ -134,7 +134,10 @@ class LevelCost:
             reference = torch.nan_to_num(reference, nan=0.0, posinf=0.0, neginf=0.0)
         self.reference = reference
         self.options = options
-        self.cpu_tiling = reference.device.type == "cpu"
+        # Tiles of a volume that autograd tracks would each cost a full-size zero gradient in the backward pass
+        # (a slice's backward), so a pass that builds a graph samples the whole volume at once.
+        tracked = torch.is_grad_enabled() and (reference.requires_grad or state.template.requires_grad)
+        self.cpu_tiling = reference.device.type == "cpu" and not tracked
         height, width = state.template.shape[-2:]
         self.height, self.width = height, width
         xs, ys = normalized_grid(height, width, state.template)
