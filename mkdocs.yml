@@ -36,6 +36,7 @@ nav:
   - "Convergence basins": basins.md
   - "Mosaicing: rotation tracking and panoramas": mosaic.md
   - "Channel selection": selection.md
+  - "Fine-tuning features": training.md
   - API reference:
       - kornia_lk: api/index.md
       - kornia_lk.lk: api/lk.md
@@ -48,6 +49,7 @@ nav:
       - kornia_lk.evaluation: api/evaluation.md
       - kornia_lk.mosaic: api/mosaic.md
       - kornia_lk.selection: api/selection.md
+      - kornia_lk.training: api/training.md
       - kornia_lk.robust: api/robust.md
       - kornia_lk.solver: api/solver.md
       - kornia_lk.geometry: api/geometry.md

@@ -1,12 +1,13 @@
 """The package's layering, read from the source: the import graph of kornia_lk, examples and benchmarks.
 
-Data flows one way: images -> pyramids -> lk -> result -> tools (evaluation, mosaic, cli). These tests parse every
-module with :mod:`ast` (nothing is imported) and check:
+Data flows one way: images -> pyramids -> lk -> result -> tools (evaluation, mosaic, training, cli). These tests
+parse every module with :mod:`ast` (nothing is imported) and check:
 
 - no import cycle among kornia_lk's modules;
 - nothing outside ``kornia_lk/cli`` imports ``kornia_lk.cli``;
-- ``kornia_lk.evaluation`` and ``kornia_lk.mosaic`` take from the solver only ``kornia_lk.solver.options`` (the
-  options and status codes), never its internals (template state, level solver, cost, loop, step, ...);
+- ``kornia_lk.evaluation``, ``kornia_lk.mosaic`` and ``kornia_lk.training`` take from the solver only
+  ``kornia_lk.solver.options`` (the options and status codes), never its internals (template state, level solver,
+  cost, loop, step, ...);
 - examples and benchmarks import neither ``kornia_lk.cli`` nor the solver's internals;
 - no kornia_lk module is longer than :data:`MAX_LINES` lines unless its docstring says why.
 
@@ -304,7 +305,7 @@ def _solver_internals(item: Import) -> list[str]:
     return [item.target]
 
 
-@pytest.mark.parametrize("package", ["kornia_lk.evaluation", "kornia_lk.mosaic"])
+@pytest.mark.parametrize("package", ["kornia_lk.evaluation", "kornia_lk.mosaic", "kornia_lk.training"])
 def test_tools_use_only_the_solver_options(package: str) -> None:
     offenders = []
     for item in package_imports():

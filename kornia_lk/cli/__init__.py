@@ -1,10 +1,11 @@
-"""Command line interface: ``kornia-lk {align,basin,mosaic,select} ... [options]``.
+"""Command line interface: ``kornia-lk {align,basin,mosaic,select,train} ... [options]``.
 
 Each subcommand is one module of this package with ``add_parser(subparsers)`` and ``run(args) -> int``
 (:mod:`~kornia_lk.cli.align`, :mod:`~kornia_lk.cli.basin`, :mod:`~kornia_lk.cli.mosaic`,
 :mod:`~kornia_lk.cli.select`: score channels and write the selection that the other three read with
-``--channels FILE``); what they share is in :mod:`~kornia_lk.cli.common`, the feature and ``--channels`` options
-in :mod:`~kornia_lk.cli.features`. User errors (missing or unreadable files, bad option values, images of different
+``--channels FILE``, :mod:`~kornia_lk.cli.train`: fine-tune a pyramid, its options parsed by LightningCLI); what
+they share is in :mod:`~kornia_lk.cli.common`, the feature and ``--channels`` options in
+:mod:`~kornia_lk.cli.features`. User errors (missing or unreadable files, bad option values, images of different
 sizes, an unavailable device, an output that is one of the inputs, weights that cannot be had) print a single line
 ``kornia-lk: error: ...`` to stderr and exit with status 2; Ctrl-C exits with 130. Nothing in the library imports
 this package.
@@ -16,14 +17,14 @@ import argparse
 import sys
 
 from kornia_lk import __version__
-from kornia_lk.cli import align, basin, mosaic, select
+from kornia_lk.cli import align, basin, mosaic, select, train
 from kornia_lk.cli.common import EXIT_USAGE, PROG, CliError, Parser
 from kornia_lk.weights import WeightsUnavailableError
 
 __all__ = ["CliError", "build_parser", "main"]
 
 #: The subcommands, in the order ``--help`` lists them.
-COMMANDS = (align, basin, mosaic, select)
+COMMANDS = (align, basin, mosaic, select, train)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -50,9 +51,18 @@ def main(argv: list[str] | None = None) -> int:
     Returns:
         Exit status: 0 on success, 2 on a user error (reported as one line on stderr), 130 when interrupted.
     """
+    arguments = sys.argv[1:] if argv is None else list(argv)
     parser = build_parser()
     try:
-        args = parser.parse_args(argv)
+        if arguments[:1] == ["train"]:  # LightningCLI parses the rest
+            return train.main(arguments[1:])
+    except (CliError, ValueError) as error:
+        return _error(str(error))
+    except KeyboardInterrupt:
+        print(f"{PROG}: interrupted", file=sys.stderr)
+        return 130
+    try:
+        args = parser.parse_args(arguments)
     except CliError as error:
         return _error(str(error))
     except SystemExit as done:  # --help, --version

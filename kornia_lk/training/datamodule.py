@@ -168,6 +168,11 @@ class AlignmentDataModule(lightning.LightningDataModule):
         self.train_set: Dataset | None = None
         self.val_set: Dataset | None = None
 
+    @property
+    def has_validation(self) -> bool:
+        """Whether validation images or scenes were given."""
+        return bool(self.hparams.val_images or self.hparams.val_timelapse)
+
     def _pairs(self, images: Sequence[str], scenes: Sequence[str], magnitude: object, seed: int) -> Dataset | None:
         h = self.hparams
         common = {"size": tuple(h.size), "warp": h.warp, "magnitude": magnitude, "fov": h.fov, "seed": seed}

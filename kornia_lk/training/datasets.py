@@ -314,10 +314,14 @@ class TimeLapsePairs(_PairDataset):
 
     Args:
         scenes: a folder or a list of folders, each the frames of one fixed camera (at least 2).
-        size, magnitude, fov, seed, cache_size: as :class:`SyntheticPairs`.
+        size: as :class:`SyntheticPairs`.
         warp: ``"rotation"`` (default) or ``"homography"``.
+        magnitude: as :class:`SyntheticPairs`.
         photometric: ``None`` (default), ``"default"`` or a module, applied to the reference.
         pairs_per_scene: pairs per scene (item ``i`` comes from scene ``i // pairs_per_scene``).
+        fov: as :class:`SyntheticPairs`.
+        seed: as :class:`SyntheticPairs`.
+        cache_size: as :class:`SyntheticPairs`.
     """
 
     def __init__(
