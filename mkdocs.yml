@@ -37,10 +37,12 @@ nav:
   - "Mosaicing: rotation tracking and panoramas": mosaic.md
   - "Channel selection": selection.md
   - "Fine-tuning features": training.md
+  - "Viewpoint change": viewpoint.md
   - API reference:
       - kornia_lk: api/index.md
       - kornia_lk.lk: api/lk.md
       - kornia_lk.prepared: api/prepared.md
+      - kornia_lk.prewarp: api/prewarp.md
       - kornia_lk.checks: api/checks.md
       - kornia_lk.result: api/result.md
       - kornia_lk.warps: api/warps.md

@@ -1,6 +1,9 @@
 """The inverse-compositional Lucas-Kanade layer over any feature pyramid, and the one-call :func:`align`.
 
 Inputs are checked once, at this public boundary (:mod:`kornia_lk.checks`); the solver below trusts them.
+Longer than 400 lines because the layer's entry points (``forward``, ``align_levels``, ``prepare``, ``cost_at``)
+and :func:`align` share one set of private helpers (the schedule, the detach rule, the level solvers, the
+channels), which a split would have to make public.
 """
 
 from __future__ import annotations
@@ -20,6 +23,7 @@ from kornia_lk.checks import (
 )
 from kornia_lk.geometry import pixel_from_normalized
 from kornia_lk.prepared import LevelCosts, PreparedTemplate
+from kornia_lk.prewarp import compose_result, mask_levels, resample_reference, uses_prewarp
 from kornia_lk.pyramids import PyramidLevel, ResizedPyramid, make_pyramid, pyramid_levels
 from kornia_lk.result import AlignmentResult
 from kornia_lk.robust import RobustLoss, make_robust
@@ -57,6 +61,10 @@ class LucasKanade(nn.Module):
         robust_scale: scale of the robust loss in feature units; ``None`` estimates it per iteration (MAD).
         border: soft border ramp width in level pixels.
         min_overlap: smallest weighted overlap before a sample is stopped as having left the image.
+        prewarp: resample the reference through ``init`` before the pyramid and align the rest from the identity
+            (:mod:`kornia_lk.prewarp`: CNN features are not equivariant to the scale and shear a homography brings).
+            ``None`` (default): whenever there is an ``init``, one per reference, and the warp is not a translation;
+            ``False`` never. :meth:`align_levels` (precomputed levels) never pre-warps.
         channels: optional channel subsets: per level (finest first) ``None`` or a ``(C'_l,)`` index tensor or list,
             or a :class:`~kornia_lk.selection.ChannelSelection` with chosen channels (matched to levels by name;
             the pyramid is wrapped in a :class:`~kornia_lk.selection.SelectedPyramid`, which computes only the
@@ -96,6 +104,7 @@ class LucasKanade(nn.Module):
         robust_scale: float | None = None,
         border: float = 1.0,
         min_overlap: float = 0.1,
+        prewarp: bool | None = None,
         channels: Channels = None,
         detach: bool | None = None,
         K: Tensor | None = None,
@@ -120,6 +129,9 @@ class LucasKanade(nn.Module):
         if self._channels.selection is not None and self.pyramid is not None:
             self.pyramid = SelectedPyramid(self.pyramid, self._channels.selection)  # computes only what is aligned
         self.detach = detach
+        if prewarp not in (None, True, False):
+            raise TypeError(f"prewarp must be None (automatic), True or False, got {prewarp!r}")
+        self.prewarp = prewarp
 
     # -- inputs ---------------------------------------------------------------------------------------------------
     def _schedule(self, num_levels: int) -> list[int]:
@@ -208,7 +220,17 @@ class LucasKanade(nn.Module):
         the result maps template pixels to reference pixels."""
         check_pair(template, reference)
         with self._image_graph(template, reference, init):
+            return self._align_images(template, reference, init)
+
+    def _align_images(self, template: Tensor, reference: Tensor, init: Tensor | None) -> AlignmentResult:
+        """The alignment of checked images, pre-warped where :func:`~kornia_lk.prewarp.uses_prewarp` says so."""
+        if not uses_prewarp(self.prewarp, self.warp, init, reference.shape[0]):
             return self.align_levels(self.levels(template), self.levels(reference), init)
+        batch = max(reference.shape[0], init.shape[0])
+        warp = self._warp_for(_solver_like(template), batch)
+        start = warp.matrix(self.initial_params(init, batch, _solver_like(template), warp))
+        moved, valid = resample_reference(reference, start, tuple(template.shape[-2:]))
+        return compose_result(self.align_levels(self.levels(template), mask_levels(self.levels(moved), valid)), start)
 
     def align_levels(
         self, template: Template, reference_levels: Sequence[PyramidLevel], init: Tensor | None = None
@@ -393,4 +415,4 @@ def align(
         lk.pyramid = ResizedPyramid(lk.pyramid, max_size)
     lk.training = False  # the pyramid is used, not trained, unless detach=False or an input requires grad
     with lk._image_graph(template, reference, init, stacklevel=3):
-        return lk.align_levels(lk.levels(template), lk.levels(reference), init)
+        return lk._align_images(template, reference, init)
