@@ -10,7 +10,8 @@ better error) of the truth wherever gray is below 2 px.
 
 Run::
 
-    python benchmarks/bench_viewpoint.py --json out/bench_viewpoint.json --markdown out/bench_viewpoint.md
+    python benchmarks/bench_viewpoint.py --json out/bench_viewpoint.json --markdown out/bench_viewpoint.md \\
+        --figure docs/img/viewpoint_levels.png
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ from tqdm import tqdm
 from kornia_lk import LucasKanade
 from kornia_lk.geometry import apply_matrix, corner_error
 from kornia_lk.io import image_size, load_matrix
+from kornia_lk.prewarp import mask_levels, resample_reference
 from kornia_lk.pyramids import VGG16Pyramid, make_pyramid
 
 PAIRS = (
@@ -62,12 +64,81 @@ def perturbed(truth: torch.Tensor, height: int, width: int, fraction: float, see
     return kornia.geometry.get_perspective_transform(corners, moved)
 
 
+def errors_per_level(
+    pyramid: object,
+    template: torch.Tensor,
+    reference: torch.Tensor,
+    init: torch.Tensor,
+    truth: torch.Tensor,
+    iterations: int,
+    prewarp: bool,
+) -> list[float]:
+    """Corner error after each level of the coarse-to-fine schedule (coarsest first), with or without the
+    pre-warp: the schedule run one level at a time, each level starting where the coarser one ended."""
+    height, width = template.shape[-2:]
+    lk = LucasKanade("homography", pyramid=pyramid, iterations=iterations, prewarp=False).eval()
+    template_levels = lk.levels(template)
+    if prewarp:
+        moved, valid = resample_reference(reference, init, (height, width))
+        reference_levels, start, params = mask_levels(lk.levels(moved), valid), init, None
+    else:
+        reference_levels, start, params = lk.levels(reference), torch.eye(3)[None], init
+    count, errors = len(template_levels), []
+    for level in reversed(range(count)):
+        schedule = [iterations if index == level else 0 for index in range(count)]
+        step = LucasKanade("homography", pyramid=None, iterations=schedule, detach=True)
+        result = step.align_levels(template_levels, reference_levels, params)
+        params = result.params
+        errors.append(float(corner_error(start @ result.matrix, truth[None], height, width)))
+    return errors
+
+
+def plot(rows: list[dict], path: Path) -> None:
+    """One panel per pair: the error after each level, coarse to fine, gray and VGG-16, before and with the
+    pre-warp (log scale; gray's levels spread over VGG-16's 13)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    columns = 4
+    figure, axes = plt.subplots(
+        (len(rows) + columns - 1) // columns, columns, figsize=(13, 2.6 * ((len(rows) + 3) // 4)), squeeze=False
+    )
+    styles = {
+        "gray as before": ("tab:gray", "--"),
+        "gray pre-warp": ("tab:gray", "-"),
+        "vgg16 as before": ("tab:red", "--"),
+        "vgg16 pre-warp": ("tab:blue", "-"),
+    }
+    for axis, row in zip(axes.flat, rows, strict=False):
+        for method, (colour, line) in styles.items():
+            errors = row["per_level"][method]
+            positions = [12 * index / max(len(errors) - 1, 1) for index in range(len(errors))]
+            axis.plot(positions, errors, line, color=colour, marker=".", label=method)
+        axis.set_yscale("log")
+        axis.set_title(row["pair"], fontsize=9)
+        axis.set_xticks([0, 12], ["coarsest", "finest"])
+        axis.axhline(1.0, color="black", linewidth=0.5)
+    for axis in list(axes.flat)[len(rows) :]:
+        axis.axis("off")
+    axes[0, 0].set_ylabel("corner error, px")
+    axes[0, 0].legend(fontsize=7)
+    figure.tight_layout()
+    temporary = path.with_name(path.name + ".tmp.png")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    figure.savefig(temporary, dpi=100)
+    plt.close(figure)
+    temporary.replace(path)
+
+
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--long-side", type=int, default=320)
     parser.add_argument("--fraction", type=float, default=0.04, help="corner perturbation, fraction of the width")
     parser.add_argument("--iterations", type=int, default=50)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--figure", type=Path, help="error after each level, per pair (PNG)")
     parser.add_argument("--json", type=Path)
     parser.add_argument("--markdown", type=Path)
     return parser.parse_args(argv)
@@ -95,6 +166,11 @@ def main(argv: list[str] | None = None) -> int:
                 key = f"{name} {'pre-warp' if prewarp is None else 'as before'}"
                 row[key] = float(corner_error(result.matrix, truth[None], height, width))
                 row[f"{key} s"] = seconds
+                if args.figure is not None:
+                    per_level = row.setdefault("per_level", {})
+                    per_level[key] = errors_per_level(
+                        pyramid, template, reference, init, truth, args.iterations, prewarp is None
+                    )
         gray = min(row["gray as before"], row["gray pre-warp"])
         row["target"] = max(1.0, 1.5 * gray) if gray < 2.0 else float("nan")
         rows.append(row)
@@ -121,6 +197,8 @@ def main(argv: list[str] | None = None) -> int:
         ],
     )
     write_outputs({"environment": environment(), "rows": rows}, report, args.json, args.markdown)
+    if args.figure is not None:
+        plot(rows, args.figure)
     return 0
 
 
