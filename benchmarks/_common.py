@@ -12,6 +12,7 @@ import math
 import os
 import platform
 import statistics
+import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -37,6 +38,7 @@ __all__ = [
     "load_oxford_pair",
     "load_resized",
     "parse_sizes",
+    "shared_data_absent",
     "synchronize",
     "time_call",
     "write_outputs",
@@ -46,6 +48,14 @@ __all__ = [
 DATA_ROOT = Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
 #: The sample images bundled with the repository.
 BUNDLED = Path(__file__).resolve().parents[1] / "data"
+
+
+def shared_data_absent() -> bool:
+    """Whether the shared data folder is absent; if so, says on standard error that the benchmark is skipped."""
+    if DATA_ROOT.is_dir():
+        return False
+    print(f"skipped: the shared data folder {DATA_ROOT.resolve()} is absent", file=sys.stderr)
+    return True
 
 
 # -- the basin studies (bench_basins: the library; bench_basin_ecc: OpenCV ECC on the same grids) -------------------

@@ -33,7 +33,7 @@ import time
 from pathlib import Path
 
 import torch
-from _common import BASIN, BUNDLED, DATA_ROOT, Report, environment, load_resized, write_outputs
+from _common import BASIN, BUNDLED, DATA_ROOT, Report, environment, load_resized, shared_data_absent, write_outputs
 from tqdm import tqdm
 
 from kornia_lk.evaluation import convergence_basin, grid_values
@@ -201,8 +201,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
-    if not DATA_ROOT.is_dir():
-        print(f"skipped: the shared data folder {DATA_ROOT} is absent", file=sys.stderr)
+    if shared_data_absent():
         return 0
     torch.set_grad_enabled(False)
     meta = read_metadata(args.checkpoint) if args.checkpoint else {}

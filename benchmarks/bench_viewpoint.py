@@ -23,7 +23,7 @@ from pathlib import Path
 
 import kornia
 import torch
-from _common import DATA_ROOT, Report, environment, load_resized, write_outputs
+from _common import DATA_ROOT, Report, environment, load_resized, shared_data_absent, write_outputs
 from tqdm import tqdm
 
 from kornia_lk import LucasKanade
@@ -146,8 +146,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
-    if not DATA_ROOT.is_dir():
-        print(f"skipped: the shared data folder {DATA_ROOT} is absent", file=sys.stderr)
+    if shared_data_absent():
         return 0
     torch.set_grad_enabled(False)
     pyramids = {"gray": make_pyramid("gray"), "vgg16": VGG16Pyramid().eval()}
