@@ -45,6 +45,7 @@ from kornia_lk.geometry import apply_matrix, corner_error, image_corners, input_
 from kornia_lk.io import load_image, load_matrix
 from kornia_lk.pyramids import (
     PRECISIONS,
+    VGG16_LEVEL_NAMES,
     DenseSIFTPyramid,
     ImagePyramid,
     VGG16Pyramid,
@@ -119,6 +120,12 @@ def webcam_methods(iterations: int) -> dict[str, Method]:
             "vggallstd",
             "VGG-16 hed all 13, std",
             lambda precision: VGG16Pyramid(normalize="std", precision=precision),
+            iterations,
+        ),
+        Method(
+            "vgg12",
+            "VGG-16 hed all but relu1_1, raw",
+            lambda precision: VGG16Pyramid(levels=VGG16_LEVEL_NAMES[1:], normalize=None, precision=precision),
             iterations,
         ),
     ]
