@@ -45,6 +45,7 @@ nav:
       - kornia_lk.prewarp: api/prewarp.md
       - kornia_lk.checks: api/checks.md
       - kornia_lk.result: api/result.md
+      - kornia_lk.visualize: api/visualize.md
       - kornia_lk.warps: api/warps.md
       - kornia_lk.pyramids: api/pyramids.md
       - kornia_lk.weights: api/weights.md

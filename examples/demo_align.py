@@ -44,6 +44,7 @@ import kornia_lk
 from kornia_lk.geometry import apply_matrix, corner_error, image_corners
 from kornia_lk.io import load_image, load_matrix, write_atomic
 from kornia_lk.pyramids import DenseSIFTPyramid, ImagePyramid, PyramidLevel, ResizedPyramid, VGG16Pyramid
+from kornia_lk.visualize import checkerboard, warp_to_template
 from kornia_lk.warps import Rotation, intrinsics_from_fov
 
 matplotlib.use("Agg")
@@ -55,13 +56,11 @@ __all__ = [
     "WEBCAM",
     "Pair",
     "WebcamPair",
-    "checkerboard",
     "main",
     "perturbed",
     "perturbed_rotation",
     "run_demo",
     "run_levels",
-    "warp_back",
 ]
 
 DATA = Path(__file__).resolve().parents[1] / "data"
@@ -193,35 +192,6 @@ def run_levels(
     }
 
 
-def warp_back(reference: Tensor, matrix: Tensor) -> Tensor:
-    """The reference resampled in the template frame: ``out(x) = reference(M x)``.
-
-    Shape:
-        - reference: ``(1, C, H, W)``.
-        - matrix: ``(1, 3, 3)`` template -> reference pixel matrix.
-        - Output: ``(1, C, H, W)``, zero where ``M x`` falls outside the reference.
-
-    Args:
-        reference: the reference image.
-        matrix: the template -> reference pixel matrix.
-
-    Returns:
-        The warped reference.
-    """
-    # warp_perspective maps source pixel y to destination pixel N y; N = M^-1 gives out(x) = reference(M x).
-    inverse = torch.linalg.inv(matrix.to(reference))
-    return kornia.geometry.warp_perspective(reference, inverse, tuple(reference.shape[-2:]), align_corners=True)
-
-
-def checkerboard(first: Tensor, second: Tensor, tile: int = 32) -> Tensor:
-    """Alternating square tiles of two ``(1, C, H, W)`` images (``first`` in the top-left tile)."""
-    height, width = first.shape[-2:]
-    rows = torch.arange(height, device=first.device)[:, None] // tile
-    cols = torch.arange(width, device=first.device)[None, :] // tile
-    mask = ((rows + cols) % 2 == 0).to(first.dtype)
-    return first * mask + second * (1 - mask)
-
-
 def _to_numpy(image: Tensor):
     return image[0].permute(1, 2, 0).clamp(0, 1).cpu().numpy()
 
@@ -262,7 +232,7 @@ def _figure(records: list[dict[str, Any]], path: Path) -> None:
             note = "" if result["converged"] else ", not conv."
             panels.append((method, result["matrix"], _format_error(result["final_error"], unit) + note))
         for axis, (label, matrix, text) in zip(row[2:], panels, strict=False):
-            axis.imshow(_to_numpy(checkerboard(template, warp_back(reference, matrix))))
+            axis.imshow(_to_numpy(checkerboard(template, warp_to_template(reference, matrix))))
             axis.set_title(f"{label}: {text}", fontsize=9)
         for axis in row[2 + len(panels) : -1]:
             axis.axis("off")

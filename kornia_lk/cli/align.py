@@ -17,6 +17,7 @@ from kornia_lk.cli.common import (
     add_intrinsics_options,
     check_device,
     check_distinct,
+    check_image_output,
     check_writable,
     device_option,
     finite_or_none,
@@ -40,9 +41,11 @@ from kornia_lk.cli.features import (
     make_pyramid,
     read_channels,
 )
+from kornia_lk.io import save_image
 from kornia_lk.result import AlignmentResult
 from kornia_lk.robust import ROBUST_NAMES
 from kornia_lk.solver import Status
+from kornia_lk.visualize import checkerboard, warp_to_template
 from kornia_lk.warps import WARP_NAMES, Rotation
 
 __all__ = ["add_parser", "run"]
@@ -95,6 +98,14 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         "--json",
         metavar="FILE",
         help="also write the result as JSON to FILE ('-': to standard output, the summary then going to stderr)",
+    )
+    parser.add_argument(
+        "--warped", metavar="FILE", help="also write the reference warped into the template's frame (an image file)"
+    )
+    parser.add_argument(
+        "--overlay",
+        metavar="FILE",
+        help="also write a checkerboard of the template and the warped reference (an image file)",
     )
     parser.add_argument("--device", type=device_option, default="cpu", help="'cpu', 'cuda' or 'cuda:N'")
     parser.set_defaults(handler=run)
@@ -193,8 +204,12 @@ def run(args: argparse.Namespace) -> int:
     """
     inputs = [("TEMPLATE", args.template), ("REFERENCE", args.reference), ("--init", args.init)]
     inputs += [("--K", args.intrinsics), ("--weights", weights_file(args.weights)), ("--channels", args.channels)]
-    check_distinct(inputs, [("--json", args.json)])
+    outputs = [("--json", args.json), ("--warped", args.warped), ("--overlay", args.overlay)]
+    check_distinct(inputs, outputs)
     check_writable(args.json, "--json")
+    for name, path in outputs[1:]:
+        if path is not None:
+            check_image_output(path, name)
     device = check_device(args.device)
     selection = read_channels(args.channels)
     template = read_image(args.template, "TEMPLATE")
@@ -241,4 +256,10 @@ def run(args: argparse.Namespace) -> int:
         report["channels"] = channels_record(args.channels, selection)
     print(_summary(args, report, height, width), file=summary_stream(args.json))
     write_json(args.json, report, "--json")
+    if args.warped or args.overlay:
+        warped = warp_to_template(reference, result.matrix, (height, width))
+        if args.warped:
+            save_image(args.warped, warped[:1].cpu())
+        if args.overlay:
+            save_image(args.overlay, checkerboard(template[:1], warped[:1], tile=max(8, min(height, width) // 8)).cpu())
     return 0
