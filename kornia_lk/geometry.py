@@ -21,7 +21,9 @@ __all__ = [
     "corner_error",
     "image_corners",
     "input_from_level",
+    "normalized_matrix",
     "pixel_from_normalized",
+    "pixel_matrix",
 ]
 
 
@@ -101,3 +103,40 @@ def pixel_from_normalized(height: int, width: int, like: Tensor) -> Tensor:
     hx = max(width - 1, 1) / 2.0
     hy = max(height - 1, 1) / 2.0
     return torch.tensor([[hx, 0.0, hx], [0.0, hy, hy], [0.0, 0.0, 1.0]], device=like.device, dtype=like.dtype)
+
+
+def normalized_matrix(matrix: Tensor, template_size: tuple[int, int], reference_size: tuple[int, int]) -> Tensor:
+    """A pixel matrix in kornia's normalised convention: ``[-1, 1]`` coordinates with ``align_corners=True`` (pixel
+    centre ``0`` is ``-1``, ``side - 1`` is ``+1``), as :func:`kornia.geometry.conversions.normalize_homography`
+    and ``homography_warp(..., align_corners=True)`` use them; :func:`pixel_matrix` is the inverse.
+
+    Args:
+        matrix: ``(B, 3, 3)`` or ``(3, 3)`` template -> reference pixel matrix (kornia's ``dst_pix_trans_src_pix``
+            with the template as source).
+        template_size: ``(H, W)`` of the template.
+        reference_size: ``(H, W)`` of the reference.
+
+    Returns:
+        The normalised matrix, same shape, dtype and device.
+
+    Example:
+        >>> shift = torch.tensor([[1.0, 0.0, 2.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
+        >>> normalized_matrix(shift, (5, 5), (5, 5))[0, 2]  # 2 pixels of 4 half-widths: 1.0
+        tensor(1.)
+    """
+    template = pixel_from_normalized(*template_size, matrix)
+    reference = pixel_from_normalized(*reference_size, matrix)
+    return torch.linalg.inv(reference) @ matrix @ template
+
+
+def pixel_matrix(normalized: Tensor, template_size: tuple[int, int], reference_size: tuple[int, int]) -> Tensor:
+    """The pixel matrix (template -> reference pixels, pixel centres at integers) of a matrix in kornia's
+    normalised ``align_corners=True`` convention: the inverse of :func:`normalized_matrix`.
+
+    Shape:
+        - normalized: ``(B, 3, 3)`` or ``(3, 3)``.
+        - Output: the same shape.
+    """
+    template = pixel_from_normalized(*template_size, normalized)
+    reference = pixel_from_normalized(*reference_size, normalized)
+    return reference @ normalized @ torch.linalg.inv(template)

@@ -10,7 +10,9 @@ import torch
 from helpers import bundled_image, render
 
 from kornia_lk.cli import main
+from kornia_lk.geometry import normalized_matrix, pixel_matrix
 from kornia_lk.io import load_image
+from kornia_lk.prewarp import resample_reference
 from kornia_lk.visualize import blend, checkerboard, difference, warp_to_template
 
 DATA = Path(__file__).resolve().parents[1] / "data"
@@ -75,3 +77,29 @@ def test_align_refuses_a_bad_image_output(tmp_path: Path, capsys) -> None:
     argv = ["align", str(DATA / "graf1.jpg"), str(DATA / "graf2.jpg"), "--overlay", str(tmp_path / "x.unknown")]
     assert main(argv) == 2
     assert "--overlay" in capsys.readouterr().err
+
+
+class TestNormalizedMatrices:
+    MATRIX = torch.tensor([[[0.9, 0.1, 3.0], [-0.05, 1.1, -2.0], [1e-4, 2e-4, 1.0]]], dtype=torch.float64)
+
+    def test_equals_kornia_normalize_homography_and_round_trips(self) -> None:
+        import kornia
+
+        normalized = normalized_matrix(self.MATRIX, (30, 40), (50, 60))
+        expected = kornia.geometry.conversions.normalize_homography(self.MATRIX, (30, 40), (50, 60))
+        torch.testing.assert_close(normalized, expected)
+        torch.testing.assert_close(pixel_matrix(normalized, (30, 40), (50, 60)), self.MATRIX)
+
+    def test_kornia_homography_warp_with_it_equals_the_pixel_warp(self) -> None:
+        from kornia.geometry.transform import homography_warp
+
+        reference = bundled_image("graf1.jpg").double()
+        size = (200, 240)
+        normalized = normalized_matrix(self.MATRIX, size, tuple(reference.shape[-2:]))
+        # homography_warp samples src at H_normalised x for the destination's normalised points: our M, normalised.
+        through_kornia = homography_warp(reference, normalized, size, align_corners=True)
+        ours = warp_to_template(reference, self.MATRIX, size)
+        _, inside = resample_reference(reference, self.MATRIX, size)  # away from the reference's edge
+        inside = inside.expand_as(ours)
+        assert inside.float().mean() > 0.8
+        torch.testing.assert_close(through_kornia[inside], ours[inside], atol=1e-6, rtol=0)
