@@ -5,10 +5,11 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-import torch
 from torch import nn
 
+from kornia_lk.checkpoint_weights import METADATA_KEY
 from kornia_lk.pyramids import VGG16_LEVEL_NAMES, VGG16Pyramid
+from kornia_lk.weights import read_checkpoint
 
 __all__ = ["CHECKPOINT_FORMAT", "checkpoint_metadata", "load_pyramid", "read_metadata"]
 
@@ -40,16 +41,13 @@ def read_metadata(path: str | Path) -> dict[str, Any]:
     """The ``"kornia_lk"`` entry of a checkpoint file (``{}`` when it has none).
 
     Raises:
-        ValueError: the file is missing or is not a readable checkpoint.
+        ValueError: the file is missing or is not a readable checkpoint (:func:`~kornia_lk.weights.read_checkpoint`).
     """
-    path = Path(path)
-    if not path.is_file():
-        raise ValueError(f"checkpoint {str(path)!r} not found")
-    try:
-        checkpoint = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as error:
-        raise ValueError(f"checkpoint {str(path)!r} is not a readable PyTorch checkpoint: {error}") from None
-    meta = checkpoint.get("kornia_lk", {}) if isinstance(checkpoint, dict) else {}
+    return _metadata(read_checkpoint(path))
+
+
+def _metadata(checkpoint: dict[str, Any]) -> dict[str, Any]:
+    meta = checkpoint.get(METADATA_KEY, {})
     return dict(meta) if isinstance(meta, dict) else {}
 
 
@@ -65,13 +63,13 @@ def load_pyramid(path: str | Path, pyramid: nn.Module | None = None, **kwargs: A
         ValueError: the file is not a checkpoint of :class:`~kornia_lk.training.AlignmentModule`, or holds another
             pyramid than the one passed.
     """
-    meta = read_metadata(path)
+    checkpoint = read_checkpoint(path)
+    meta = _metadata(checkpoint)
     if pyramid is None:
         if meta.get("pyramid") != "vgg16":
             kind = meta.get("pyramid", "no kornia_lk entry")
             raise ValueError(f"checkpoint {str(path)!r} holds a {kind} pyramid: pass the module as pyramid=")
         return VGG16Pyramid(weights=str(path), **kwargs).eval()
-    checkpoint = torch.load(path, map_location="cpu", weights_only=True)
     state = {
         key[len("pyramid.") :]: value for key, value in checkpoint["state_dict"].items() if key.startswith("pyramid.")
     }

@@ -9,6 +9,7 @@ import lightning as L
 import torch
 from torch import Tensor, nn
 
+from kornia_lk.checkpoint_weights import METADATA_KEY
 from kornia_lk.lk import LucasKanade
 from kornia_lk.pyramids import VGG16_LEVEL_NAMES, PyramidLevel, VGG16Pyramid, level_names, pyramid_levels
 from kornia_lk.training.checkpoints import checkpoint_metadata
@@ -144,15 +145,17 @@ class AlignmentModule(L.LightningModule):
         per_level = hp.iterations if isinstance(hp.iterations, Sequence) else [hp.iterations] * num_levels
         if len(per_level) != num_levels:
             raise ValueError(f"iterations has {len(per_level)} entries but the pyramid has {num_levels} levels")
-        layers = []
-        for level in range(num_levels):
-            schedule = [count if index == level else 0 for index, count in enumerate(per_level)]
-            layers.append(
-                LucasKanade(
-                    hp.warp, pyramid=None, iterations=schedule, robust=hp.robust, detach=False, K=_intrinsics(hp, K)
-                )
-            )
-        return layers
+        return [
+            self._layer([count if index == level else 0 for index, count in enumerate(per_level)], K)
+            for level in range(num_levels)
+        ]
+
+    def _layer(self, iterations: int | list[int], K: Tensor) -> LucasKanade:
+        """An LK layer of this module's warp and robust cost over precomputed levels, building a graph."""
+        hp = self.hparams
+        return LucasKanade(
+            hp.warp, pyramid=None, iterations=iterations, robust=hp.robust, detach=False, K=_intrinsics(hp, K)
+        )
 
     def align_per_level(
         self, template_levels: Sequence[PyramidLevel], reference_levels: Sequence[PyramidLevel], K: Tensor
@@ -190,7 +193,7 @@ class AlignmentModule(L.LightningModule):
     ) -> Tensor:
         """Mean over levels and samples of ``c_true / (c_true + c_start)``: the cost at the truth relative to the
         cost at the identity start (scale-free: it cannot be lowered by shrinking the features)."""
-        layer = self._layers(len(template_levels), K)[0]
+        layer = self._layer(0, K)  # cost_at evaluates every level, iterating on none
         start = torch.eye(3, device=truth.device, dtype=truth.dtype).expand_as(truth)
         at_truth = layer.cost_at(template_levels, reference_levels, truth).cost
         at_start = layer.cost_at(template_levels, reference_levels, start).cost
@@ -247,7 +250,7 @@ class AlignmentModule(L.LightningModule):
         return torch.optim.AdamW(parameters, lr=self.hparams.lr, weight_decay=self.hparams.weight_decay)
 
     def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
-        checkpoint["kornia_lk"] = checkpoint_metadata(self.pyramid, self.hparams)
+        checkpoint[METADATA_KEY] = checkpoint_metadata(self.pyramid, self.hparams)
 
 
 def _intrinsics(hparams: Any, K: Tensor) -> Tensor | None:
