@@ -8,10 +8,11 @@ Webcam pair (courbevoie, a static camera by overcast day and by night under stre
 identity rotation; the rotation warp ``x' ~ K R K^-1 x`` (``K`` from a 60 degree horizontal field of view) starts
 from a seeded rotation of ``--rotation-perturbation`` radians about an axis in the pan/tilt plane and is aligned on
 each of ``--rotation-pyramids``. Intensity pyramids are pulled away by the lighting change; VGG-16 features
-(``hed`` weights, raw activations, all 13 convolution outputs as levels, at most 30 iterations each) are not.
+(``hed`` weights, all 13 convolution outputs as levels, at most 30 iterations each; the homographies skip the finest,
+``relu1_1``, as the layer's default schedule does) are not.
 
-The coarse-to-fine schedule is run one level at a time (:meth:`kornia_lk.LucasKanade.align_levels` on each level of
-the precomputed pyramids, carrying the warp from the level before), which gives the same result as one call and the
+The coarse-to-fine schedule is run one level at a time (:func:`kornia_lk.stepwise.align_each_level` over the
+precomputed pyramids, carrying the warp from the level before), which gives the same result as one call and the
 error after every level. Writes ``report.json`` (errors against the ground truth, after each level too,
 convergence, iterations and status per level, times) and ``demo.png`` (the images, the reference warped back into
 the template frame as a checkerboard with the template, before and after the alignment, and the error after each
@@ -44,6 +45,7 @@ import kornia_lk
 from kornia_lk.geometry import apply_matrix, corner_error, image_corners
 from kornia_lk.io import load_image, load_matrix, write_atomic
 from kornia_lk.pyramids import DenseSIFTPyramid, ImagePyramid, PyramidLevel, ResizedPyramid, VGG16Pyramid
+from kornia_lk.stepwise import align_each_level
 from kornia_lk.visualize import checkerboard, warp_to_template
 from kornia_lk.warps import Rotation, intrinsics_from_fov
 
@@ -111,7 +113,7 @@ PYRAMIDS: dict[str, Callable[..., Any]] = {
     ),
 }
 
-#: Maximum iterations per level (every level) of each pyramid; others use :class:`kornia_lk.LucasKanade`'s 50.
+#: Most iterations on any level of each pyramid (a cap on the layer's default schedule of 50 per level).
 ITERATIONS = {"vgg16": 30, "sift": 30}
 
 
@@ -159,35 +161,29 @@ def run_levels(
     init: Tensor,
     error: Callable[[Tensor], float],
 ) -> dict[str, Any]:
-    """The coarse-to-fine schedule run one level at a time, coarsest first, carrying the warp across levels.
-
-    Each step is :meth:`kornia_lk.LucasKanade.align_levels` on one level (so the warp a level hands on is the
-    one a single call over all levels would hand on). ``error`` scores the result of each level.
+    """The coarse-to-fine schedule run one level at a time, coarsest first, carrying the warp across levels
+    (:func:`kornia_lk.stepwise.align_each_level`: the warp after the finest level is the one a single call over all
+    levels returns). ``error`` scores the result after each level.
 
     Returns:
-        ``result`` (the last level's :class:`~kornia_lk.AlignmentResult`), ``levels`` (names, coarse to fine),
-        ``iterations`` and ``status`` (finest first, as in the result of one call), ``error_per_level`` (coarse
-        to fine) and ``seconds`` (alignment only).
+        ``result`` (the last level's :class:`~kornia_lk.AlignmentResult`), ``levels`` (names of the levels that
+        ran, coarse to fine) and their ``error_per_level``, ``iterations`` and ``status`` (every level, finest first,
+        as in the result of one call; ``SKIPPED`` where the schedule runs none) and ``seconds`` (alignment only).
     """
-    params, names, errors = init, [], []
     count = len(template_levels)
     iterations, status = [0] * count, ["SKIPPED"] * count
-    seconds, result = 0.0, None
-    for index in reversed(range(count)):
-        start = time.perf_counter()
-        result = lk.align_levels([template_levels[index]], [reference_levels[index]], params)
-        seconds += time.perf_counter() - start
-        params = result.params
-        iterations[index] = int(result.iterations[0, 0])
+    start = time.perf_counter()
+    steps = align_each_level(lk, template_levels, reference_levels, init)
+    seconds = time.perf_counter() - start
+    for index, result in steps:
+        iterations[index] = int(result.iterations[0, index])
         status[index] = kornia_lk.Status(int(result.final_status[0])).name
-        names.append(template_levels[index].name or f"level{index}")
-        errors.append(error(result))
     return {
-        "result": result,
-        "levels": names,
+        "result": steps[-1][1],
+        "levels": [template_levels[index].name or f"level{index}" for index, _ in steps],
         "iterations": iterations,
         "status": status,
-        "error_per_level": errors,
+        "error_per_level": [error(result) for _, result in steps],
         "seconds": seconds,
     }
 
@@ -374,8 +370,7 @@ def run_demo(
     jobs = [(record, name) for record in records for name in methods[record["pair"].name]]
     for record, name in tqdm(jobs, desc="aligning", unit="run"):
         template, reference = record["template"].to(device), record["reference"].to(device)
-        iterations = ITERATIONS.get(name, 50)
-        lk = kornia_lk.LucasKanade(record["model"](), pyramid=None, iterations=iterations, detach=True)
+        lk = kornia_lk.LucasKanade(record["model"](), pyramid=None, detach=True)
         init = record["init_params"].to(device=device, dtype=template.dtype)
         with torch.no_grad():
             _synchronize(device)
@@ -384,6 +379,8 @@ def run_demo(
             reference_levels = _levels(modules[name], reference, max_size)
             _synchronize(device)
             feature_seconds = time.perf_counter() - start
+            # The layer's default schedule (homographies skip VGG-16's relu1_1), capped per pyramid.
+            lk.iterations = tuple(min(n, ITERATIONS.get(name, n)) for n in lk.schedule(template_levels))
             run = run_levels(lk, template_levels, reference_levels, init, record["error"])
         result = run["result"]
         record["results"][name] = {
@@ -391,7 +388,7 @@ def run_demo(
             "final_error": run["error_per_level"][-1],
             "error_unit": record["unit"],
             "converged": bool(result.converged[0]),
-            "max_iterations_per_level": iterations,
+            "max_iterations_per_level": list(lk.iterations),
             "levels": run["levels"],
             "error_per_level": run["error_per_level"],
             "iterations": run["iterations"],

@@ -59,8 +59,10 @@ def test_demo_reduced_run(demo, tmp_path, capsys):
         assert entry["error_unit"] == expected_unit
         for result in entry["pyramids"].values():
             assert RESULT_KEYS <= set(result)
-            assert len(result["levels"]) == len(result["error_per_level"]) == len(result["iterations"])
-            assert len(result["status"]) == len(result["iterations"])
+            assert len(result["levels"]) == len(result["error_per_level"])  # the levels that ran
+            assert len(result["status"]) == len(result["iterations"]) >= len(result["levels"])  # every level
+            ran = [n for n in result["iterations"] if n > 0]
+            assert len(ran) <= len(result["levels"])
             assert result["final_error"] == result["error_per_level"][-1]
             assert result["seconds"] >= 0
             assert len(result["matrix"]) == 3

@@ -12,6 +12,7 @@ from torch import Tensor, nn
 from kornia_lk.checkpoint_weights import METADATA_KEY
 from kornia_lk.lk import LucasKanade
 from kornia_lk.pyramids import VGG16_LEVEL_NAMES, PyramidLevel, VGG16Pyramid, level_names, pyramid_levels
+from kornia_lk.stepwise import align_each_level
 from kornia_lk.training.checkpoints import checkpoint_metadata
 from kornia_lk.training.loss import AlignmentLoss, warp_errors
 from kornia_lk.training.trainable import freeze_parameters, set_batchnorm_mode
@@ -50,7 +51,7 @@ class AlignmentModule(L.LightningModule):
             ``"train"`` updates them from each batch (template and reference together).
         warp: ``"translation"``, ``"affine"``, ``"homography"`` (errors in mean corner pixels) or ``"rotation"``
             (``K R K^-1`` with each sample's ``K``; errors in radians).
-        iterations: LK iterations per level (one int, or one per level, finest first).
+        iterations: LK iterations per level (one int, one per level finest first, or a mapping by level name).
         clamp: saturation of the robust error; ``None``: 10 px or 0.05 rad.
         gate: a finer level's term counts only where the coarser level ended within this; ``None``: 4 px or
             0.03 rad.
@@ -80,7 +81,7 @@ class AlignmentModule(L.LightningModule):
         freeze: list[str] | None = None,
         batchnorm: str = "frozen",
         warp: str = "homography",
-        iterations: int | list[int] = 5,
+        iterations: int | list[int] | dict[str, int] = 5,
         clamp: float | None = None,
         gate: float | None = None,
         feature_weight: float = 0.0,
@@ -139,18 +140,7 @@ class AlignmentModule(L.LightningModule):
             [level.with_features(level.features[batch:]) for level in levels],
         )
 
-    def _layers(self, num_levels: int, K: Tensor) -> list[LucasKanade]:
-        """One LK layer per level (finest first) that iterates on that level alone."""
-        hp = self.hparams
-        per_level = hp.iterations if isinstance(hp.iterations, Sequence) else [hp.iterations] * num_levels
-        if len(per_level) != num_levels:
-            raise ValueError(f"iterations has {len(per_level)} entries but the pyramid has {num_levels} levels")
-        return [
-            self._layer([count if index == level else 0 for index, count in enumerate(per_level)], K)
-            for level in range(num_levels)
-        ]
-
-    def _layer(self, iterations: int | list[int], K: Tensor) -> LucasKanade:
+    def _layer(self, iterations: int | list[int] | dict[str, int], K: Tensor) -> LucasKanade:
         """An LK layer of this module's warp and robust cost over precomputed levels, building a graph."""
         hp = self.hparams
         return LucasKanade(
@@ -166,13 +156,15 @@ class AlignmentModule(L.LightningModule):
             ``(L, B, 3, 3)`` pixel matrices (template -> reference), finest level first; entry ``l`` is the warp
             after levels ``L - 1 ... l`` have run.
         """
-        params = None
-        estimates: list[Tensor] = [torch.empty(0)] * len(template_levels)
-        for level, layer in reversed(list(enumerate(self._layers(len(template_levels), K)))):
-            result = layer.align_levels(template_levels, reference_levels, params)
-            params = result.params
-            estimates[level] = result.matrix
-        return torch.stack(estimates)
+        layer = self._layer(self.hparams.iterations, K)
+        after = dict(align_each_level(layer, template_levels, reference_levels))
+        features = reference_levels[0].features
+        matrix = torch.eye(3, dtype=features.dtype, device=features.device).expand(features.shape[0], 3, 3)
+        estimates = []
+        for level in reversed(range(len(template_levels))):
+            matrix = after[level].matrix if level in after else matrix  # a skipped level hands on what it got
+            estimates.append(matrix)
+        return torch.stack(estimates[::-1])
 
     def step(self, batch: dict[str, Any]) -> tuple[Any, Tensor]:
         """The loss terms and the ``(L, B)`` per-level errors of one batch."""
