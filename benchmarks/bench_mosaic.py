@@ -69,6 +69,7 @@ from torch import Tensor, nn
 from tqdm import tqdm
 
 import kornia_lk
+from kornia_lk.evaluation.plots import wrap_title
 from kornia_lk.io import load_image
 from kornia_lk.mosaic import (
     CNN_BORDER_CROP,
@@ -374,7 +375,9 @@ def save_plot(runs: list[Track], path: Path, title: str) -> None:
     import matplotlib.pyplot as plt
 
     lightings = list(dict.fromkeys(run.lighting for run in runs))
-    figure, axes = plt.subplots(1, len(lightings), figsize=(4.2 * len(lightings), 3.0), squeeze=False, sharey=True)
+    figure, axes = plt.subplots(
+        1, len(lightings), figsize=(4.2 * len(lightings), 3.0), squeeze=False, sharey=True, layout="constrained"
+    )
     colours = {"rgb": "tab:red", "vgg16": "tab:blue"}
     for axis, lighting in zip(axes[0], lightings, strict=True):
         for run in (r for r in runs if r.lighting == lighting):
@@ -395,8 +398,8 @@ def save_plot(runs: list[Track], path: Path, title: str) -> None:
         axis.grid(True, which="major", alpha=0.3)
         axis.legend(fontsize=7)
     axes[0][0].set_ylabel("rotation error (degrees)", fontsize=8)
-    figure.suptitle(title + "  (o keyframe, x lost, dashed 0.5 degree; errors below 0.001 drawn at 0.001)", fontsize=8)
-    figure.tight_layout()
+    legend = "(o keyframe, x lost, dashed 0.5 degree; errors below 0.001 drawn at 0.001)"
+    figure.suptitle(wrap_title(f"{title}  {legend}", 0.95 * figure.get_figwidth(), 8), fontsize=8)
     figure.savefig(path, dpi=80)
     plt.close(figure)
 

@@ -100,6 +100,7 @@ from torch import Tensor
 from tqdm import tqdm
 
 from kornia_lk.evaluation import ConvergenceBasin, convergence_basin, grid_values, save_figure
+from kornia_lk.evaluation.plots import wrap_title
 from kornia_lk.io import write_atomic
 from kornia_lk.lk import LucasKanade
 from kornia_lk.mosaic import TRACKER_VGG16_LEVELS
@@ -652,7 +653,9 @@ def plot_study(document: dict[str, Any], path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    figure, axes = plt.subplots(1, len(PANELS), figsize=(3.0 * len(PANELS), 3.0), sharey=True, squeeze=False)
+    figure, axes = plt.subplots(
+        1, len(PANELS), figsize=(3.0 * len(PANELS), 3.0), sharey=True, squeeze=False, layout="constrained"
+    )
     for axis, panel in zip(axes[0], PANELS, strict=True):
         points = panel_points(document, panel)
         x = [p.percent for p in points]
@@ -669,8 +672,8 @@ def plot_study(document: dict[str, Any], path: Path) -> None:
         axis.grid(True, alpha=0.3)
     axes[0][0].set_ylabel("mean basin area (fraction of starts)", fontsize=8)
     axes[0][0].legend(fontsize=7)
-    figure.suptitle(f"VGG-16 channel subsets, {len(document['pairs'])} held-out lighting pairs", fontsize=9)
-    figure.tight_layout()
+    title = f"VGG-16 channel subsets, {len(document['pairs'])} held-out lighting pairs"
+    figure.suptitle(wrap_title(title, 0.95 * figure.get_figwidth(), 9), fontsize=9)
     save_figure(figure, path, dpi=100)
     plt.close(figure)
     print(f"wrote {path}")

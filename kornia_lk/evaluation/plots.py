@@ -1,11 +1,17 @@
 """Matplotlib figures of cost landscapes, convergence basins and basin studies (matplotlib is imported only when
-a figure is drawn)."""
+a figure is drawn).
+
+Titles that carry file names are fitted to the width they are drawn in (:func:`wrap_title`: wrapped, and long
+names shortened in the middle), and the study figure is laid out by matplotlib's constrained layout, so a title
+never runs off the figure or over a neighbouring panel.
+"""
 
 from __future__ import annotations
 
 import io
 import math
 import os
+import re
 import sys
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -16,7 +22,7 @@ from kornia_lk.evaluation.landscape import CostLandscape
 from kornia_lk.evaluation.report import level_group, study_methods
 from kornia_lk.io import write_atomic
 
-__all__ = ["METHOD_COLOURS", "plot_basin", "plot_basin_study", "plot_landscape", "save_figure"]
+__all__ = ["METHOD_COLOURS", "plot_basin", "plot_basin_study", "plot_landscape", "save_figure", "wrap_title"]
 
 #: Bar colours per method: RGB red, SIFT green, CONV (VGG-16) blue, as in the paper.
 METHOD_COLOURS = {"rgb": "tab:red", "gray": "tab:orange", "sift": "tab:green", "vgg16": "tab:blue", "ecc": "tab:purple"}
@@ -33,6 +39,79 @@ def _pyplot() -> Any:
     import matplotlib.pyplot as plt
 
     return plt
+
+
+#: The mean width of a character of matplotlib's default font (DejaVu Sans) in ems, rounded up so that estimated
+#: lines come out short rather than long.
+_EM_PER_CHARACTER = 0.62
+
+
+def _shorten(text: str, limit: int) -> str:
+    """``text``, or its start and end around an ellipsis when it is longer than ``limit`` characters (file names of
+    one sequence often differ only at the end)."""
+    if len(text) <= limit:
+        return text
+    head = (limit - 1) // 2
+    return text[:head] + "\u2026" + text[len(text) - (limit - 1 - head) :]
+
+
+def _wrap(text: str, columns: int) -> list[str]:
+    """``text`` in lines of at most ``columns`` characters, broken after spaces and the separators of file names
+    (``/ _ -``, and ``.`` but not before a digit) where it can be, inside a name longer than a line where it must."""
+    lines, line = [], ""
+    for piece in re.split(r"(?<=[ /\\_-])|(?<=\.)(?!\d)", text):  # not inside a number such as 0.001
+        if len((line + piece).rstrip()) <= columns:
+            line += piece
+            continue
+        if line.strip():
+            lines.append(line.rstrip())
+        line = piece.lstrip()
+        while len(line.rstrip()) > columns:
+            lines.append(line[:columns])
+            line = line[columns:]
+    if line.strip():
+        lines.append(line.rstrip())
+    return lines
+
+
+def wrap_title(
+    parts: str | Sequence[str], width: float, fontsize: float, max_lines: int = 3, separator: str = " -> "
+) -> str:
+    """A title that fits ``width`` inches at ``fontsize`` points in at most ``max_lines`` lines.
+
+    The text is wrapped after spaces and the separators of file names (``/ _ - .``, not inside a number), a name
+    longer than a line broken inside; when it still needs more lines,
+    each part is shortened in the middle (``start…end``) until it fits, so that both names of a pair stay
+    readable.
+
+    Args:
+        parts: the title, or the names it joins with ``separator`` (each shortened on its own).
+        width: the width available, in inches (e.g. a panel's width).
+        fontsize: the title's font size in points.
+        max_lines: the most lines the title may take.
+        separator: what joins ``parts``.
+
+    Returns:
+        The title, its lines separated by newlines.
+
+    Example:
+        >>> print(wrap_title("frames from ../shared/data/webcam/courbevoie, 224x224", width=2.0, fontsize=8))
+        frames from ../shared/data/
+        webcam/courbevoie, 224x224
+        >>> print(wrap_title(["webcam_" + "x" * 60 + "_day", "webcam_night"], width=2.0, fontsize=8, max_lines=2))
+        webcam_xxxxxxxx…xxxxxxxxxxxx_
+        day -> webcam_night
+    """
+    if width <= 0 or fontsize <= 0 or max_lines < 1:
+        raise ValueError(f"width, fontsize and max_lines must be positive, got {width}, {fontsize}, {max_lines}")
+    names = [parts] if isinstance(parts, str) else [str(part) for part in parts]
+    columns = max(8, int(width * 72.0 / (fontsize * _EM_PER_CHARACTER)))
+    limit = max([len(name) for name in names] + [1])
+    while True:
+        lines = _wrap(separator.join(_shorten(name, limit) for name in names), columns)
+        if len(lines) <= max_lines or limit <= 5:
+            return "\n".join(lines[:max_lines])
+        limit = max(5, min(limit - 1, int(limit * 0.9)))
 
 
 def plot_landscape(landscape: CostLandscape, level: int = 0, ax: Any = None, kind: str = "heatmap") -> Any:
@@ -204,7 +283,10 @@ def plot_basin_study(
     templates, references = _frames(pairs)
     rows, cols = len(templates), len(references)
     width = _image_width(document.get("settings", {}).get("size"))
-    figure, axes = plt.subplots(rows, cols, figsize=(3.4 * cols, 2.3 * rows), squeeze=False, sharey=True)
+    panel = (3.4, 2.3)  # inches per pair
+    figure, axes = plt.subplots(
+        rows, cols, figsize=(panel[0] * cols, panel[1] * rows), squeeze=False, sharey=True, layout="constrained"
+    )
     for axis in axes.flat:
         axis.set_visible(False)
     for pair in pairs:
@@ -213,14 +295,13 @@ def plot_basin_study(
         axis.set_visible(True)
         _draw_pair(axis, document["pairs"][pair], methods, width)
         names = (labels.get(template, template), labels.get(reference, reference)) if labels else (template, reference)
-        axis.set_title(" -> ".join(names), fontsize=8)
+        axis.set_title(wrap_title(names, 0.85 * panel[0], 8), fontsize=8)
     for row in axes:
         row[0].set_ylabel("basin area", fontsize=8)
     handles = [plt.Rectangle((0, 0), 1, 1, color=METHOD_COLOURS.get(m, "tab:gray")) for m in methods]
-    figure.legend(handles, methods, loc="upper right", fontsize=8, ncol=len(methods))
+    figure.legend(handles, methods, loc="outside lower center", fontsize=8, ncol=len(methods))
     if title:
-        figure.suptitle(title, fontsize=10, x=0.02, ha="left")
-    figure.tight_layout(rect=(0, 0, 1, 0.95))
+        figure.suptitle(wrap_title(title, 0.95 * figure.get_figwidth(), 10), fontsize=10)
     if path is not None:
         save_figure(figure, path, dpi=110)
     return figure
