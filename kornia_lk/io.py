@@ -30,6 +30,7 @@ __all__ = [
     "ACCEPTED_IMAGES",
     "FLOAT_TOLERANCE",
     "check_writable",
+    "file_mode",
     "image_size",
     "load_image",
     "load_matrix",
@@ -234,18 +235,17 @@ def save_matrix(path: str | Path, matrix: Tensor) -> None:
     write_atomic(path, buffer.getvalue())
 
 
-def _umask() -> int:
-    """The process's umask, read without changing it where the system says it (Linux), else by setting it back."""
+def file_mode() -> int:
+    """The mode a plain ``open()`` gives a new file, ``0o666`` minus the umask: for files created another way
+    (``mkstemp`` makes them ``0o600``). The umask is read from ``/proc/self/status`` where the system has it, so that
+    no other thread ever sees it changed; elsewhere it is set and set back at once."""
     try:
         with open("/proc/self/status") as status:
-            for line in status:
-                if line.startswith("Umask:"):
-                    return int(line.split()[1], 8)
-    except (OSError, ValueError, IndexError):
-        pass
-    umask = os.umask(0o022)
-    os.umask(umask)
-    return umask
+            umask = next(int(line.split()[1], 8) for line in status if line.startswith("Umask:"))
+    except (OSError, ValueError, IndexError, StopIteration):
+        umask = os.umask(0o022)
+        os.umask(umask)
+    return 0o666 & ~umask
 
 
 def _target(path: str | Path) -> Path:
@@ -326,7 +326,7 @@ def write_atomic(path: str | Path, data: bytes | str) -> None:
             stream.write(data)
             stream.flush()
             os.fsync(stream.fileno())
-        os.chmod(temporary, 0o666 & ~_umask())
+        os.chmod(temporary, file_mode())
         os.replace(temporary, target)
     except BaseException:
         if temporary is not None:

@@ -45,11 +45,28 @@ def _plain_open_mode(folder: Path) -> int:
 
 
 @pytest.mark.parametrize("mask", [0o022, 0o002, 0o077, 0o027])
-def test_the_umask_is_read_without_changing_it(mask: int) -> None:
+def test_file_mode_reads_the_umask_without_changing_it(mask: int, tmp_path: Path) -> None:
     old = os.umask(mask)
     try:
-        assert kio._umask() == mask
-        assert kio._umask() == mask  # reading it left it as it was
+        assert kio.file_mode() == 0o666 & ~mask == _plain_open_mode(tmp_path)
+        assert os.umask(mask) == mask  # reading it left it as it was
+    finally:
+        os.umask(old)
+
+
+def test_file_mode_without_proc(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Where ``/proc/self/status`` cannot be read, the umask is set and set back."""
+    real_open = open
+
+    def no_proc(file, *args, **kwargs):
+        if str(file) == "/proc/self/status":
+            raise FileNotFoundError(file)
+        return real_open(file, *args, **kwargs)
+
+    monkeypatch.setattr("builtins.open", no_proc)
+    old = os.umask(0o037)
+    try:
+        assert kio.file_mode() == 0o640 and os.umask(0o037) == 0o037
     finally:
         os.umask(old)
 
@@ -77,12 +94,12 @@ def test_align_outputs(umask: int, tmp_path: Path) -> None:
 def test_basin_outputs(umask: int, tmp_path: Path) -> None:
     out = tmp_path / "basins"
     argv = ["basin", str(DAY), str(NIGHT), "--pyramids", "gray", "--max-size", "32x32", "--grid", "2"]
-    assert main(argv + ["--iterations", "2", "--pairs", "distinct", "--out", str(out)]) == 0
+    assert main([*argv, "--iterations", "2", "--pairs", "distinct", "--out", str(out)]) == 0
     assert _mode(out / "basins.json") == _mode(out / "basins.png") == _plain_open_mode(tmp_path) == 0o640
 
 
 def test_select_output(umask: int, tmp_path: Path) -> None:
     out = tmp_path / "selection.json"
     argv = ["select", str(DAY), str(NIGHT), "--pyramid", "gray", "--levels", "2", "--max-size", "32x32"]
-    assert main(argv + ["--out", str(out)]) == 0
+    assert main([*argv, "--out", str(out)]) == 0
     assert _mode(out) == _plain_open_mode(tmp_path) == 0o640
