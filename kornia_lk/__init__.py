@@ -6,6 +6,7 @@ from kornia_lk.lk import LucasKanade, align
 from kornia_lk.prepared import LevelCosts, PreparedTemplate
 from kornia_lk.pyramids import DenseSIFTPyramid, ImagePyramid, PyramidLevel, TorchvisionPyramid, VGG16Pyramid
 from kornia_lk.result import AlignmentResult
+from kornia_lk.roi import crop_region
 from kornia_lk.selection import ChannelSelection, SelectedPyramid, score_channels
 from kornia_lk.solver import SolverOptions, Status
 from kornia_lk.warps import Affine, Homography, Rotation, Translation, Warp
@@ -30,6 +31,7 @@ __all__ = [
     "VGG16Pyramid",
     "Warp",
     "align",
+    "crop_region",
     "score_channels",
 ]
 

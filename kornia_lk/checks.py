@@ -21,6 +21,7 @@ __all__ = [
     "check_images",
     "check_init_matrices",
     "check_level_pair",
+    "check_mask",
     "check_number",
     "check_pair",
     "check_unit_range",
@@ -108,16 +109,26 @@ def channel_subsets(channels: Sequence[Tensor | Sequence[int] | None] | None) ->
 def check_level_pair(
     template: PyramidLevel, reference: PyramidLevel, tpl: Tensor, ref: Tensor, level: int, batch: int
 ) -> None:
-    """The template and reference features ``tpl``, ``ref`` of one level agree in channels, size and geometry, and
-    their batches are 1 or ``batch``; errors name the level."""
+    """The template and reference features ``tpl``, ``ref`` of one level have the same channels and come from the
+    same layer of a pyramid, and their batches are 1 or ``batch``; errors name the level.
+
+    The two levels may have different sizes and offsets (images of different sizes, a region of the template):
+    each level's geometry places it in its own image. Their strides must agree within 25% per axis, the rounding
+    of odd image sides (a 97-pixel side halved to 48 has stride 2.02); a factor of 2 means levels of two different
+    layers were paired.
+    """
     name = template.name or f"level{level}"
-    if tpl.shape[1:] != ref.shape[1:]:
+    if tpl.shape[1] != ref.shape[1]:
         raise ValueError(
-            f"level {name}: template features {tuple(tpl.shape)} and reference features {tuple(ref.shape)} differ "
-            "in (C, H, W)"
+            f"level {name}: template features {tuple(tpl.shape)} and reference features {tuple(ref.shape)} must "
+            "have the same number of channels (B, C, H, W: C equal, H and W may differ)"
         )
-    if (template.stride, template.offset) != (reference.stride, reference.offset):
-        raise ValueError(f"level {name}: template and reference levels have different geometry")
+    if any(abs(math.log(t / r)) > math.log(1.25) for t, r in zip(template.stride, reference.stride, strict=True)):
+        raise ValueError(
+            f"level {name}: template stride {template.stride} and reference stride {reference.stride} differ: the "
+            "levels must come from the same layer of one pyramid (strides equal up to the rounding of odd image "
+            "sides, within 25%; offsets may differ)"
+        )
     if tpl.shape[0] not in (1, batch):
         raise ValueError(
             f"level {name}: the template batch ({tpl.shape[0]}) must be 1 or the number of alignments ({batch})"
@@ -156,18 +167,13 @@ def check_images(
 
 def check_pair(template: Tensor, reference: Tensor) -> None:
     """Boundary check of an image pair: both pass :func:`check_images` and :func:`check_unit_range`, with the same
-    ``(C, H, W)``, and a template batch of 1 or that of the reference."""
+    channels (their sizes may differ), and a template batch of 1 or that of the reference."""
     check_images(template, "template")
     check_images(reference, "reference")
     if template.dtype != reference.dtype or template.device != reference.device:
         raise ValueError(
             f"template and reference must have one dtype and device, got {template.dtype} on {template.device} and "
             f"{reference.dtype} on {reference.device}"
-        )
-    if template.shape[-2:] != reference.shape[-2:]:
-        raise ValueError(
-            f"template and reference must have the same height and width, got {tuple(template.shape[-2:])} and "
-            f"{tuple(reference.shape[-2:])}"
         )
     if template.shape[1] != reference.shape[1]:
         raise ValueError(
@@ -180,6 +186,49 @@ def check_pair(template: Tensor, reference: Tensor) -> None:
         )
     check_unit_range(template, "template")
     check_unit_range(reference, "reference")
+
+
+def check_mask(mask: object, size: tuple[int, int] | None, batch: int, like: Tensor) -> Tensor | None:
+    """Boundary check of a template mask: ``None``, or a ``(1|batch, 1, H, W)`` bool tensor or floating-point
+    tensor with values in ``[0, 1]`` on the template's ``size = (H, W)`` (any size where ``size`` is ``None``;
+    1 = use the pixel, 0 = ignore it).
+
+    Returns:
+        ``None``, or the mask as ``(1|batch, 1, H, W)`` float weights on ``like``'s device, in its dtype.
+
+    Example:
+        >>> check_mask(torch.ones(1, 1, 4, 6, dtype=torch.bool), (4, 6), 2, torch.zeros(1)).shape
+        torch.Size([1, 1, 4, 6])
+        >>> check_mask(torch.full((1, 1, 4, 6), 2.0), (4, 6), 1, torch.zeros(1))
+        Traceback (most recent call last):
+        ...
+        ValueError: mask values must lie in [0, 1] (1 = use, 0 = ignore), got range [2, 2]
+    """
+    if mask is None:
+        return None
+    sides = "H, W" if size is None else f"{size[0]}, {size[1]}"
+    expected = f"(1 or {batch}, 1, {sides})" if batch > 1 else f"(1, 1, {sides})"
+    if not isinstance(mask, Tensor):
+        raise ValueError(f"mask must be a {expected} tensor on the template, got {type(mask).__name__}")
+    if mask.ndim != 4 or mask.shape[1] != 1 or (size is not None and tuple(mask.shape[-2:]) != tuple(size)):
+        raise ValueError(
+            f"mask must be a {expected} tensor on the template (its height and width), got {tuple(mask.shape)}"
+        )
+    if mask.shape[0] not in (1, batch):
+        raise ValueError(f"mask batch must be 1 or the number of alignments ({batch}), got shape {tuple(mask.shape)}")
+    if mask.dtype != torch.bool and not mask.is_floating_point():
+        raise ValueError(
+            f"mask must be a bool tensor or floating-point weights in [0, 1], got {mask.dtype} (use mask > 0)"
+        )
+    dtype = like.dtype if like.is_floating_point() else torch.float32
+    weights = mask.to(device=like.device, dtype=dtype)
+    if mask.dtype != torch.bool:
+        low, high = weights.amin(), weights.amax()  # NaN propagates into both
+        if not (bool(low >= 0.0) and bool(high <= 1.0)):
+            raise ValueError(
+                f"mask values must lie in [0, 1] (1 = use, 0 = ignore), got range [{float(low):.3g}, {float(high):.3g}]"
+            )
+    return weights
 
 
 def check_unit_range(images: Tensor, name: str) -> None:

@@ -17,19 +17,23 @@ from torch import Tensor, nn
 from kornia_lk.checks import (
     check_count,
     check_level_pair,
+    check_mask,
     check_pair,
     initial_params,
     warn_training_mode,
 )
-from kornia_lk.geometry import pixel_from_normalized
+from kornia_lk.masks import level_weights
 from kornia_lk.prepared import LevelCosts, PreparedTemplate
 from kornia_lk.prewarp import compose_result, mask_levels, resample_reference, uses_prewarp
 from kornia_lk.pyramids import PyramidLevel, ResizedPyramid, make_pyramid, pyramid_levels
 from kornia_lk.result import AlignmentResult
 from kornia_lk.robust import RobustLoss, make_robust
+from kornia_lk.roi import check_roi, crop_region, region_levels
 from kornia_lk.selection.levels import Channels, LevelChannels
 from kornia_lk.selection.pyramid import SelectedPyramid
+from kornia_lk.sizes import ScaledPyramid, pair_scale
 from kornia_lk.solver.cost import TemplateState
+from kornia_lk.solver.frames import input_from_normalized, reference_from_template
 from kornia_lk.solver.loop import LevelSolver
 from kornia_lk.solver.options import SolverOptions, Status
 from kornia_lk.warps import Rotation, Warp, make_warp, resolve_warp
@@ -180,77 +184,151 @@ class LucasKanade(nn.Module):
         return torch.no_grad()
 
     # -- the template side ----------------------------------------------------------------------------------------
-    def prepare(self, template_levels: Sequence[PyramidLevel]) -> PreparedTemplate:
+    def prepare(self, template_levels: Sequence[PyramidLevel], mask: Tensor | None = None) -> PreparedTemplate:
         """The template side of every level's solver, computed once for a template aligned to many references
-        (a keyframe): pass the result to :meth:`align_levels` or :meth:`cost_at` instead of the levels."""
+        (a keyframe): pass the result to :meth:`align_levels` or :meth:`cost_at` instead of the levels.
+
+        ``mask``: ``None`` or ``(B|1, 1, H, W)`` bool or float weights in ``[0, 1]`` on the template's input pixels
+        (those of the levels' geometry), ``B`` the template batch (see :meth:`forward`)."""
         schedule = self._schedule(len(template_levels))
         self._check_channel_count(len(template_levels))
         with self._graph():
             levels = [self._used_level(level, index) for index, level in enumerate(template_levels)]
+            weights = self._mask_weights(mask, levels, levels[0].features.shape[0] if levels else 1)
             states = [
-                TemplateState.of(level.features, self.options) if schedule[index] > 0 else None
+                TemplateState.of(level.features, self.options, None if weights is None else weights[index])
+                if schedule[index] > 0
+                else None
                 for index, level in enumerate(levels)
             ]
-        return PreparedTemplate(levels, states, self._signature())
+        return PreparedTemplate(levels, states, self._signature(), weights)
 
-    def _prepared(self, template: Template, num_levels: int) -> PreparedTemplate:
+    def _prepared(
+        self, template: Template, num_levels: int, mask: Tensor | None = None, batch: int = 1
+    ) -> PreparedTemplate:
         """``template`` as a :class:`PreparedTemplate` of this layer; plain levels get no precomputed states (each
-        level's is computed when the level runs and dropped after it)."""
+        level's is computed when the level runs and dropped after it), and the mask's weights per level."""
         if isinstance(template, PreparedTemplate):
             if template.signature != self._signature():
                 raise ValueError(
                     "template was prepared by a LucasKanade with other channels or gradient settings: prepare it "
                     "with this one"
                 )
+            if mask is not None:
+                raise ValueError("mask: a prepared template carries its mask; pass it to prepare(levels, mask=...)")
             prepared = template
         else:
             self._check_channel_count(len(template))
             levels = [self._used_level(level, index) for index, level in enumerate(template)]
-            prepared = PreparedTemplate(levels, [None] * len(levels), self._signature())
+            weights = self._mask_weights(mask, levels, batch)
+            prepared = PreparedTemplate(levels, [None] * len(levels), self._signature(), weights)
         if len(prepared) != num_levels or num_levels == 0:
             raise ValueError(
                 f"template and reference pyramids must have the same, non-zero number of levels, got "
-                f"{len(prepared)} and {num_levels}"
+                f"{len(prepared)} and {num_levels} (pyramids of images of different sizes can differ in depth: "
+                "pass the levels both have, finest first)"
             )
         return prepared
 
-    # -- alignment ------------------------------------------------------------------------------------------------
-    def forward(self, template: Tensor, reference: Tensor, init: Tensor | None = None) -> AlignmentResult:
-        """Align ``reference`` to ``template`` (float images in ``[0, 1]``, checked as :func:`align` checks them):
-        the result maps template pixels to reference pixels."""
-        check_pair(template, reference)
-        with self._image_graph(template, reference, init):
-            return self._align_images(template, reference, init)
+    def _mask_weights(self, mask: Tensor | None, levels: Sequence[PyramidLevel], batch: int) -> list[Tensor] | None:
+        """The weights of a template ``mask`` (checked here: its size is that of the template's input pixels) on
+        each level (:func:`~kornia_lk.masks.level_weights`), or ``None``."""
+        if mask is None or not levels:
+            return None
+        return level_weights(check_mask(mask, None, batch, levels[0].features), levels)
 
-    def _align_images(self, template: Tensor, reference: Tensor, init: Tensor | None) -> AlignmentResult:
-        """The alignment of checked images, pre-warped where :func:`~kornia_lk.prewarp.uses_prewarp` says so."""
+    # -- alignment ------------------------------------------------------------------------------------------------
+    def forward(
+        self,
+        template: Tensor,
+        reference: Tensor,
+        init: Tensor | None = None,
+        mask: Tensor | None = None,
+        *,
+        roi: tuple[int, int, int, int] | None = None,
+    ) -> AlignmentResult:
+        """Align ``reference`` to ``template`` (float images in ``[0, 1]``, checked as :func:`align` checks them):
+        the result maps template pixels to reference pixels, each in its image's own pixels.
+
+        Args:
+            template: ``(B|1, C, Ht, Wt)`` images.
+            reference: ``(B, C, Hr, Wr)`` images of any size (the same channels).
+            init: ``None``, ``(B, P)`` parameters or ``(B, 3, 3)`` pixel matrices (template -> reference).
+            mask: ``None`` or ``(B|1, 1, Ht, Wt)`` bool or float weights in ``[0, 1]`` on the template, 0 = ignore
+                the pixel (a moving object, an overlay), combined with the validity of finite pixels on every level
+                (:mod:`kornia_lk.masks`). Where it leaves a level no pixel, that level ends ``Status.NO_DATA``,
+                keeping the warp it was given (an all-zero mask: the ``init``, or the identity, and a NaN cost).
+            roi: ``None`` or ``(x, y, w, h)`` ints: align only that region of the template
+                (:mod:`kornia_lk.roi`); ``init``, ``mask`` and the result stay in the full template's pixels.
+        """
+        check_pair(template, reference)
+        mask, roi = self._template_inputs(template, reference, init, mask, roi)
+        with self._image_graph(template, reference, init):
+            return self._align_images(template, reference, init, mask, roi)
+
+    def _template_inputs(
+        self, template: Tensor, reference: Tensor, init: object, mask: object, roi: object
+    ) -> tuple[Tensor | None, tuple[int, int, int, int] | None]:
+        """``mask`` as float weights on the template's device and ``roi`` as ints, checked against the template."""
+        batch = max(template.shape[0], reference.shape[0])
+        if isinstance(init, Tensor) and init.ndim in (2, 3):
+            batch = max(batch, init.shape[0])
+        size = (template.shape[-2], template.shape[-1])
+        return check_mask(mask, size, batch, template), check_roi(roi, size)
+
+    def _align_images(
+        self,
+        template: Tensor,
+        reference: Tensor,
+        init: Tensor | None,
+        mask: Tensor | None = None,
+        roi: tuple[int, int, int, int] | None = None,
+    ) -> AlignmentResult:
+        """The alignment of checked images, pre-warped where :func:`~kornia_lk.prewarp.uses_prewarp` says so; a
+        ``roi``'s crop has its levels placed in the full template's pixels (:func:`~kornia_lk.roi.region_levels`)."""
+        crop, full_from_crop = (template, None) if roi is None else crop_region(template, roi)
+        template_levels = self.levels(crop) if roi is None else region_levels(self.levels(crop), roi)
         if not uses_prewarp(self.prewarp, self.warp, init, reference.shape[0]):
-            return self.align_levels(self.levels(template), self.levels(reference), init)
+            template_levels, reference_levels = _common_levels(template_levels, self.levels(reference))
+            return self.align_levels(template_levels, reference_levels, init, mask)
         batch = max(reference.shape[0], init.shape[0])
         warp = self._warp_for(_solver_like(template), batch)
         start = warp.matrix(self.initial_params(init, batch, _solver_like(template), warp))
-        moved, valid = resample_reference(reference, start, tuple(template.shape[-2:]))
-        return compose_result(self.align_levels(self.levels(template), mask_levels(self.levels(moved), valid)), start)
+        # R'(x) = R(M0 x) on the crop's pixels, x in the full template's pixels: a template-sized image.
+        moved, valid = resample_reference(
+            reference, start if roi is None else start @ full_from_crop.to(start), tuple(crop.shape[-2:])
+        )
+        moved_levels = mask_levels(self.levels(moved), valid)
+        moved_levels = moved_levels if roi is None else region_levels(moved_levels, roi)
+        return compose_result(self.align_levels(template_levels, moved_levels, mask=mask), start)
 
     def align_levels(
-        self, template: Template, reference_levels: Sequence[PyramidLevel], init: Tensor | None = None
+        self,
+        template: Template,
+        reference_levels: Sequence[PyramidLevel],
+        init: Tensor | None = None,
+        mask: Tensor | None = None,
     ) -> AlignmentResult:
         """Align precomputed pyramids.
 
         Args:
             template: levels of the template, finest first, or a :meth:`prepare`\\ d template; a batch of 1
                 broadcasts over the references.
-            reference_levels: levels of the reference, same geometry and channels per level; a batch of 1 with an
-                ``init`` of batch ``B > 1`` aligns ``B`` starting warps against the one reference (it is never
-                copied per start).
+            reference_levels: levels of the reference, as many as the template's, with the same channels and
+                strides per level (:func:`~kornia_lk.checks.check_level_pair`); their sizes and offsets may differ
+                (each level's geometry places it in its own image). A batch of 1 with an ``init`` of batch
+                ``B > 1`` aligns ``B`` starting warps against the one reference (it is never copied per start).
             init: as in :meth:`forward`.
+            mask: ``None`` or ``(B|1, 1, H, W)`` bool or float weights in ``[0, 1]`` on the template's input pixels
+                (those the levels' geometry refers to), as in :meth:`forward`; a prepared template carries its own
+                (:meth:`prepare`).
         """
-        prepared = self._prepared(template, len(reference_levels))
-        schedule = self._schedule(len(prepared))
-        first = _solver_like(reference_levels[0].features)
-        batch = first.shape[0]
+        batch = reference_levels[0].features.shape[0] if reference_levels else 1
         if batch == 1 and isinstance(init, Tensor) and init.ndim in (2, 3):
             batch = init.shape[0]  # many starts against one reference
+        prepared = self._prepared(template, len(reference_levels), mask, batch)
+        schedule = self._schedule(len(prepared))
+        first = _solver_like(reference_levels[0].features)
         warp = self._warp_for(first, batch)
         params = self.initial_params(init, batch, first, warp)
         num_levels = len(prepared)
@@ -278,7 +356,13 @@ class LucasKanade(nn.Module):
                 cost, overlap, final_status = outcome.cost, outcome.overlap, outcome.status
         return AlignmentResult(warp.matrix(params), params, cost, iterations, status, overlap, final_status, warp)
 
-    def cost_at(self, template: Template, reference_levels: Sequence[PyramidLevel], params: Tensor) -> LevelCosts:
+    def cost_at(
+        self,
+        template: Template,
+        reference_levels: Sequence[PyramidLevel],
+        params: Tensor,
+        mask: Tensor | None = None,
+    ) -> LevelCosts:
         """The solver's cost of given warps on every level, without iterating (a cost landscape's values).
 
         Args:
@@ -286,15 +370,16 @@ class LucasKanade(nn.Module):
             reference_levels: levels of the reference (batch 1 or ``B``).
             params: ``(B, P)`` parameters or ``(B, 3, 3)`` pixel matrices, in the input images' pixels
                 (template -> reference), as ``init`` of :meth:`align_levels`.
+            mask: as in :meth:`align_levels`.
 
         Returns:
             :class:`~kornia_lk.prepared.LevelCosts` with ``(L, B)`` costs and overlaps, levels finest first.
         """
-        prepared = self._prepared(template, len(reference_levels))
-        first = _solver_like(reference_levels[0].features)
         if not isinstance(params, Tensor) or params.ndim not in (2, 3):
             raise ValueError(f"params must be (B, P) parameters or (B, 3, 3) matrices, got {params!r}")
         batch = params.shape[0]
+        prepared = self._prepared(template, len(reference_levels), mask, batch)
+        first = _solver_like(reference_levels[0].features)
         warp = self._warp_for(first, batch)
         params = self.initial_params(params, batch, first, warp)
         costs, overlaps = [], []
@@ -324,12 +409,17 @@ class LucasKanade(nn.Module):
         """The solver of one level and the map from its normalised coordinates to input pixels."""
         template_level = prepared.levels[level]
         tpl = template_level.features
-        ref = self._used_level(reference_levels[level], level).features
+        reference_level = self._used_level(reference_levels[level], level)
+        ref = reference_level.features
         check_level_pair(template_level, reference_levels[level], tpl, ref, level, batch)
-        input_from_normalized = template_level.input_from_level() @ pixel_from_normalized(*tpl.shape[-2:], tpl)
+        frame = input_from_normalized(template_level, tpl)  # the solver works in the template level's frame
+        to_reference = reference_from_template(template_level, reference_level, tpl)  # and samples the reference's
+        weight = None if prepared.weights is None else prepared.weights[level]
         with torch.profiler.record_function("kornia_lk.prepare"):
-            solver = LevelSolver(warp.in_frame(input_from_normalized), tpl, ref, self.options, prepared.states[level])
-        return solver, input_from_normalized
+            solver = LevelSolver(
+                warp.in_frame(frame), tpl, ref, self.options, prepared.states[level], to_reference, weight
+            )
+        return solver, frame
 
     # -- channels -------------------------------------------------------------------------------------------------
     def _signature(self) -> tuple:
@@ -356,6 +446,15 @@ class LucasKanade(nn.Module):
 SOLVER_DTYPES = (torch.float32, torch.float64)
 
 
+def _common_levels(
+    template: list[PyramidLevel], reference: list[PyramidLevel]
+) -> tuple[list[PyramidLevel], list[PyramidLevel]]:
+    """The levels both pyramids of one module have, finest first: on images of different sizes a Gaussian pyramid
+    stops earlier on the smaller one (its coarsest side stays >= ``min_size``)."""
+    depth = min(len(template), len(reference))
+    return template[:depth], reference[:depth]
+
+
 def _solver_like(features: Tensor) -> Tensor:
     """A tensor of ``features``' device and batch in the dtype the solver uses for them (no copy of the data)."""
     return features if features.dtype in SOLVER_DTYPES else features[:, :1, :1, :1].float()
@@ -371,24 +470,36 @@ def align(
     K: Tensor | None = None,
     fov: float | None = None,
     max_size: int | tuple[int, int] | None = None,
+    mask: Tensor | None = None,
+    roi: tuple[int, int, int, int] | None = None,
     **options,
 ) -> AlignmentResult:
     """Align ``reference`` to ``template`` with coarse-to-fine inverse-compositional Lucas-Kanade.
 
     Args:
-        template: ``(B, C, H, W)`` float images in ``[0, 1]`` (``B = 1`` broadcasts over the references).
-        reference: ``(B, C, H, W)`` float images in ``[0, 1]``, same size as the template.
+        template: ``(B, C, Ht, Wt)`` float images in ``[0, 1]`` (``B = 1`` broadcasts over the references).
+        reference: ``(B, C, Hr, Wr)`` float images in ``[0, 1]``, the template's channels, any size (a template
+            or a region of it inside a larger reference, or the other way round).
         warp: ``"translation"``, ``"affine"``, ``"homography"``, ``"rotation"`` or a
             :class:`~kornia_lk.warps.Warp` (e.g. ``Rotation(K)``, ``K`` ``(3, 3)`` or ``(B, 3, 3)``).
         pyramid: ``"rgb"``, ``"gray"``, ``"vgg16"`` (13 conv layers, ``hed`` weights), ``"sift"`` (dense SIFT on a
             Gaussian pyramid) or any module mapping images to pyramid levels.
         init: ``None`` (identity), ``(B, P)`` warp parameters (axis-angle ``(B, 3)`` for rotations) or
             ``(B, 3, 3)`` pixel matrices in the convention of the result's ``matrix``.
-        K: intrinsics ``(3, 3)`` or ``(B, 3, 3)`` in input pixels, for ``warp="rotation"``.
-        fov: horizontal field of view in degrees, for ``warp="rotation"`` without ``K``.
+        K: intrinsics ``(3, 3)`` or ``(B, 3, 3)`` in the template's pixels, for ``warp="rotation"``: the reference
+            is taken to be the same camera in the same pixel coordinates (for a region of a frame, pass the frame
+            and ``roi``).
+        fov: horizontal field of view in degrees, for ``warp="rotation"`` without ``K`` (``K`` from the template's
+            size, :func:`~kornia_lk.warps.intrinsics_from_fov`).
         max_size: if given, both images are resized (antialiased) for the alignment — an int: the longer side at
             most this (at least 8; aspect kept, never up); an ``(h, w)`` pair: exactly that size — and the result
-            expressed back in the input images' pixels (:func:`~kornia_lk.pyramids.fit_size`).
+            expressed back in the input images' pixels (:func:`~kornia_lk.pyramids.fit_size`). Images of different
+            sizes are resized by one factor (:mod:`kornia_lk.sizes`: the larger image's longer side at most ``N``;
+            an ``(h, w)`` pair sizes the template, or its ``roi``, and scales the reference alike).
+        mask: ``None`` or ``(B|1, 1, Ht, Wt)`` bool or float weights in ``[0, 1]`` on the template, 0 = ignore the
+            pixel (see :meth:`LucasKanade.forward`).
+        roi: ``None`` or ``(x, y, w, h)`` ints: align only that region of the template; the result is in the full
+            template's pixels (:mod:`kornia_lk.roi`).
         **options: :class:`~kornia_lk.LucasKanade` options (``iterations``, ``tol``, ``damping``, ``robust``,
             ``robust_scale``, ``border``, ``channels``, ``detach``, ...). With the default ``detach=None`` an
             autograd graph is built only when grad mode is on and ``template``, ``reference`` or ``init`` requires
@@ -411,8 +522,13 @@ def align(
         raise ValueError(f"max_size must be >= 8 pixels, got {max_size}")
     height, width = template.shape[-2:]
     lk = LucasKanade(resolve_warp(warp, height, width, K=K, fov=fov), pyramid=pyramid, **options)
+    mask, roi = lk._template_inputs(template, reference, init, mask, roi)
     if max_size is not None:
-        lk.pyramid = ResizedPyramid(lk.pyramid, max_size)
+        aligned = (height, width) if roi is None else (roi[3], roi[2])
+        if aligned == tuple(reference.shape[-2:]):
+            lk.pyramid = ResizedPyramid(lk.pyramid, max_size)
+        else:
+            lk.pyramid = ScaledPyramid(lk.pyramid, pair_scale(aligned, tuple(reference.shape[-2:]), max_size))
     lk.training = False  # the pyramid is used, not trained, unless detach=False or an input requires grad
     with lk._image_graph(template, reference, init, stacklevel=3):
-        return lk._align_images(template, reference, init)
+        return lk._align_images(template, reference, init, mask, roi)

@@ -26,11 +26,14 @@ class PreparedTemplate:
         levels: the template's levels, finest first, with the layer's channel subsets applied.
         states: per level the solver's template state, or ``None`` for a level the schedule skips.
         signature: the layer settings the states depend on (channels and gradient mode).
+        weights: per level the template mask's weights ``(B|1, 1, h, w)`` (:func:`~kornia_lk.masks.level_weights`),
+            or ``None`` without a mask.
     """
 
     levels: list[PyramidLevel]
     states: list[TemplateState | None]
     signature: tuple
+    weights: list[Tensor] | None = None
 
     @property
     def batch_size(self) -> int:
@@ -59,7 +62,20 @@ class PreparedTemplate:
             None if state is None else TemplateState.cat([p.states[index] for p in prepared])
             for index, state in enumerate(first.states)
         ]
-        return cls(levels, states, first.signature)
+        weights = None
+        if any(p.weights is not None for p in prepared):
+            weights = [
+                torch.cat(
+                    [
+                        (p.weights[index] if p.weights is not None else level.features.new_ones(1, 1, 1, 1)).expand(
+                            p.batch_size, 1, *level.features.shape[-2:]
+                        )
+                        for p in prepared
+                    ]
+                )
+                for index, level in enumerate(first.levels)
+            ]
+        return cls(levels, states, first.signature, weights)
 
 
 @dataclass

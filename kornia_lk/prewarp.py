@@ -6,6 +6,10 @@ coarse levels. Resampling the reference image into the template's frame through 
 (``R'(x) = R(M0 x)``) leaves only the small correction ``M'`` to the features, where they hardly change; the
 result is ``M0 M'``. Pixels of ``R'`` that fall outside the reference continue its border for the pyramid, and the
 level pixels centred on them are ignored by the solver (NaN features).
+
+The reference may have any size: ``R'`` has the template's (or its region's) size and pixels, so what is left to
+align is a pair of one size. For a region ``roi`` the LK layer passes ``M0 O`` (``O`` the region's offset,
+:func:`~kornia_lk.roi.crop_region`), so ``R'`` covers the region and ``M'`` stays in the full template's pixels.
 """
 
 from __future__ import annotations
@@ -42,8 +46,8 @@ def resample_reference(reference: Tensor, matrix: Tensor, size: tuple[int, int])
     nearest border pixel, so that a CNN sees no artificial edge there; ``valid`` says which pixels are real.
 
     Shape:
-        - reference: ``(B|1, C, H, W)``; matrix: ``(B, 3, 3)`` template -> reference pixels.
-        - Output: ``(B, C, h, w)`` images and ``(B, 1, h, w)`` bool validity, ``size = (h, w)``.
+        - reference: ``(B|1, C, H, W)``, any size; matrix: ``(B, 3, 3)`` template -> reference pixels.
+        - Output: ``(B, C, h, w)`` images and ``(B, 1, h, w)`` bool validity, ``size = (h, w)`` (the template's).
 
     Example:
         >>> reference = torch.arange(12.0).view(1, 1, 3, 4)

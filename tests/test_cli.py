@@ -14,6 +14,7 @@ import pytest
 import torch
 from PIL import Image
 
+import kornia_lk
 from kornia_lk.cli import main
 from kornia_lk.geometry import apply_matrix, corner_error, image_corners
 from kornia_lk.io import load_image, load_matrix
@@ -151,6 +152,51 @@ def test_identical_images_give_identity(warp, tmp_path):
     assert np.allclose(report["matrix"], np.eye(3), atol=1e-3)
 
 
+def test_region_and_mask_inside_a_reference_of_another_size(tmp_path, capsys):
+    """A 96x128 region of graf1 (with a masked block) aligned inside a 200x280 crop of a shifted rendering: the
+    matrix maps full template pixels to the crop's pixels; the JSON says what was run."""
+    template = load_image(GRAF1)
+    shift = torch.tensor([[[1.0, 0.0, 3.3], [0.0, 1.0, -2.6], [0.0, 0.0, 1.0]]])
+    rendered = kornia.geometry.warp_perspective(template, shift, tuple(template.shape[-2:]), align_corners=True)
+    reference = _save_image(tmp_path / "reference.png", rendered[..., 10:210, 20:300])
+    mask = np.full(tuple(template.shape[-2:]), 255, dtype=np.uint8)
+    mask[100:130, 120:160] = 0
+    Image.fromarray(mask).save(tmp_path / "mask.png")
+    np.savetxt(tmp_path / "init.txt", np.array([[1.0, 0.0, -17.0], [0.0, 1.0, -13.0], [0.0, 0.0, 1.0]]))
+    out = tmp_path / "result.json"
+    argv = ["align", str(GRAF1), str(reference), "--warp", "translation", "--pyramid", "gray", "--levels", "3"]
+    argv += ["--roi", "100,80,128,96", "--mask", str(tmp_path / "mask.png"), "--init", str(tmp_path / "init.txt")]
+    assert main([*argv, "--json", str(out)]) == 0
+    printed = capsys.readouterr().out
+    report = _read_json(out)
+
+    truth = torch.tensor([[1.0, 0.0, 3.3 - 20.0], [0.0, 1.0, -2.6 - 10.0], [0.0, 0.0, 1.0]], dtype=torch.float64)
+    assert np.allclose(report["matrix"], truth.numpy(), atol=0.05), report["matrix"]
+    assert report["version"] == kornia_lk.__version__
+    assert report["inputs"]["template"] == str(GRAF1) and report["inputs"]["reference"] == str(reference)
+    assert report["inputs"]["mask"] == str(tmp_path / "mask.png") and report["inputs"]["init"].endswith("init.txt")
+    assert report["sizes"] == {"template": {"height": 256, "width": 320}, "reference": {"height": 200, "width": 280}}
+    assert report["roi"] == [100, 80, 128, 96] and report["warp"] == "translation"
+    assert report["mask_fraction"] == pytest.approx(1.0 - 30 * 40 / (256 * 320))
+    assert report["pyramid"] == {"name": "gray", "levels": 3, "weights": None, "normalize": None, "precision": None}
+    assert report["options"]["roi"] == [100, 80, 128, 96] and report["options"]["device"] == "cpu"
+    assert report["options"]["iterations"] == 50 and report["options"]["max_size"] is None
+    # The printed summary names the statuses as the JSON does.
+    assert f"status per level (finest first): {' '.join(report['status'])}" in printed
+    assert f"final status: {report['final_status']}" in printed
+    assert "template 320x256 px, reference 280x200 px" in printed and "region 100,80,128,96" in printed
+
+
+def test_mask_without_a_pixel_to_align_is_refused(tmp_path, capsys):
+    mask = np.zeros((256, 320), dtype=np.uint8)
+    mask[:10] = 255  # nonzero only above the region
+    Image.fromarray(mask).save(tmp_path / "mask.png")
+    argv = ["align", str(GRAF1), str(GRAF2), "--roi", "100,80,128,96", "--mask", str(tmp_path / "mask.png")]
+    assert main(argv) == 2
+    error = capsys.readouterr().err
+    assert "--mask" in error and "no pixel to align inside --roi 100,80,128,96" in error
+
+
 @pytest.mark.parametrize(
     "extra",
     [
@@ -204,7 +250,11 @@ G1, G2 = str(GRAF1), str(GRAF2)
 BAD_CASES = [
     (["align", "{missing}", G2], "missing.txt"),
     (["align", G1, "{not_an_image}"], "not_an_image"),
-    (["align", G1, str(LEUVEN1)], "same size"),
+    (["align", G1, G2, "--mask", str(LEUVEN1)], "template's size"),
+    (["align", G1, G2, "--mask", "{missing}"], "missing.txt"),
+    (["align", G1, G2, "--roi", "300,0,64,64"], "--roi"),
+    (["align", G1, G2, "--roi", "1,2,3"], "--roi"),
+    (["align", G1, G2, "--roi", "0,0,1,64"], "--roi"),
     (["align", G1, G2, "--init", "{missing}"], "missing.txt"),
     (["align", G1, G2, "--init", "{four_numbers}"], "four_numbers"),
     (["align", G1, G2, "--init", "{not_numeric}"], "not_numeric"),

@@ -645,9 +645,9 @@ class TestBadInput:
         with pytest.raises(ValueError, match=r"template values must lie in \[0, 1\]"):
             kl.align(image * 255, image)
 
-    def test_size_mismatch(self, image):
-        with pytest.raises(ValueError, match="same height and width"):
-            kl.align(image, image[..., :-1])
+    def test_channel_mismatch(self, image):
+        with pytest.raises(ValueError, match="same number of channels"):
+            kl.align(image, image[:, :1, :-1])  # sizes may differ (tests/test_sizes.py), channels may not
 
     def test_batch_mismatch(self, image):
         with pytest.raises(ValueError, match="batch size"):

@@ -10,7 +10,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from kornia_lk import align
+from kornia_lk import __version__, align
 from kornia_lk.cli.common import (
     CliError,
     add_command,
@@ -33,6 +33,7 @@ from kornia_lk.cli.common import (
     write_json,
 )
 from kornia_lk.cli.features import (
+    DEFAULT_WEIGHTS,
     add_channels_option,
     add_feature_options,
     channels_record,
@@ -42,8 +43,10 @@ from kornia_lk.cli.features import (
     read_channels,
 )
 from kornia_lk.io import save_image
+from kornia_lk.pyramids import VGG16_LEVEL_NAMES
 from kornia_lk.result import AlignmentResult
 from kornia_lk.robust import ROBUST_NAMES
+from kornia_lk.roi import check_roi, used_region
 from kornia_lk.solver import Status
 from kornia_lk.visualize import checkerboard, warp_to_template
 from kornia_lk.warps import WARP_NAMES, Rotation
@@ -63,7 +66,11 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         ),
     )
     parser.add_argument("template", metavar="TEMPLATE", help="template image file (RGB, any format Pillow reads)")
-    parser.add_argument("reference", metavar="REFERENCE", help="reference image file, same size as the template")
+    parser.add_argument(
+        "reference",
+        metavar="REFERENCE",
+        help="reference image file, any size (the template, or its --roi, is found inside it)",
+    )
     parser.add_argument("--warp", choices=WARP_NAMES, default="homography", help="warp model")
     add_feature_options(
         parser,
@@ -79,6 +86,19 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         ),
     )
     add_intrinsics_options(parser, required=False, applies_to="--warp rotation")
+    parser.add_argument(
+        "--roi",
+        metavar="X,Y,W,H",
+        type=_region,
+        help="align only this region of the template (first column, first row, width, height in template pixels); "
+        "the matrix still maps full template pixels to reference pixels (default: the whole template)",
+    )
+    parser.add_argument(
+        "--mask",
+        metavar="FILE",
+        help="template mask: an image of the template's size, nonzero = use the pixel, zero = ignore it (moving "
+        "objects, overlays); use a lossless format such as PNG (default: every pixel)",
+    )
     parser.add_argument("--robust", choices=ROBUST_NAMES, default="l2", help="robust loss for IRLS")
     parser.add_argument(
         "--max-size",
@@ -109,6 +129,37 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     )
     parser.add_argument("--device", type=device_option, default="cpu", help="'cpu', 'cuda' or 'cuda:N'")
     parser.set_defaults(handler=run)
+
+
+def _region(text: str) -> tuple[int, int, int, int]:
+    """The option type of ``--roi``: ``X,Y,W,H`` ints (checked against the template once it is read)."""
+    parts = text.replace(" ", "").split(",")
+    try:
+        values = tuple(int(part) for part in parts)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected X,Y,W,H (4 ints, e.g. 40,30,128,96), got {text!r}") from None
+    if len(values) != 4 or min(values) < 0:
+        raise argparse.ArgumentTypeError(f"expected X,Y,W,H (4 ints >= 0, e.g. 40,30,128,96), got {text!r}")
+    return values
+
+
+def _mask(args: argparse.Namespace, height: int, width: int) -> Tensor | None:
+    """``--mask`` as a ``(1, 1, H, W)`` bool tensor (nonzero in any channel = use), checked against the template's
+    size and, with ``--roi``, for a pixel to use inside the region."""
+    if args.mask is None:
+        return None
+    image = read_image(args.mask, "--mask")
+    if tuple(image.shape[-2:]) != (height, width):
+        raise CliError(
+            f"--mask {args.mask}: the mask is {image.shape[-1]}x{image.shape[-2]} px but the template "
+            f"{args.template} is {width}x{height} px: a mask must have the template's size"
+        )
+    mask = image.amax(dim=1, keepdim=True) > 0
+    used = used_region(image, mask.to(image.dtype), args.roi)
+    if not bool(used.any()):
+        where = f" inside --roi {','.join(map(str, args.roi))}" if args.roi is not None else ""
+        raise CliError(f"--mask {args.mask}: no pixel to align{where} (the mask is zero everywhere)")
+    return mask
 
 
 def _intrinsics(args: argparse.Namespace, height: int, width: int) -> Tensor | None:
@@ -161,6 +212,9 @@ def _report(result: AlignmentResult, seconds: float, K: Tensor | None) -> dict[s
         "overlap": float(result.overlap[0]),
         "seconds": seconds,
     }
+    quality = getattr(result, "quality", None)
+    if quality is not None:
+        report["quality"] = finite_or_none(float(quality[0]))
     if isinstance(result.warp, Rotation):
         report["rotation"] = result.warp.rotation_matrix(result.params)[0].double().cpu().tolist()
         report["axis_angle"] = report["params"]
@@ -168,18 +222,73 @@ def _report(result: AlignmentResult, seconds: float, K: Tensor | None) -> dict[s
     return report
 
 
+def _json_value(value: Any) -> Any:
+    """An option's value as JSON: devices and paths as text, tuples as lists."""
+    if isinstance(value, (tuple, list)):
+        return [_json_value(item) for item in value]
+    if value is None or isinstance(value, (bool, int, float, str)):
+        return value
+    return str(value)
+
+
+def _provenance(
+    args: argparse.Namespace, sizes: dict[str, tuple[int, int]], mask: Tensor | None, pyramid: torch.nn.Module
+) -> dict[str, Any]:
+    """What was run: the library version, the inputs and their sizes, the warp, the pyramid (its levels, weights,
+    normalisation and precision as built) and every option as parsed."""
+    options = {key: _json_value(value) for key, value in sorted(vars(args).items()) if key not in ("handler",)}
+    vgg = args.pyramid == "vgg16"
+    if vgg:
+        levels: Any = [VGG16_LEVEL_NAMES[index] for index in pyramid.levels]
+    else:
+        levels = getattr(pyramid, "num_levels", None)
+    return {
+        "version": __version__,
+        "inputs": {
+            "template": args.template,
+            "reference": args.reference,
+            "init": args.init,
+            "mask": args.mask,
+            "K": args.intrinsics,
+            "channels": args.channels,
+        },
+        "sizes": {name: {"height": height, "width": width} for name, (height, width) in sizes.items()},
+        "roi": list(args.roi) if args.roi is not None else None,
+        "mask_fraction": float(mask.float().mean()) if mask is not None else None,
+        "warp": args.warp,
+        "pyramid": {
+            "name": args.pyramid,
+            "levels": levels,
+            "weights": (args.weights or DEFAULT_WEIGHTS) if vgg else None,
+            "normalize": args.normalize,
+            "precision": getattr(pyramid, "precision", None),
+        },
+        "options": options,
+    }
+
+
 def _format_matrix(matrix: Sequence[Sequence[float]], indent: str = "  ") -> str:
     return "\n".join(indent + " ".join(f"{value:13.6e}" for value in row) for row in matrix)
 
 
-def _summary(args: argparse.Namespace, report: dict[str, Any], height: int, width: int) -> str:
+def _summary(args: argparse.Namespace, report: dict[str, Any]) -> str:
+    sizes = report["sizes"]
+    template, reference = sizes["template"], sizes["reference"]
+    size = f"{template['width']}x{template['height']} px"
+    if template != reference:
+        size = f"template {size}, reference {reference['width']}x{reference['height']} px"
+    region = f" (region {','.join(map(str, report['roi']))} of the template)" if report["roi"] is not None else ""
+    mask = f", mask {args.mask}" if args.mask is not None else ""
     cost = "n/a" if report["cost"] is None else f"{report['cost']:.6g}"
+    quality = "" if report.get("quality") is None else f"   quality: {report['quality']:.3f}"
+    converged = "yes" if report["converged"] else "no"
     lines = [
-        f"{args.warp} alignment of {args.reference} to {args.template} ({width}x{height} px, {args.pyramid} pyramid)",
+        f"{args.warp} alignment of {args.reference} to {args.template}{region} ({size}, {args.pyramid} pyramid{mask})",
         *([channels_summary(report["channels"])] if "channels" in report else []),
-        f"converged: {'yes' if report['converged'] else 'no'}   cost: {cost}   time: {report['seconds']:.3f} s",
+        f"converged: {converged}   cost: {cost}{quality}   time: {report['seconds']:.3f} s",
+        f"final status: {report['final_status']}",
         f"iterations per level (finest first): {' '.join(map(str, report['iterations']))}",
-        f"status per level (finest first): {' '.join(name.lower() for name in report['status'])}",
+        f"status per level (finest first): {' '.join(report['status'])}",
         "matrix (template -> reference pixels):",
         _format_matrix(report["matrix"]),
     ]
@@ -193,6 +302,9 @@ def _summary(args: argparse.Namespace, report: dict[str, Any], height: int, widt
 def run(args: argparse.Namespace) -> int:
     """The ``align`` subcommand: align, print a summary, optionally write JSON.
 
+    Every input is read and checked (files, sizes, ``--roi``, ``--mask``, ``--init``, intrinsics, channels) and
+    every output checked writable before the pyramid is built and the alignment runs.
+
     Args:
         args: parsed options of the ``align`` subparser.
 
@@ -204,6 +316,7 @@ def run(args: argparse.Namespace) -> int:
     """
     inputs = [("TEMPLATE", args.template), ("REFERENCE", args.reference), ("--init", args.init)]
     inputs += [("--K", args.intrinsics), ("--weights", weights_file(args.weights)), ("--channels", args.channels)]
+    inputs += [("--mask", args.mask)]
     outputs = [("--json", args.json), ("--warped", args.warped), ("--overlay", args.overlay)]
     check_distinct(inputs, outputs)
     check_writable(args.json, "--json")
@@ -214,15 +327,16 @@ def run(args: argparse.Namespace) -> int:
     selection = read_channels(args.channels)
     template = read_image(args.template, "TEMPLATE")
     reference = read_image(args.reference, "REFERENCE")
-    if template.shape[-2:] != reference.shape[-2:]:
-        (th, tw), (rh, rw) = template.shape[-2:], reference.shape[-2:]
-        raise CliError(
-            f"template and reference must have the same size, got {tw}x{th} ({args.template}) and "
-            f"{rw}x{rh} ({args.reference})"
-        )
     height, width = template.shape[-2:]
+    if args.roi is not None:
+        try:
+            check_roi(args.roi, (height, width), name="--roi")
+        except ValueError as error:
+            raise CliError(f"{error} ({args.template})") from None
+    mask = _mask(args, height, width)
     K = _intrinsics(args, height, width)
     init = _initial_warp(args, K)
+    sizes = {"template": (height, width), "reference": tuple(reference.shape[-2:])}
 
     pyramid = make_pyramid(args)
     if selection is not None:
@@ -242,6 +356,8 @@ def run(args: argparse.Namespace) -> int:
         init=init,
         K=K_device,
         max_size=args.max_size,
+        mask=None if mask is None else mask.to(device),
+        roi=args.roi,
         iterations=args.iterations,
         damping=args.damping,
         robust=args.robust,
@@ -254,7 +370,8 @@ def run(args: argparse.Namespace) -> int:
     report = _report(result, seconds, K)
     if selection is not None:
         report["channels"] = channels_record(args.channels, selection)
-    print(_summary(args, report, height, width), file=summary_stream(args.json))
+    report |= _provenance(args, sizes, mask, pyramid)
+    print(_summary(args, report), file=summary_stream(args.json))
     write_json(args.json, report, "--json")
     if args.warped or args.overlay:
         warped = warp_to_template(reference, result.matrix, (height, width))

@@ -8,7 +8,12 @@ pass over the feature volumes (:mod:`~kornia_lk.solver.sampling`) and gives, per
 - ``H = sum_x w_x D_x^T T_x D_x`` and ``b = sum_x w_x D_x^T q_x`` (:mod:`~kornia_lk.solver.normal_equations`),
 
 with ``T_x = sum_c g g^T`` the template's structure tensor, ``q_x = sum_c g e``, ``D_x = dW/dp`` at the identity
-and ``w_x`` the border ramp times template validity times the IRLS weight.
+and ``w_x`` the border ramp times template validity (and mask weight) times the IRLS weight.
+
+The reference level may have another size and geometry than the template level (images of different sizes, a
+region of the template): the warped template points are then carried into the reference level's normalised
+coordinates by a fixed matrix, ``C W(x; p)`` (:class:`LevelCost`'s ``reference_from_template``). The template side,
+and so the inverse-compositional Hessian, does not depend on it.
 """
 
 from __future__ import annotations
@@ -33,10 +38,14 @@ class TemplateState:
 
     Attributes:
         template: ``(B, C, H, W)`` features, non-finite values replaced by 0.
-        valid: ``(B, H * W)`` 1 where every channel was finite, or ``None`` when all were.
+        valid: ``(B', H * W)`` per-pixel weights: 0 where a channel was non-finite, else 1 or the mask's weight
+            (:mod:`kornia_lk.masks`); ``None`` when every pixel is finite and there is no mask. ``B'`` is ``B`` or,
+            for a template batch of 1 with one mask per alignment, the number of alignments.
         gradient: ``(B, 2, C, H, W)`` derivatives in normalised units (``image_gradient``).
         structure: ``(B, 3, H * W)`` channel sums ``g_x^2``, ``g_x g_y``, ``g_y^2``.
         gradient_mode: the ``SolverOptions.gradient`` it was computed with.
+        mask_area: ``(B',)`` sum of the mask's weights (the template area the overlap is a fraction of), or
+            ``None`` without a mask (then ``H * W``).
     """
 
     template: Tensor
@@ -44,10 +53,12 @@ class TemplateState:
     gradient: Tensor
     structure: Tensor
     gradient_mode: str = "sobel"
+    mask_area: Tensor | None = None
 
     @classmethod
-    def of(cls, template: Tensor, options: SolverOptions) -> TemplateState:
-        """The state of ``(B, C, H, W)`` template features under ``options`` (its ``gradient`` mode)."""
+    def of(cls, template: Tensor, options: SolverOptions, weight: Tensor | None = None) -> TemplateState:
+        """The state of ``(B, C, H, W)`` template features under ``options`` (its ``gradient`` mode), with
+        optional ``(B|1|B', 1, H, W)`` mask weights in ``[0, 1]`` (:func:`~kornia_lk.masks.level_weights`)."""
         height, width = template.shape[-2:]
         half = (max(width - 1, 1) / 2.0, max(height - 1, 1) / 2.0)
         # A pixel is invalid where any channel is non-finite; the channel sum is non-finite exactly there.
@@ -56,25 +67,39 @@ class TemplateState:
         if not bool(finite.all()):
             valid = finite.to(template.dtype)
             template = torch.nan_to_num(template, nan=0.0, posinf=0.0, neginf=0.0)
+        mask_area = None
+        if weight is not None:
+            weight = weight.flatten(1).to(template.dtype)  # (B', N)
+            valid = weight if valid is None else valid * weight
+            mask_area = weight.sum(dim=1)
         gradient = image_gradient(template, options.gradient, half)  # (B, 2, C, H, W), normalised units
         g = gradient.flatten(3)  # (B, 2, C, N)
         structure = torch.stack(
             [(g[:, 0] * g[:, 0]).sum(1), (g[:, 0] * g[:, 1]).sum(1), (g[:, 1] * g[:, 1]).sum(1)], dim=1
         )
-        return cls(template, valid, gradient, structure, options.gradient)
+        return cls(template, valid, gradient, structure, options.gradient, mask_area)
 
     @classmethod
     def cat(cls, states: list[TemplateState]) -> TemplateState:
         """States of templates of one geometry as one state whose batch is theirs in order."""
         if len(states) == 1:
             return states[0]
-        valid = None
+        valid = mask_area = None
         if any(state.valid is not None for state in states):
             valid = torch.cat(
                 [
-                    state.valid
+                    state.valid.expand(state.template.shape[0], -1)
                     if state.valid is not None
                     else state.structure.new_ones(state.structure.shape[0], state.structure.shape[-1])
+                    for state in states
+                ]
+            )
+        if any(state.mask_area is not None for state in states):
+            mask_area = torch.cat(
+                [
+                    state.mask_area.expand(state.template.shape[0])
+                    if state.mask_area is not None
+                    else state.structure.new_full((state.structure.shape[0],), float(state.structure.shape[-1]))
                     for state in states
                 ]
             )
@@ -84,6 +109,7 @@ class TemplateState:
             torch.cat([state.gradient for state in states]),
             torch.cat([state.structure for state in states]),
             states[0].gradient_mode,
+            mask_area,
         )
 
 
@@ -95,7 +121,8 @@ class Evaluation:
         cost: ``(b,)`` mean robust cost per valid template pixel.
         hessian: ``(b, P, P)`` Gauss-Newton matrix.
         vector: ``(b, P)`` right-hand side.
-        overlap: ``(b,)`` weighted fraction of template pixels inside the reference.
+        overlap: ``(b,)`` weighted fraction of template pixels (of the mask's weight, with a mask) inside the
+            reference.
     """
 
     cost: Tensor
@@ -118,13 +145,23 @@ class LevelCost:
     Args:
         warp: the warp model in this level's normalised frame, for the whole batch (its Jacobian is fixed here).
         state: the template's :class:`TemplateState`.
-        reference: ``(B, C, H', W')`` reference features (same ``C``), or ``(1, C, H', W')``: one reference for
-            every sample, never copied per sample.
+        reference: ``(B, C, H', W')`` reference features (same ``C``, any size), or ``(1, C, H', W')``: one reference
+            for every sample, never copied per sample.
         options: :class:`~kornia_lk.solver.options.SolverOptions`.
+        reference_from_template: ``(3, 3)`` map from the template level's normalised coordinates to the reference
+            level's, applied after the warp; ``None`` where the two levels share size and geometry (the identity).
     """
 
-    def __init__(self, warp: Warp, state: TemplateState, reference: Tensor, options: SolverOptions) -> None:
+    def __init__(
+        self,
+        warp: Warp,
+        state: TemplateState,
+        reference: Tensor,
+        options: SolverOptions,
+        reference_from_template: Tensor | None = None,
+    ) -> None:
         self.state = state
+        self.reference_from_template = reference_from_template
         # Non-finite reference features are masked before sampling, so that none reaches a sample or a gradient:
         # the values become 0 and a validity map is sampled beside them.
         finite = torch.isfinite(reference.sum(dim=1, keepdim=True))  # (B, 1, H', W')
@@ -155,7 +192,10 @@ class LevelCost:
             index: ``(b,)`` rows of the batch these samples are, or ``None`` for all of them in order.
         """
         b = params.shape[0]
-        mapped = warp.matrix(params) @ self.homogeneous  # (b, 3, N)
+        matrix = warp.matrix(params)
+        if self.reference_from_template is not None:
+            matrix = self.reference_from_template.to(matrix) @ matrix
+        mapped = matrix @ self.homogeneous  # (b, 3, N)
         w = mapped[:, 2]
         w = w.masked_fill(w.abs() < 1e-12, 1e-12)
         x, y = mapped[:, 0] / w, mapped[:, 1] / w  # (b, N) normalised reference coordinates
@@ -193,11 +233,16 @@ class LevelCost:
 
         weights = omega.unsqueeze(1) * select_samples(state.structure, index)  # (b, 3, N)
         hessian, vector = self.assembler(weights, omega.unsqueeze(1) * vector_px, index)
-        return Evaluation(cost, hessian, vector, total / (self.height * self.width))
+        if state.mask_area is None:
+            overlap = total / (self.height * self.width)
+        else:
+            overlap = total / select_samples(state.mask_area, index).clamp_min(1e-12)
+        return Evaluation(cost, hessian, vector, overlap)
 
     def template_support(self) -> Tensor:
-        """``(Bt,)`` weighted fraction of template pixels that can take part at all: finite in every channel and
-        inside the border ramp (0 for an all-NaN template or a 2x2 level with a one-pixel ramp)."""
+        """``(Bt,)`` (``(B',)`` with a mask per alignment) weighted fraction of template pixels that can take part at
+        all: finite in every channel, not masked out and inside the border ramp (0 for an all-NaN template, an
+        all-zero mask or a 2x2 level with a one-pixel ramp)."""
         state = self.state
         if state.valid is None:  # every pixel finite: is there a pixel inside the ramp? (no pass over the image)
             inside = self.options.border == 0 or min(self.height, self.width) >= 3
@@ -205,8 +250,7 @@ class LevelCost:
         xs, ys = normalized_grid(self.height, self.width, state.template)
         grid_y, grid_x = torch.meshgrid(ys, xs, indexing="ij")
         inside = self._border_weight(grid_x.reshape(1, -1), grid_y.reshape(1, -1), self.height, self.width)
-        valid = inside if state.valid is None else state.valid * inside
-        return valid.mean(dim=1).expand(state.template.shape[0])
+        return (state.valid * inside).mean(dim=1)
 
     def _border_weight(self, x: Tensor, y: Tensor, height: int | None = None, width: int | None = None) -> Tensor:
         """Soft validity of samples at normalised ``(b, N)`` coordinates of an image of ``height x width`` pixels

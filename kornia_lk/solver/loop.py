@@ -113,11 +113,15 @@ class LevelSolver:
     Args:
         warp: the warp model expressed in this level's normalised frame.
         template: ``(B, C, H, W)`` or ``(1, C, H, W)`` template features.
-        reference: ``(B, C, H, W)`` reference features (same ``C, H, W``), or ``(1, C, H, W)``: one reference for
-            every sample (many starting warps on one image pair), never copied per sample.
+        reference: ``(B, C, H', W')`` reference features (same ``C``, any size), or ``(1, C, H', W')``: one
+            reference for every sample (many starting warps on one image pair), never copied per sample.
         options: :class:`~kornia_lk.solver.options.SolverOptions`.
         state: the template's :class:`~kornia_lk.solver.cost.TemplateState`, to reuse one computed before;
             ``None`` computes it.
+        reference_from_template: ``(3, 3)`` map from the template level's normalised coordinates to the reference
+            level's (:class:`~kornia_lk.solver.cost.LevelCost`); ``None`` for levels of one size and geometry.
+        weight: ``(B|1, 1, H, W)`` mask weights of the template's pixels for a ``state`` computed here (a given
+            ``state`` carries its own).
     """
 
     def __init__(
@@ -127,9 +131,11 @@ class LevelSolver:
         reference: Tensor,
         options: SolverOptions,
         state: TemplateState | None = None,
+        reference_from_template: Tensor | None = None,
+        weight: Tensor | None = None,
     ) -> None:
         if state is None:
-            state = TemplateState.of(template, options)
+            state = TemplateState.of(template, options, weight)
         elif state.template.shape != template.shape or state.gradient_mode != options.gradient:
             raise ValueError(
                 f"state holds a template of {tuple(state.template.shape)} with {state.gradient_mode!r} gradients, "
@@ -137,7 +143,7 @@ class LevelSolver:
             )
         self.warp = warp
         self.options = options
-        self.cost = LevelCost(warp, state, reference, options)
+        self.cost = LevelCost(warp, state, reference, options, reference_from_template)
         height, width = template.shape[-2:]
         self.half = template.new_tensor([max(width - 1, 1) / 2.0, max(height - 1, 1) / 2.0])
         self.corners = level_corners(template)
