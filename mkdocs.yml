@@ -44,6 +44,9 @@ nav:
       - kornia_lk.lk: api/lk.md
       - kornia_lk.prepared: api/prepared.md
       - kornia_lk.prewarp: api/prewarp.md
+      - kornia_lk.roi: api/roi.md
+      - kornia_lk.masks: api/masks.md
+      - kornia_lk.sizes: api/sizes.md
       - kornia_lk.checks: api/checks.md
       - kornia_lk.result: api/result.md
       - kornia_lk.visualize: api/visualize.md
