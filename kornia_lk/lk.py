@@ -80,14 +80,21 @@ class LucasKanade(nn.Module):
             ``torch.no_grad()``) for inference with a pretrained CNN: then no graph is kept and memory does not grow
             with the number of iterations. Without a graph, a pyramid with batch-norm or dropout layers in
             training mode is warned about (call ``pyramid.eval()``).
-        K: intrinsics for ``warp="rotation"``.
+        K: intrinsics for ``warp="rotation"``, in the template's pixels (``x_r ~ K R K^-1 x_t``): a reference of
+            another size is taken to be the same camera's image in the same pixel coordinates, so ``K`` holds in
+            its pixels too (a template that is a region of a frame: pass the frame and ``roi=``).
         **options: further :class:`~kornia_lk.solver.SolverOptions` fields (``gradient``, ``min_eigenvalue``,
             ``check_every``, ``stall_window``, ``stall_tol``).
 
     Shape:
-        - template, reference: ``(B, C, H, W)`` images of the same size (a template batch of 1 is broadcast).
+        - template: ``(B|1, C, Ht, Wt)`` images (a batch of 1 is broadcast); reference: ``(B, C, Hr, Wr)``, of any
+          size: each level samples the reference in its own pixels (:mod:`kornia_lk.solver.frames`).
         - init: ``None``, ``(B, P)`` parameters or ``(B, 3, 3)`` pixel matrices (template -> reference).
-        - Output: :class:`~kornia_lk.result.AlignmentResult`.
+        - mask: ``None`` or ``(B|1, 1, Ht, Wt)`` bool, or float weights in ``[0, 1]``, on the template (0 = ignore
+          the pixel; carried to every level as :mod:`kornia_lk.masks` says).
+        - roi: ``None`` or ``(x, y, w, h)`` ints: align only that region of the template (:mod:`kornia_lk.roi`).
+        - Output: :class:`~kornia_lk.result.AlignmentResult`, ``matrix`` from (full) template pixels to reference
+          pixels, each in its image's own pixel coordinates.
 
     Example:
         >>> lk = LucasKanade("translation", pyramid="gray", iterations=20)
