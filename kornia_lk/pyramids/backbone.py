@@ -50,11 +50,17 @@ class TorchvisionPyramid(nn.Module):
     eval mode so that batch-norm statistics are untouched) on a dummy ``probe_size`` image, as
     ``probe side / output side`` per axis, and cached per probe size. A power-of-two probe (the default 256x256)
     gives the nominal strides of the usual backbones exactly (4, 8, 16, 32 for ResNet ``layer1..layer4``),
-    whatever the size of the images later aligned, whose outputs may be a pixel larger through padding. The
-    offset is ``(stride - 1) / 2``: exact for stride-2 convolutions and poolings centred on their windows
-    (``kernel = 2 * padding + 1``, as in ResNet, VGG and MobileNet) and for ``align_corners=False`` resizing,
-    approximately right otherwise (e.g. an even kernel, or asymmetric padding, moves it by a fraction of an
-    input pixel per such layer). Pass ``geometry`` where it is known to differ.
+    whatever the size of the images later aligned, whose outputs may be a pixel larger through padding.
+
+    The offset (where level pixel 0 lies in the input, ``x = stride * u + offset``) comes from ``offset_rule``, a
+    function of the stride along one axis; the default ``(stride - 1) / 2`` is exact where every downsampling
+    averages a ``s x s`` window at stride ``s`` (VGG's 2x2 max-pools, ConvNeXt's patchify and downsampling
+    convolutions, ``align_corners=False`` resizing). Layers centred on their window (an odd kernel ``k`` with
+    padding ``(k - 1) / 2`` at stride 2, as in ResNet, RegNet, MobileNet and EfficientNet) keep output pixel
+    ``u`` at input pixel ``2u``: offset 0 at every level, so pass ``offset_rule=lambda stride: 0.0`` for those
+    (the named backbones of :func:`~kornia_lk.pyramids.torchvision_pyramid` carry their family's rule). A wrong
+    offset shifts the level's frame: translations are unaffected, affine maps and homographies are conjugated
+    by that shift. ``geometry`` overrides single levels.
 
     Args:
         model: any ``nn.Module`` that ``torch.fx`` can trace (all torchvision classification backbones).
@@ -64,7 +70,9 @@ class TorchvisionPyramid(nn.Module):
         input_transform: callable applied to the ``[0, 1]`` RGB images before the model; ``None`` is ImageNet
             mean/std normalisation (:func:`imagenet_normalize`), pass ``lambda x: x`` for none.
         geometry: optional ``{level_name: (stride, offset)}`` overrides, each a number or an ``(x, y)`` pair in
-            input pixels; levels not named keep the probed stride and the ``(stride - 1) / 2`` offset.
+            input pixels; levels not named keep the probed stride and the offset of ``offset_rule``.
+        offset_rule: the offset of a level, in input pixels, from its stride along an axis; ``None`` is
+            ``(stride - 1) / 2``.
         probe_size: ``(height, width)`` of the probe image.
         precision: ``"fp32"`` (default) runs the model as it is; ``"bf16"`` runs it under
             ``torch.autocast(device, torch.bfloat16)`` with a ``channels_last`` input (the model's own parameters
@@ -81,10 +89,11 @@ class TorchvisionPyramid(nn.Module):
 
     Example:
         >>> from torchvision.models import resnet18
-        >>> pyramid = TorchvisionPyramid(resnet18(weights=None), {"layer2": "l2", "layer1": "l1"})
+        >>> nodes = {"layer2": "l2", "layer1": "l1"}
+        >>> pyramid = TorchvisionPyramid(resnet18(weights=None), nodes, offset_rule=lambda stride: 0.0)
         >>> levels = pyramid(torch.rand(1, 3, 64, 96))
         >>> [(level.name, tuple(level.features.shape[1:]), level.stride, level.offset) for level in levels]
-        [('l1', (64, 16, 24), (4.0, 4.0), (1.5, 1.5)), ('l2', (128, 8, 12), (8.0, 8.0), (3.5, 3.5))]
+        [('l1', (64, 16, 24), (4.0, 4.0), (0.0, 0.0)), ('l2', (128, 8, 12), (8.0, 8.0), (0.0, 0.0))]
 
     Your own network:
         Any module returning a list of feature maps, finest first, is already a pyramid for
@@ -118,6 +127,7 @@ class TorchvisionPyramid(nn.Module):
         geometry: Mapping[str, tuple[float | Sequence[float], float | Sequence[float]]] | None = None,
         probe_size: tuple[int, int] = (256, 256),
         precision: str = "fp32",
+        offset_rule: Callable[[float], float] | None = None,
     ) -> None:
         super().__init__()
         self.precision = check_precision(precision)
@@ -125,6 +135,11 @@ class TorchvisionPyramid(nn.Module):
             raise ValueError(f"model must be an nn.Module, got {type(model).__name__}")
         nodes = _check_return_nodes(return_nodes)
         self.model_name = type(model).__name__.lower()  # e.g. "resnet" (what a channel selection records)
+        self.backbone: str | None = None  # the named backbones' torchvision name and weights (torchvision_pyramid)
+        self.weights_name: str | None = None
+        if offset_rule is not None and not callable(offset_rule):
+            raise ValueError(f"offset_rule must be a function of the stride or None, got {offset_rule!r}")
+        self.offset_rule = offset_rule if offset_rule is not None else _half_offset
         try:
             self.extractor = create_feature_extractor(model, return_nodes=dict(nodes))
         except (ValueError, KeyError) as error:
@@ -182,7 +197,8 @@ class TorchvisionPyramid(nn.Module):
         """``{level_name: ((sx, sy), (ox, oy))}`` of every level, overrides included."""
         result = {}
         for name, (sx, sy) in self.strides().items():
-            result[name] = self.geometry.get(name, ((sx, sy), ((sx - 1) / 2, (sy - 1) / 2)))
+            offset = (float(self.offset_rule(sx)), float(self.offset_rule(sy)))
+            result[name] = self.geometry.get(name, ((sx, sy), offset))
         return result
 
     def forward(self, images: Tensor) -> list[PyramidLevel]:
@@ -208,7 +224,13 @@ class TorchvisionPyramid(nn.Module):
         return levels
 
     def extra_repr(self) -> str:
-        return f"levels={self.names}, probe_size={self.probe_size}, precision={self.precision!r}"
+        named = f"backbone={self.backbone!r}, weights={self.weights_name!r}, " if self.backbone is not None else ""
+        return f"{named}levels={self.names}, probe_size={self.probe_size}, precision={self.precision!r}"
+
+
+def _half_offset(stride: float) -> float:
+    """The default offset rule: ``(stride - 1) / 2``, the centre of an ``s x s`` window at stride ``s``."""
+    return (stride - 1) / 2
 
 
 def _stride_area(stride: tuple[float, float]) -> float:
