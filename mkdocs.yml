@@ -38,6 +38,7 @@ nav:
   - "Channel selection": selection.md
   - "Fine-tuning features": training.md
   - "Viewpoint change": viewpoint.md
+  - "Torchvision backbones": backbones.md
   - "Running on a GPU": gpu.md
   - API reference:
       - kornia_lk: api/index.md
