@@ -26,9 +26,10 @@ from kornia_lk.masks import level_weights
 from kornia_lk.prepared import LevelCosts, PreparedTemplate
 from kornia_lk.prewarp import compose_result, mask_levels, resample_reference, uses_prewarp
 from kornia_lk.pyramids import PyramidLevel, ResizedPyramid, make_pyramid, pyramid_levels
+from kornia_lk.quality import with_quality
 from kornia_lk.result import AlignmentResult
 from kornia_lk.robust import RobustLoss, make_robust
-from kornia_lk.roi import check_roi, crop_region, region_levels
+from kornia_lk.roi import check_roi, crop_region, region_levels, used_region
 from kornia_lk.selection.levels import Channels, LevelChannels
 from kornia_lk.selection.pyramid import SelectedPyramid
 from kornia_lk.sizes import ScaledPyramid, pair_scale
@@ -271,7 +272,8 @@ class LucasKanade(nn.Module):
         check_pair(template, reference)
         mask, roi = self._template_inputs(template, reference, init, mask, roi)
         with self._image_graph(template, reference, init):
-            return self._align_images(template, reference, init, mask, roi)
+            result = self._align_images(template, reference, init, mask, roi)
+            return with_quality(result, template, reference, used_region(template, mask, roi))
 
     def _template_inputs(
         self, template: Tensor, reference: Tensor, init: object, mask: object, roi: object
@@ -538,4 +540,5 @@ def align(
             lk.pyramid = ScaledPyramid(lk.pyramid, pair_scale(aligned, tuple(reference.shape[-2:]), max_size))
     lk.training = False  # the pyramid is used, not trained, unless detach=False or an input requires grad
     with lk._image_graph(template, reference, init, stacklevel=3):
-        return lk._align_images(template, reference, init, mask, roi)
+        result = lk._align_images(template, reference, init, mask, roi)
+        return with_quality(result, template, reference, used_region(template, mask, roi))

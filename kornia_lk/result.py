@@ -27,6 +27,15 @@ class AlignmentResult:
         final_status: ``(B,)`` the :class:`~kornia_lk.solver.Status` of the finest level that ran
             (``Status.MAX_ITERATIONS`` where no level ran): the one code that says how the alignment ended.
         warp: the warp model the parameters belong to.
+        quality: ``(B,)`` how well the warp explains the images, in ``[-1, 1]``: the normalised cross-correlation
+            of the image gradients of the template and of the reference warped by ``matrix``, on gray images of at
+            most 320 px (:func:`kornia_lk.quality.image_quality`). 1 for a perfect match, about 0 for unrelated
+            images or a flat one; it falls quickly with misregistration, so unlike ``converged`` it tells a correct
+            alignment from one that settled on a wrong warp: ``result.quality > 0.5``
+            (:data:`kornia_lk.quality.GOOD_QUALITY`) is the threshold measured on real pairs (``docs/tracking.md``).
+            Computed by :meth:`~kornia_lk.lk.LucasKanade.forward` and :func:`~kornia_lk.lk.align`, without a
+            graph; ``None`` from :meth:`~kornia_lk.lk.LucasKanade.align_levels` (features, no images: compute it
+            with :func:`kornia_lk.quality.with_quality`).
     """
 
     matrix: Tensor
@@ -37,6 +46,7 @@ class AlignmentResult:
     overlap: Tensor
     final_status: Tensor
     warp: Warp
+    quality: Tensor | None = None
 
     @property
     def converged(self) -> Tensor:
