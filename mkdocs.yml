@@ -35,6 +35,7 @@ nav:
   - "Lighting: RGB vs SIFT vs VGG-16": lighting.md
   - "Convergence basins": basins.md
   - "Mosaicing: rotation tracking and panoramas": mosaic.md
+  - "Quality and planar tracking": tracking.md
   - "Channel selection": selection.md
   - "Fine-tuning features": training.md
   - "Viewpoint change": viewpoint.md
@@ -56,6 +57,8 @@ nav:
       - kornia_lk.weights: api/weights.md
       - kornia_lk.evaluation: api/evaluation.md
       - kornia_lk.mosaic: api/mosaic.md
+      - kornia_lk.tracking: api/tracking.md
+      - kornia_lk.quality: api/quality.md
       - kornia_lk.selection: api/selection.md
       - kornia_lk.training: api/training.md
       - kornia_lk.robust: api/robust.md

@@ -17,14 +17,14 @@ import argparse
 import sys
 
 from kornia_lk import __version__
-from kornia_lk.cli import align, basin, mosaic, select, train
+from kornia_lk.cli import align, basin, mosaic, select, track, train
 from kornia_lk.cli.common import EXIT_USAGE, PROG, CliError, Parser
 from kornia_lk.weights import WeightsUnavailableError
 
 __all__ = ["CliError", "build_parser", "main"]
 
 #: The subcommands, in the order ``--help`` lists them.
-COMMANDS = (align, basin, mosaic, select, train)
+COMMANDS = (align, basin, mosaic, select, track, train)
 
 
 def build_parser() -> argparse.ArgumentParser:
