@@ -298,8 +298,8 @@ def initial_params(warp: Warp, init: Tensor | None, batch_size: int, like: Tenso
 
 
 def training_mode_layers(pyramid: object) -> list[str]:
-    """The batch-norm and dropout layers of ``pyramid`` (an ``nn.Module``; anything else has none) that are in
-    training mode, by their names in ``pyramid.named_modules()`` (``""`` for the pyramid itself).
+    """The batch-norm, dropout and stochastic-depth layers of ``pyramid`` (an ``nn.Module``; anything else has
+    none) that are in training mode, by their names in ``pyramid.named_modules()`` (``""`` for the pyramid itself).
 
     Example:
         >>> pyramid = torch.nn.Sequential(torch.nn.Conv2d(3, 8, 3), torch.nn.BatchNorm2d(8))
@@ -308,7 +308,9 @@ def training_mode_layers(pyramid: object) -> list[str]:
     """
     if not isinstance(pyramid, nn.Module):
         return []
-    kinds = (nn.modules.batchnorm._BatchNorm, nn.modules.dropout._DropoutNd)
+    from torchvision.ops import StochasticDepth  # EfficientNet's and ConvNeXt's random depth in training mode
+
+    kinds = (nn.modules.batchnorm._BatchNorm, nn.modules.dropout._DropoutNd, StochasticDepth)
     return [name for name, module in pyramid.named_modules() if isinstance(module, kinds) and module.training]
 
 

@@ -15,7 +15,6 @@ import torch
 from torch import Tensor, nn
 
 from kornia_lk.checks import (
-    check_count,
     check_level_pair,
     check_mask,
     check_pair,
@@ -30,6 +29,7 @@ from kornia_lk.quality import with_quality
 from kornia_lk.result import AlignmentResult
 from kornia_lk.robust import RobustLoss, make_robust
 from kornia_lk.roi import check_roi, crop_region, region_levels, used_region
+from kornia_lk.schedule import Schedule, check_schedule, level_schedule
 from kornia_lk.selection.levels import Channels, LevelChannels
 from kornia_lk.selection.pyramid import SelectedPyramid
 from kornia_lk.sizes import ScaledPyramid, pair_scale
@@ -59,7 +59,10 @@ class LucasKanade(nn.Module):
         pyramid: a module mapping ``(B, 3, H, W)`` images to a list of levels (:class:`PyramidLevel` or plain
             tensors, see :func:`~kornia_lk.pyramids.as_levels`), or ``"rgb"`` / ``"gray"``; ``None`` if you only
             call :meth:`align_levels`.
-        iterations: maximum iterations per level: one int for all, or one per level (finest first; 0 skips).
+        iterations: maximum iterations per level (0 skips a level): ``None`` (default: 50 on every level, except
+            that homography and affine warps skip VGG-16's finest level ``relu1_1``, see
+            :func:`~kornia_lk.schedule.default_schedule`), one int for all, one per level (finest first), or a
+            mapping by level name (``{"relu1_1": 0, "*": 30}``; ``"*"`` for the levels not named, else 50).
         tol: step tolerance in level pixels (see :class:`~kornia_lk.solver.SolverOptions`).
         damping: ``None`` (Gauss-Newton) or the initial Levenberg-Marquardt ``lambda``.
         robust: ``"l2"``, ``"huber"``, ``"cauchy"``, ``"tukey"`` or a :class:`~kornia_lk.robust.RobustLoss`.
@@ -109,7 +112,7 @@ class LucasKanade(nn.Module):
         self,
         warp: str | Warp = "homography",
         pyramid: str | Pyramid | None = "rgb",
-        iterations: int | Sequence[int] = 50,
+        iterations: Schedule = None,
         tol: float = 1e-2,
         damping: float | None = None,
         robust: str | RobustLoss | None = "l2",
@@ -125,11 +128,7 @@ class LucasKanade(nn.Module):
         super().__init__()
         self.warp = make_warp(warp, K)
         self.pyramid = make_pyramid(pyramid) if pyramid is not None else None
-        if isinstance(iterations, Sequence) and not isinstance(iterations, str):
-            iterations = [check_count(n, f"iterations[{i}]") for i, n in enumerate(iterations)]
-        else:
-            iterations = check_count(iterations, "iterations (an int or one int per level)")
-        self.iterations = iterations
+        self.iterations = check_schedule(iterations)
         if detach is not None and not isinstance(detach, bool):
             raise TypeError(f"detach must be None (automatic), True or False, got {detach!r}")
         robust = make_robust(robust, robust_scale)
@@ -146,15 +145,10 @@ class LucasKanade(nn.Module):
         self.prewarp = prewarp
 
     # -- inputs ---------------------------------------------------------------------------------------------------
-    def _schedule(self, num_levels: int) -> list[int]:
-        if isinstance(self.iterations, int):
-            return [self.iterations] * num_levels
-        schedule = [int(n) for n in self.iterations]
-        if len(schedule) != num_levels:
-            raise ValueError(
-                f"iterations has {len(schedule)} entries but the pyramid has {num_levels} levels (finest first)"
-            )
-        return schedule
+    def schedule(self, levels: Sequence[PyramidLevel]) -> list[int]:
+        """The iterations this layer runs on each of ``levels``, finest first (0: skipped), resolved from
+        ``iterations`` by :func:`~kornia_lk.schedule.level_schedule`."""
+        return level_schedule(self.iterations, [level.name for level in levels], self.warp)
 
     def initial_params(self, init: Tensor | None, batch_size: int, like: Tensor, warp: Warp | None = None) -> Tensor:
         """Parameters ``(B, P)`` from ``init``: ``None`` (identity), ``(B|1, P)`` parameters or ``(B|1, 3, 3)``
@@ -198,7 +192,7 @@ class LucasKanade(nn.Module):
 
         ``mask``: ``None`` or ``(B|1, 1, H, W)`` bool or float weights in ``[0, 1]`` on the template's input pixels
         (those of the levels' geometry), ``B`` the template batch (see :meth:`forward`)."""
-        schedule = self._schedule(len(template_levels))
+        schedule = self.schedule(template_levels)
         self._check_channel_count(len(template_levels))
         with self._graph():
             levels = [self._used_level(level, index) for index, level in enumerate(template_levels)]
@@ -336,7 +330,7 @@ class LucasKanade(nn.Module):
         if batch == 1 and isinstance(init, Tensor) and init.ndim in (2, 3):
             batch = init.shape[0]  # many starts against one reference
         prepared = self._prepared(template, len(reference_levels), mask, batch)
-        schedule = self._schedule(len(prepared))
+        schedule = self.schedule(prepared.levels)
         first = _solver_like(reference_levels[0].features)
         warp = self._warp_for(first, batch)
         params = self.initial_params(init, batch, first, warp)

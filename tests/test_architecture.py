@@ -5,9 +5,9 @@ parse every module with :mod:`ast` (nothing is imported) and check:
 
 - no import cycle among kornia_lk's modules;
 - nothing outside ``kornia_lk/cli`` imports ``kornia_lk.cli``;
-- ``kornia_lk.evaluation``, ``kornia_lk.mosaic`` and ``kornia_lk.training`` take from the solver only
-  ``kornia_lk.solver.options`` (the options and status codes), never its internals (template state, level solver,
-  cost, loop, step, ...);
+- ``kornia_lk.evaluation``, ``kornia_lk.mosaic``, ``kornia_lk.training`` and ``kornia_lk.tracking`` take from the
+  solver only ``kornia_lk.solver.options`` (the options and status codes), never its internals (template state,
+  level solver, cost, loop, step, ...);
 - examples and benchmarks import neither ``kornia_lk.cli`` nor the solver's internals;
 - no kornia_lk module is longer than :data:`MAX_LINES` lines unless its docstring says why.
 
@@ -305,7 +305,9 @@ def _solver_internals(item: Import) -> list[str]:
     return [item.target]
 
 
-@pytest.mark.parametrize("package", ["kornia_lk.evaluation", "kornia_lk.mosaic", "kornia_lk.training"])
+@pytest.mark.parametrize(
+    "package", ["kornia_lk.evaluation", "kornia_lk.mosaic", "kornia_lk.training", "kornia_lk.tracking"]
+)
 def test_tools_use_only_the_solver_options(package: str) -> None:
     offenders = []
     for item in package_imports():

@@ -180,7 +180,7 @@ def test_region_and_mask_inside_a_reference_of_another_size(tmp_path, capsys):
     assert report["mask_fraction"] == pytest.approx(1.0 - 30 * 40 / (256 * 320))
     assert report["pyramid"] == {"name": "gray", "levels": 3, "weights": None, "normalize": None, "precision": None}
     assert report["options"]["roi"] == [100, 80, 128, 96] and report["options"]["device"] == "cpu"
-    assert report["options"]["iterations"] == 50 and report["options"]["max_size"] is None
+    assert report["options"]["iterations"] is None and report["options"]["max_size"] is None
     # The printed summary names the statuses as the JSON does.
     assert f"status per level (finest first): {' '.join(report['status'])}" in printed
     assert f"final status: {report['final_status']}" in printed
@@ -332,3 +332,21 @@ def test_module_entry_point_reports_errors_without_traceback(tmp_path):
     lines = completed.stderr.splitlines()
     assert len(lines) == 1 and lines[0].startswith("kornia-lk: error: TEMPLATE: image file not found")
     assert "absent.png" in lines[0] and completed.stdout == ""
+
+
+def test_torchvision_backbone_by_name(graf_init, tmp_path):
+    """``--pyramid resnet18 --weights none``: a named torchvision backbone (random weights, nothing downloaded)
+    aligns graf from the perturbed truth, and its weights cannot be given to an image pyramid."""
+    init_path, initial_error = graf_init
+    out = tmp_path / "result.json"
+    argv = ["align", str(GRAF1), str(GRAF2), "--init", str(init_path), "--max-size", "160"]
+    torch.manual_seed(0)
+    assert main([*argv, "--pyramid", "resnet18", "--weights", "none", "--json", str(out)]) == 0
+    report = _read_json(out)
+    assert report["pyramid"]["levels"] == ["relu", "layer1", "layer2", "layer3", "layer4"]
+    truth = load_matrix(GRAF_H)
+    height, width = load_image(GRAF1).shape[-2:]
+    error = corner_error(torch.tensor(report["matrix"], dtype=torch.float64)[None], truth, height, width)
+    assert float(error) < initial_error
+    assert main([*argv, "--pyramid", "gray", "--weights", "IMAGENET1K_V1"]) == 2
+    assert main([*argv, "--pyramid", "resnet18", "--normalize", "std"]) == 2

@@ -246,6 +246,7 @@ class TestMask:
         assert masked.converged.all()
         assert masked_error < 0.05, masked_error  # measured 0.002-0.015 px
         assert plain_error > 5 * masked_error, (plain_error, masked_error)  # measured 0.024-0.29 px
+        assert masked.quality is not None and float(masked.quality) > float(plain.quality) - 1e-6
 
     def test_uniform_soft_mask_is_a_plain_weight(self, occluded):
         template = occluded["image"]
@@ -264,6 +265,7 @@ class TestMask:
         assert (result.status == Status.NO_DATA).all() and (result.final_status == Status.NO_DATA).all()
         assert torch.isfinite(result.matrix).all() and torch.equal(result.matrix, start)
         assert torch.isnan(result.cost).all() and (result.iterations == 0).all()
+        assert float(result.quality) == 0.0
 
     def test_one_mask_per_alignment(self, occluded):
         template = occluded["image"]

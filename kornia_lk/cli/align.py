@@ -107,7 +107,13 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         help="align on downscaled images: N keeps the aspect with the longer side at most N pixels (never up), "
         "HxW resizes to exactly that; the result is in the input images' pixels (default: off)",
     )
-    parser.add_argument("--iterations", metavar="N", type=int_at_least(0), default=50, help="iterations per level")
+    parser.add_argument(
+        "--iterations",
+        metavar="N",
+        type=int_at_least(0),
+        default=None,
+        help="iterations per level (default: 50 per level; homography and affine warps skip VGG-16's relu1_1)",
+    )
     parser.add_argument(
         "--damping",
         metavar="LAMBDA",
@@ -240,8 +246,8 @@ def _provenance(
     vgg = args.pyramid == "vgg16"
     if vgg:
         levels: Any = [VGG16_LEVEL_NAMES[index] for index in pyramid.levels]
-    else:
-        levels = getattr(pyramid, "num_levels", None)
+    else:  # a torchvision backbone names its levels; the image pyramids count them
+        levels = getattr(pyramid, "names", None) or getattr(pyramid, "num_levels", None)
     return {
         "version": __version__,
         "inputs": {
@@ -259,7 +265,7 @@ def _provenance(
         "pyramid": {
             "name": args.pyramid,
             "levels": levels,
-            "weights": (args.weights or DEFAULT_WEIGHTS) if vgg else None,
+            "weights": (args.weights or DEFAULT_WEIGHTS) if vgg else getattr(pyramid, "weights_name", None),
             "normalize": args.normalize,
             "precision": getattr(pyramid, "precision", None),
         },

@@ -3,7 +3,8 @@
 ``mosaic``.
 
 Options that do not apply to the chosen pyramid are refused, not ignored: ``--weights`` and ``--precision bf16``
-belong to the CNN pyramid (``vgg16``), ``--normalize`` to ``rgb`` and ``gray``. ``--precision fp32`` is accepted
+belong to the CNN pyramids (``vgg16`` and the torchvision backbones, ``resnet18`` ...), ``--normalize`` to ``rgb``
+and ``gray``. ``--precision fp32`` is accepted
 everywhere (the image and SIFT pyramids compute in float32 anyway).
 """
 
@@ -17,6 +18,7 @@ import torch
 
 from kornia_lk.cli.common import CliError
 from kornia_lk.pyramids import (
+    BACKBONE_NAMES,
     CNN_PYRAMID_NAMES,
     DEFAULT_PRECISION,
     PRECISIONS,
@@ -25,6 +27,8 @@ from kornia_lk.pyramids import (
     DenseSIFTPyramid,
     ImagePyramid,
     VGG16Pyramid,
+    backbone_name,
+    torchvision_pyramid,
 )
 from kornia_lk.selection import ChannelSelection, SelectedPyramid
 
@@ -53,6 +57,9 @@ NORMALIZE_CHOICES = ("std",)
 #: VGG-16 weights without ``--weights``.
 DEFAULT_WEIGHTS = "hed"
 
+#: Values of ``--pyramid``: the named pyramids and the torchvision backbones.
+PYRAMID_CHOICES = (*PYRAMID_NAMES, *(name for name in BACKBONE_NAMES if name not in PYRAMID_NAMES), "torchvision:vgg16")
+
 
 def add_feature_options(
     parser: argparse.ArgumentParser, pyramid_help: str, vgg_levels: Sequence[str] | None = None
@@ -64,13 +71,21 @@ def add_feature_options(
         pyramid_help: the help of ``--pyramid``.
         vgg_levels: the VGG-16 levels without ``--levels`` (default: all 13), for the help text.
     """
-    parser.add_argument("--pyramid", choices=PYRAMID_NAMES, default="rgb", help=pyramid_help)
+    parser.add_argument(
+        "--pyramid",
+        choices=PYRAMID_CHOICES,
+        metavar="PYRAMID",
+        default="rgb",
+        help=f"{pyramid_help}; or a torchvision backbone ({', '.join(BACKBONE_NAMES)}; torchvision's VGG-16 as "
+        "torchvision:vgg16)",
+    )
     parser.add_argument(
         "--weights",
         metavar="WEIGHTS",
         default=None,
         help=f"VGG-16 weights for --pyramid vgg16: hed, imagenet, none or a state-dict or Lightning checkpoint file "
-        f"(.pt, .pth, .safetensors, .ckpt; default: {DEFAULT_WEIGHTS})",
+        f"(.pt, .pth, .safetensors, .ckpt; default: {DEFAULT_WEIGHTS}); a torchvision backbone's: DEFAULT "
+        "(default), a name of its weights enum (IMAGENET1K_V1), none or a state-dict file",
     )
     vgg_default = "all 13" if vgg_levels is None else ",".join(vgg_levels)
     parser.add_argument(
@@ -112,13 +127,17 @@ def check_cnn_options(args: argparse.Namespace, pyramids: Sequence[str]) -> None
         args: parsed options; ``weights`` and ``precision`` are read where present (``None``: not given).
         pyramids: the pyramid names the command will build.
     """
-    if any(name in CNN_PYRAMID_NAMES for name in pyramids):
+    if any(name in CNN_PYRAMID_NAMES or backbone_name(name) is not None for name in pyramids):
         return
     given = ", ".join(pyramids)
     if getattr(args, "weights", None) is not None:
-        raise CliError(f"--weights {args.weights}: applies to --pyramid vgg16 only, not {given}")
+        raise CliError(
+            f"--weights {args.weights}: applies to --pyramid vgg16 and the torchvision backbones, not {given}"
+        )
     if getattr(args, "precision", None) == "bf16":
-        raise CliError(f"--precision bf16: applies to --pyramid vgg16 only; {given} computes in fp32")
+        raise CliError(
+            f"--precision bf16: applies to --pyramid vgg16 and the torchvision backbones; {given} computes in fp32"
+        )
 
 
 def _vgg_levels(text: str) -> list[str]:
@@ -145,6 +164,19 @@ def make_pyramid(args: argparse.Namespace, vgg_levels: Sequence[str] | None = No
 
 def _make_pyramid(args: argparse.Namespace, vgg_levels: Sequence[str] | None) -> torch.nn.Module:
     check_cnn_options(args, [args.pyramid])
+    backbone = backbone_name(args.pyramid)
+    if backbone is not None:
+        if args.normalize is not None:
+            raise CliError(
+                f"--normalize applies to --pyramid rgb and gray; {args.pyramid} features are used as they are"
+            )
+        nodes = None if args.levels is None else [item.strip() for item in args.levels.split(",") if item.strip()]
+        weights = {None: "DEFAULT", "none": None}.get(args.weights, args.weights)
+        try:
+            return torchvision_pyramid(backbone, weights, nodes, precision=getattr(args, "precision", None))
+        except ValueError as error:
+            option = "--levels" if "return_nodes" in str(error) else "--weights"
+            raise CliError(f"{option} {args.levels if option == '--levels' else args.weights}: {error}") from None
     if args.pyramid == "vgg16":
         if args.normalize is not None:
             raise CliError("--normalize applies to --pyramid rgb and gray; VGG-16 features are used as they are")
