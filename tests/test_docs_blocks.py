@@ -46,7 +46,7 @@ PAGES = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
 #: What a checkout holds that the pages' code reads (linked into the working directory).
 CHECKOUT = ("data", "examples", "benchmarks", "kornia_lk", "pyproject.toml", "Makefile")
 
-LANGUAGES = {"python": "python", "py": "python", "bash": "bash", "sh": "bash", "shell": "bash"}
+LANGUAGES = {"python": "python", "py": "python", "bash": "bash", "sh": "bash", "shell": "bash", "text": "text"}
 FENCE = re.compile(r"^(?P<indent>[ \t]*)(?P<fence>`{3,}|~{3,})\s*(?P<info>[^`\s]*)[^`]*$")
 MARKER = re.compile(r"<!--\s*docs-test:\s*(?P<body>.*?)\s*-->", re.S)
 SKIP = re.compile(r"skip\s*\((?P<reason>[^()]*\S[^()]*)\)")
@@ -96,6 +96,8 @@ def extract(page: Path) -> tuple[list[Block], list[str]]:
             else:
                 skip = found["reason"].strip()
         language = LANGUAGES.get(opening["info"].lower())
+        if language == "text" and not "\n".join(body).lstrip().startswith("kornia-lk "):
+            language = None  # plain text; a synopsis of a command is checked
         if language is not None:
             blocks.append(Block(page, index + 1, language, "\n".join(body) + "\n", skip))
         elif marker is not None:
@@ -268,6 +270,36 @@ def test_bash_block(
         elif program == "make":
             for target in words[1:]:
                 assert re.search(rf"^{re.escape(target)}:", makefile, re.M), f"{block.name}: no make target {target}"
+
+
+# -- command synopses -----------------------------------------------------------------------------------------
+def _options(parser: argparse.ArgumentParser) -> set[str]:
+    return {option for action in parser._actions for option in action.option_strings if option not in ("-h", "--help")}
+
+
+@pytest.mark.parametrize("block", [b for b in BLOCKS if b.language == "text"], ids=lambda b: b.name)
+def test_synopsis_names_every_option(block: Block) -> None:
+    """A ``kornia-lk COMMAND ...`` synopsis (a text block) names exactly the options the command's parser has."""
+    command = block.source.split()[1]
+    if command == "train":
+        pytest.skip("train's options are LightningCLI's (checked through --print_config in the bash blocks)")
+    (action,) = [a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction)]
+    assert command in action.choices, f"{block.name}: no subcommand {command!r}"
+    named = set(re.findall(r"(?<![\w-])--?[A-Za-z][\w-]*", block.source)) - {"--help"}
+    real = _options(action.choices[command])
+    assert (sorted(real - named), sorted(named - real)) == ([], []), f"{block.name}: (missing, unknown) options"
+
+
+def test_every_option_is_documented() -> None:
+    """Every option of every subcommand (but train's, LightningCLI's) is named in backticks on some page."""
+    pages = "\n".join(page.read_text(encoding="utf-8") for page in PAGES)
+    (action,) = [a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction)]
+    missing = {
+        name: sorted(option for option in _options(parser) if f"`{option}" not in pages)
+        for name, parser in action.choices.items()
+        if name != "train"
+    }
+    assert {name: options for name, options in missing.items() if options} == {}
 
 
 # -- the markers themselves ---------------------------------------------------------------------------------------

@@ -1,14 +1,15 @@
-"""Command line interface: ``kornia-lk {align,basin,mosaic,select,train} ... [options]``.
+"""Command line interface: ``kornia-lk {align,basin,mosaic,select,track,train} ... [options]``.
 
 Each subcommand is one module of this package with ``add_parser(subparsers)`` and ``run(args) -> int``
 (:mod:`~kornia_lk.cli.align`, :mod:`~kornia_lk.cli.basin`, :mod:`~kornia_lk.cli.mosaic`,
 :mod:`~kornia_lk.cli.select`: score channels and write the selection that the other three read with
-``--channels FILE``, :mod:`~kornia_lk.cli.train`: fine-tune a pyramid, its options parsed by LightningCLI); what
-they share is in :mod:`~kornia_lk.cli.common`, the feature and ``--channels`` options in
-:mod:`~kornia_lk.cli.features`. User errors (missing or unreadable files, bad option values, images of different
-sizes, an unavailable device, an output that is one of the inputs, weights that cannot be had) print a single line
-``kornia-lk: error: ...`` to stderr and exit with status 2; Ctrl-C exits with 130. Nothing in the library imports
-this package.
+``--channels FILE``, :mod:`~kornia_lk.cli.track`: follow a plane through a sequence, :mod:`~kornia_lk.cli.train`:
+fine-tune a pyramid, its options parsed by LightningCLI); what they share is in :mod:`~kornia_lk.cli.common`
+(:func:`~kornia_lk.cli.common.add_command` builds each subcommand's parser, whose ``--help`` shows the defaults),
+the feature and ``--channels`` options in :mod:`~kornia_lk.cli.features`. User errors (missing or unreadable files,
+bad option values, frames of different sizes where a command needs one size, an unavailable device, an output
+that is one of the inputs, weights that cannot be had) print a single line ``kornia-lk: error: ...`` to stderr and
+exit with status 2; Ctrl-C exits with 130. Nothing in the library imports this package.
 """
 
 from __future__ import annotations
