@@ -730,7 +730,8 @@ class TestTrackerConfig:
         )
         assert config.quality_level == 1 and config.quality_source in QUALITY_SOURCES
         assert config.motion_model in MOTION_MODELS and config.lk_options == {}
-        assert len(TrackerConfig.field_names()) == 20
+        assert (config.search, config.search_starts, config.search_rank) == (True, 4, "correlation")
+        assert len(TrackerConfig.field_names()) == 26
 
     @pytest.mark.parametrize(
         ("field", "value"),
@@ -881,18 +882,21 @@ class TestTrackerParts:
         assert RecoverySearch([], [], budget=4, batch=2, focal=100.0).next_batch() == []
 
     def test_budget_bounds_the_cost_of_a_lost_frame(self, camera, sweep):
-        """A frame of another scene runs at most 1 + recovery_budget alignments; the exhaustive search runs more."""
+        """A frame of another scene runs at most 1 + recovery_budget alignments (without the global search; with it,
+        search_starts more); the exhaustive search runs more."""
         frames, _ = sweep
         sequence = [*frames[:8], other_scene("graf2.jpg")[0]]
         counts = {}
         for budget, batch in ((4, 2), (2, 1), (8, None)):
-            tracker = RotationTracker(K=camera["K"], recovery_budget=budget, recovery_batch=batch)
+            tracker = RotationTracker(K=camera["K"], recovery_budget=budget, recovery_batch=batch, search=False)
             lost = tracker.track_sequence(sequence, progress=False)[-1]
             assert not lost.tracked and 1 < lost.attempts <= 1 + budget
             counts[budget] = lost.attempts
         assert counts[2] < counts[4] < counts[8]
-        off = RotationTracker(K=camera["K"], recovery_budget=0).track_sequence(sequence, progress=False)[-1]
-        assert not off.tracked and off.attempts == 1
+        off = RotationTracker(K=camera["K"], recovery_budget=0, search=False).track_sequence(sequence, progress=False)
+        assert not off[-1].tracked and off[-1].attempts == 1
+        searched = RotationTracker(K=camera["K"], search_starts=3).track_sequence(sequence, progress=False)[-1]
+        assert searched.found == "lost" and counts[4] < searched.attempts <= 1 + 4 + 3
 
     def test_budgeted_recovery_keeps_the_exhaustive_poses_on_a_sweep(self, camera, sweep, tracked_sweep):
         """Where every first alignment is strong the poses are those of the exhaustive search, bit for bit; after a

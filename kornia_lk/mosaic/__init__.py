@@ -1,13 +1,14 @@
 """Spherical mosaicing: rotation tracking against a keyframe map, equirectangular projection, feather blending.
 
 The stages are separate, as in a stitching pipeline: :class:`RotationTracker` estimates world-from-camera rotations
-(:mod:`~kornia_lk.mosaic.tracker`; its settings :class:`TrackerConfig` in :mod:`~kornia_lk.mosaic.config`, its
-parts in :mod:`~kornia_lk.mosaic.quality`, :mod:`~kornia_lk.mosaic.prediction`, :mod:`~kornia_lk.mosaic.recovery`,
-:mod:`~kornia_lk.mosaic.tracked` and the map in :mod:`~kornia_lk.mosaic.keyframes`), :func:`project_to_panorama`
-warps images onto the sphere (:mod:`~kornia_lk.mosaic.projection`, which also states the axes), and
-:func:`feather_composite` blends them (:mod:`~kornia_lk.mosaic.compositing`); :func:`render_panorama` chains the
-last two. :func:`render_rotation_sequence` renders test sequences of a camera rotating in front of a real image.
-Inputs are checked at these boundaries (:mod:`~kornia_lk.mosaic.checks`).
+(:mod:`~kornia_lk.mosaic.tracker`; its settings :class:`TrackerConfig` in :mod:`~kornia_lk.mosaic.config`, its parts
+in :mod:`~kornia_lk.mosaic.quality`, :mod:`~kornia_lk.mosaic.prediction`, :mod:`~kornia_lk.mosaic.recovery`, the
+global search :mod:`~kornia_lk.mosaic.search`, :mod:`~kornia_lk.mosaic.tracked` and the map in
+:mod:`~kornia_lk.mosaic.keyframes`), :func:`project_to_panorama` warps images onto the sphere
+(:mod:`~kornia_lk.mosaic.projection`, which also states the axes), and :func:`feather_composite` blends them
+(:mod:`~kornia_lk.mosaic.compositing`); :func:`render_panorama` chains the last two.
+:func:`render_rotation_sequence` renders test sequences of a camera rotating in front of a real image. Inputs are
+checked at these boundaries (:mod:`~kornia_lk.mosaic.checks`).
 """
 
 from __future__ import annotations
@@ -27,19 +28,23 @@ from kornia_lk.mosaic.projection import (
     sample_panorama,
 )
 from kornia_lk.mosaic.quality import warped_gradient_ncc
+from kornia_lk.mosaic.search import FOUND, RotationSearch, SearchStart, search_offsets
 from kornia_lk.mosaic.synthetic import relight, render_rotation_sequence
 from kornia_lk.mosaic.tracked import TrackedFrame
 from kornia_lk.mosaic.tracker import CNN_BORDER_CROP, TRACKER_VGG16_LEVELS, RotationTracker
 
 __all__ = [
     "CNN_BORDER_CROP",
+    "FOUND",
     "MOTION_MODELS",
     "QUALITY_SOURCES",
     "TRACKER_VGG16_LEVELS",
     "Keyframe",
     "KeyframeMap",
     "Panorama",
+    "RotationSearch",
     "RotationTracker",
+    "SearchStart",
     "TrackedFrame",
     "TrackerConfig",
     "camera_rays",
@@ -56,6 +61,7 @@ __all__ = [
     "render_panorama",
     "render_rotation_sequence",
     "sample_panorama",
+    "search_offsets",
     "view_overlap",
     "warped_gradient_ncc",
 ]

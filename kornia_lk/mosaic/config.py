@@ -7,13 +7,16 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field, fields
 from typing import Any
 
-__all__ = ["MOTION_MODELS", "QUALITY_SOURCES", "TrackerConfig"]
+__all__ = ["MOTION_MODELS", "QUALITY_SOURCES", "SEARCH_RANKS", "TrackerConfig"]
 
 #: Pose predictions accepted by :class:`~kornia_lk.mosaic.RotationTracker`.
 MOTION_MODELS = ("constant_velocity", "constant_pose")
 
 #: What :class:`~kornia_lk.mosaic.RotationTracker` scores alignments on.
 QUALITY_SOURCES = ("image", "features")
+
+#: How the global search ranks its grid of rotations (:class:`~kornia_lk.mosaic.search.RotationSearch`).
+SEARCH_RANKS = ("correlation", "cost")
 
 
 @dataclass(frozen=True)
@@ -50,6 +53,17 @@ class TrackerConfig:
         recovery_batch: recovery alignments run at once, in order of promise, stopping after the first batch that
             holds a strong alignment, ``>= 1``; ``None`` runs all ``recovery_budget`` candidates in one batch (in a
             fixed order, repeats included: the exhaustive search of earlier versions) and keeps the best.
+        search: when the prediction and the recovery give no accepted alignment, search rotations around the last
+            pose and every keyframe (:class:`~kornia_lk.mosaic.search.RotationSearch`) before reporting the frame
+            lost; ``False`` reports it lost there.
+        search_starts: full alignments the search runs at most (its best grid rotations), ``>= 1``.
+        search_spacing: the search grid's step in pixels of the coarsest level searched, ``> 0``.
+        search_levels: coarsest levels whose cost ranks the search grid with ``search_rank="cost"``, ``>= 1``.
+        search_roll: largest roll searched, degrees in ``[0, 90)`` (0: pan and tilt only).
+        search_rank: how the search grid is ranked, one of :data:`SEARCH_RANKS`: ``"correlation"`` (the gradient
+            correlation, the measure the quality check thresholds, of gray levels at the coarsest level's stride) or
+            ``"cost"`` (the LK cost of the coarsest ``search_levels`` levels,
+            :meth:`~kornia_lk.lk.LucasKanade.cost_at`, over its median).
         min_texture: smallest standard deviation of a frame's gray image (values in [0, 1]) for it to be tracked,
             ``>= 0``.
         overlap_grid: grid points per side on which view overlaps are measured, ``>= 1``.
@@ -87,6 +101,12 @@ class TrackerConfig:
     coast_frames: int = 5
     recovery_budget: int = 4
     recovery_batch: int | None = 2
+    search: bool = True
+    search_starts: int = 4
+    search_spacing: float = 2.0
+    search_levels: int = 1
+    search_roll: float = 0.0
+    search_rank: str = "correlation"
     min_texture: float = 0.01
     overlap_grid: int = 16
     tol: float = 1e-3
@@ -139,6 +159,18 @@ class TrackerConfig:
             or self.recovery_batch < 1
         ):
             raise ValueError(f"recovery_batch must be an int >= 1 or None, got {self.recovery_batch!r}")
+        if not isinstance(self.search, bool):
+            raise ValueError(f"search must be True or False, got {self.search!r}")
+        for name in ("search_starts", "search_levels"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < 1:
+                raise ValueError(f"{name} must be an int >= 1, got {value!r}")
+        if not self.search_spacing > 0.0:
+            raise ValueError(f"search_spacing must be > 0 (coarse level pixels), got {self.search_spacing}")
+        if not 0.0 <= self.search_roll < 90.0:
+            raise ValueError(f"search_roll must be in [0, 90) degrees, got {self.search_roll}")
+        if self.search_rank not in SEARCH_RANKS:
+            raise ValueError(f"search_rank must be one of {SEARCH_RANKS}, got {self.search_rank!r}")
         if not self.min_texture >= 0.0:
             raise ValueError(f"min_texture must be >= 0, got {self.min_texture}")
         if self.overlap_grid < 1:

@@ -39,6 +39,9 @@ class TrackedFrame:
         strong: the alignment converged and scored at least ``keyframe_quality`` (a tracked frame that is not
             strong was accepted on ``min_quality`` alone and may be off by a degree or more); the first keyframe
             counts as strong.
+        found: how the pose was found, one of :data:`~kornia_lk.mosaic.search.FOUND`: ``"tracked"`` (from the
+            prediction or the recovery), ``"searched"`` (by the global search, the frame before tracked),
+            ``"relocalised"`` (by the global search after lost frames) or ``"lost"`` (every untracked frame).
     """
 
     index: int
@@ -53,6 +56,11 @@ class TrackedFrame:
     status: int = -1
     attempts: int = 0
     strong: bool = False
+    found: str = "tracked"
+
+    def __post_init__(self) -> None:
+        if not self.tracked:
+            self.found = "lost"
 
 
 @dataclass

@@ -25,6 +25,7 @@ from kornia_lk.mosaic.keyframes import Keyframe, KeyframeMap
 from kornia_lk.mosaic.prediction import PosePredictor
 from kornia_lk.mosaic.quality import QualityLevel, warped_gradient_ncc
 from kornia_lk.mosaic.recovery import RecoveryPlanner, keyframe_order
+from kornia_lk.mosaic.search import RotationSearch
 from kornia_lk.mosaic.tracked import Attempts, TrackedFrame
 from kornia_lk.pyramids import PyramidLevel
 from kornia_lk.selection import ChannelSelection
@@ -65,8 +66,11 @@ class RotationTracker:
        ``recovery_batch`` alignments at once, most promising first (other keyframes from the prediction, then other
        starting poses: :class:`~kornia_lk.mosaic.recovery.RecoveryPlanner`), skipping starts that would repeat an
        alignment already run, and stopping after the first batch that holds a strong alignment. The accepted
-       attempt of highest quality wins. If none is accepted the frame is lost: it keeps the last tracked pose and
-       is not added to the map.
+       attempt of highest quality wins. If none is accepted and ``search`` is on, a grid of rotations around the
+       last pose and every keyframe is scored on the coarsest level and at most ``search_starts`` full
+       alignments run from the best (:class:`~kornia_lk.mosaic.search.RotationSearch`; ``found`` says
+       ``"searched"``, or ``"relocalised"`` after lost frames). If still none is accepted the frame is lost: it
+       keeps the last tracked pose and is not added to the map.
     6. A tracked frame becomes a keyframe when its overlap with every keyframe is below ``keyframe_overlap``, or
        (``refresh_ratio``) when its quality fell below ``refresh_ratio`` times the best quality any frame scored
        against the same keyframe and the alignment is strong: the scene's appearance has drifted (lighting,
@@ -159,6 +163,7 @@ class RotationTracker:
         self._motion = PosePredictor(self.config.motion_model, self.config.coast_frames)
         config = self.config
         self._recovery = RecoveryPlanner(config.recovery_budget, config.min_view_overlap, config.recovery_batch)
+        self._search = RotationSearch.of(config) if config.search else None
 
     @property
     def keyframes(self) -> list[Keyframe]:
@@ -252,12 +257,15 @@ class RotationTracker:
         prediction = self._motion.predict() if guess is None else guess
         overlaps = self.map.overlaps(prediction)
         order = keyframe_order(overlaps)
-        attempt = self._align(levels, score_level, [order[0]], [prediction])
+        align = functools.partial(self._align, levels, score_level)
+        attempt = align([order[0]], [prediction])
         if not bool(attempt.strong[0]) and self.config.recovery_budget > 0:
-            align = functools.partial(self._align, levels, score_level)
             attempt = self._recovery.recover(align, attempt, self.map, order, overlaps, prediction, self._motion.last)
-        attempts = len(attempt.indices)
-        k = attempt.best()
+        before = len(attempt.indices)
+        if self._search is not None and not bool(attempt.accepted.any()):
+            attempt = self._search.recover(align, attempt, self.lk, self.map, frame, levels, self._motion.last)
+        attempts, k = len(attempt.indices), attempt.best()
+        found = "tracked" if k < before else "relocalised" if self._motion.missed else "searched"
         keyframe_index, rotation, status = attempt.indices[k], attempt.rotations[k], int(attempt.status[k])
         cost, quality = float(attempt.cost[k]), float(attempt.quality[k])
         if not bool(attempt.accepted[k]):
@@ -287,6 +295,7 @@ class RotationTracker:
             status=status,
             attempts=attempts,
             strong=strong,
+            found=found,
         )
         self.history.append(result)
         return result

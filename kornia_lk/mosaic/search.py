@@ -1,0 +1,298 @@
+"""Global search over rotations for a frame the prediction and the recovery missed: a grid of pan, tilt (and roll)
+offsets around the last pose and around every keyframe's pose, scored at the coarsest level without iterating, and
+the few most promising rotations as starts for full alignments.
+
+A large jump between photographs (a third of the field of view or more) or a return after a loss puts the frame far
+outside the basin of the LK layer's coarsest level, so no start the tracker derives from its motion converges. The
+grid's step is tied to that basin: ``spacing`` level pixels of the coarsest level searched, i.e.
+``spacing * stride / f`` radians (``f`` the focal length in pixels), so that every pose within the grid's reach lies
+within about ``spacing / 2`` coarse pixels of a grid point; its reach is tied to the field of view: every offset
+whose view still overlaps the centre's by about ``min_overlap``. Each centre's grid is scored in one batch against
+that keyframe, by default by the gradient correlation the tracker's quality check thresholds
+(:func:`~kornia_lk.quality.warped_gradient_ncc`) on gray Gaussian levels of about the coarsest level's stride, so
+that scoring costs the same for every pyramid (``rank="cost"``: the LK cost of the coarsest feature levels,
+:meth:`~kornia_lk.lk.LucasKanade.cost_at`, over the median of the grid, which on real photographs favoured poses
+where little texture overlaps, see ``docs/mosaic.md``), and at most ``starts`` full alignments run, most promising
+first, no two from within two grid steps of each other: a hard frame costs a bounded time.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from kornia_lk.lk import LucasKanade
+from kornia_lk.mosaic.config import SEARCH_RANKS, TrackerConfig
+from kornia_lk.mosaic.keyframes import KeyframeMap
+from kornia_lk.mosaic.projection import pan_tilt_rotation
+from kornia_lk.mosaic.recovery import keyframe_order, shift_pixels
+from kornia_lk.mosaic.tracked import Attempts
+from kornia_lk.prepared import PreparedTemplate
+from kornia_lk.pyramids import ImagePyramid, PyramidLevel
+from kornia_lk.quality import warped_gradient_ncc
+from kornia_lk.warps import Rotation
+
+__all__ = ["FOUND", "MIN_GRID_POINTS", "RotationSearch", "SearchStart", "search_offsets"]
+
+#: How a tracked frame's pose was found (:attr:`~kornia_lk.mosaic.TrackedFrame.found`): from the prediction or the
+#: recovery, by the global search while tracking, by the global search after lost frames, or not at all.
+FOUND = ("tracked", "searched", "relocalised", "lost")
+
+#: Grid points scored at once by the gradient correlation.
+CHUNK = 256
+
+#: A centre whose grid has fewer points overlapping the frame than this is not ranked (no median to compare with).
+MIN_GRID_POINTS = 5
+
+
+def search_offsets(
+    K: Tensor, size: tuple[int, int], spacing: float, min_overlap: float = 0.3, roll: float = 0.0
+) -> Tensor:
+    """Camera-frame offsets of a search grid: pan and tilt every ``spacing`` radians out to ``(1 - min_overlap)``
+    of the field of view either side, and roll in ``[-roll, roll]`` at the step that moves the image corners by
+    ``spacing * f``; the identity first, then by increasing angle.
+
+    A pose around a centre ``C`` (world-from-camera) is ``C @ offset``: pans turn the camera right, tilts raise it
+    (:func:`~kornia_lk.mosaic.pan_tilt_rotation`).
+
+    Args:
+        K: ``(3, 3)`` intrinsics in pixels.
+        size: ``(H, W)`` of the frames.
+        spacing: grid step in radians, ``> 0``.
+        min_overlap: overlap of the farthest offsets with the centre's view, in ``[0, 1)``.
+        roll: largest roll in radians, ``>= 0`` (0: no roll).
+
+    Returns:
+        ``(G, 3, 3)`` rotations in ``K``'s dtype.
+
+    Example:
+        >>> K = torch.tensor([[100.0, 0.0, 49.5], [0.0, 100.0, 49.5], [0.0, 0.0, 1.0]])
+        >>> offsets = search_offsets(K, (100, 100), spacing=0.1)  # 53 degrees wide: 13 pans x 13 tilts
+        >>> offsets.shape, bool(torch.equal(offsets[0], torch.eye(3)))
+        (torch.Size([169, 3, 3]), True)
+    """
+    if not spacing > 0:
+        raise ValueError(f"spacing must be > 0 radians, got {spacing}")
+    if not 0.0 <= min_overlap < 1.0:
+        raise ValueError(f"min_overlap must be in [0, 1), got {min_overlap}")
+    if not roll >= 0:
+        raise ValueError(f"roll must be >= 0 radians, got {roll}")
+    height, width = size
+    fx, fy, cx, cy = (float(v) for v in (K[0, 0], K[1, 1], K[0, 2], K[1, 2]))
+    fov_x = math.atan((width - 1 - cx + 0.5) / fx) + math.atan((cx + 0.5) / fx)
+    fov_y = math.atan((height - 1 - cy + 0.5) / fy) + math.atan((cy + 0.5) / fy)
+
+    def steps(reach: float, step: float) -> Tensor:
+        count = math.floor(reach / step + 1e-9)
+        return step * torch.arange(-count, count + 1, dtype=torch.float64)
+
+    pans = steps((1.0 - min_overlap) * fov_x, spacing)
+    tilts = steps((1.0 - min_overlap) * fov_y, spacing)
+    half_diagonal = 0.5 * math.hypot(width, height)
+    rolls = steps(roll, spacing * (fx + fy) / 2.0 / half_diagonal) if roll > 0 else torch.zeros(1, dtype=torch.float64)
+    pan, tilt, rol = torch.meshgrid(pans, tilts, rolls, indexing="ij")
+    offsets = pan_tilt_rotation(pan.reshape(-1), tilt.reshape(-1), rol.reshape(-1))
+    cos = ((offsets.diagonal(dim1=-2, dim2=-1).sum(-1) - 1.0) / 2.0).clamp(-1.0, 1.0)
+    order = torch.argsort(torch.acos(cos).round(decimals=9), stable=True)
+    return offsets[order].to(K.dtype)
+
+
+@dataclass(frozen=True)
+class SearchStart:
+    """A start for a full alignment found by :class:`RotationSearch`.
+
+    Attributes:
+        keyframe: index of the keyframe to align to.
+        rotation: ``(3, 3)`` world-from-camera rotation of the frame to start from.
+        score: its cost over the median cost of its centre's grid (lower is more promising).
+    """
+
+    keyframe: int
+    rotation: Tensor
+    score: float
+
+
+class RotationSearch:
+    """Scores a grid of rotations around the last pose and every keyframe on the coarsest level; the best are starts.
+
+    Args:
+        starts: full alignments the search hands out at most, ``>= 1``: a hard frame costs at most this many more.
+        spacing: grid step in pixels of the coarsest level searched, ``> 0`` (about the half-width of its basin).
+        levels: coarsest levels whose costs rank the grid (their scores are averaged), ``>= 1``.
+        min_overlap: the grid reaches the offsets overlapping the centre's view by about this, and a grid point is
+            ranked only where at least this fraction of the keyframe's coarsest level lands in the frame.
+        roll: largest roll searched, radians (0: pan and tilt only).
+        rank: ``"correlation"``: the gradient correlation (:func:`~kornia_lk.quality.warped_gradient_ncc`) of gray
+            Gaussian levels at about the coarsest level's stride, what the tracker's quality check thresholds,
+            insensitive to exposure and lowest where little texture overlaps; ``"cost"``: the LK cost of the
+            ``levels`` coarsest levels
+            (:meth:`~kornia_lk.lk.LucasKanade.cost_at`) over the median of the centre's grid.
+
+    Example:
+        >>> search = RotationSearch(starts=2)
+        >>> search.starts, search.spacing
+        (2, 2.0)
+    """
+
+    def __init__(
+        self,
+        starts: int = 4,
+        spacing: float = 2.0,
+        levels: int = 1,
+        min_overlap: float = 0.3,
+        roll: float = 0.0,
+        rank: str = "correlation",
+    ) -> None:
+        if starts < 1 or levels < 1 or not spacing > 0:
+            raise ValueError(f"starts and levels must be >= 1 and spacing > 0, got {starts}, {levels}, {spacing}")
+        if rank not in SEARCH_RANKS:
+            raise ValueError(f"rank must be one of {SEARCH_RANKS}, got {rank!r}")
+        self.starts, self.spacing, self.levels = int(starts), float(spacing), int(levels)
+        self.min_overlap, self.roll = float(min_overlap), float(roll)
+        self.rank = rank
+        self._offsets: tuple[tuple, Tensor] | None = None
+        self._grays: dict[int, PyramidLevel] = {}  # keyframe index -> its gray level at the coarse stride
+
+    @classmethod
+    def of(cls, config: TrackerConfig) -> RotationSearch:
+        """The search of a tracker's settings (``search_*`` and ``min_view_overlap``)."""
+        roll = math.radians(config.search_roll)
+        settings = (config.search_starts, config.search_spacing, config.search_levels, config.min_view_overlap, roll)
+        return cls(*settings, rank=config.search_rank)
+
+    def recover(
+        self,
+        align: Callable[[list[int], list[Tensor]], Attempts],
+        attempts: Attempts,
+        lk: LucasKanade,
+        keyframes: KeyframeMap,
+        frame: Tensor,
+        levels: Sequence[PyramidLevel],
+        last: Tensor | None,
+    ) -> Attempts:
+        """``attempts`` joined by the alignments from the search's starts (one batch; none when it finds none).
+
+        Args:
+            align: aligns the frame to keyframe indices from ``(3, 3)`` starting rotations, as one batch.
+            attempts: the frame's alignments so far.
+            lk, keyframes, frame, levels, last: as in :meth:`search`.
+        """
+        starts = self.search(lk, keyframes, frame, levels, last)
+        if not starts:
+            return attempts
+        return attempts + align([start.keyframe for start in starts], [start.rotation for start in starts])
+
+    def offsets(self, K: Tensor, size: tuple[int, int], stride: float) -> Tensor:
+        """The grid's ``(G, 3, 3)`` offsets for a coarsest level of ``stride`` input pixels per level pixel
+        (kept from one frame to the next)."""
+        key = (tuple(K.flatten().tolist()), tuple(size), float(stride), K.device, K.dtype)
+        if self._offsets is None or self._offsets[0] != key:
+            focal = float(K[0, 0] + K[1, 1]) / 2.0
+            offsets = search_offsets(K, size, self.spacing * stride / focal, self.min_overlap, self.roll)
+            self._offsets = (key, offsets)
+        return self._offsets[1]
+
+    def _coarse(self, keyframes: KeyframeMap, index: int) -> PreparedTemplate | list[PyramidLevel]:
+        keyframe = keyframes[index]
+        if keyframe.prepared is None:
+            return list(keyframe.levels[-self.levels :])
+        p = keyframe.prepared
+        weights = None if p.weights is None else p.weights[-self.levels :]
+        return PreparedTemplate(p.levels[-self.levels :], p.states[-self.levels :], p.signature, weights)
+
+    def _score(
+        self, lk: LucasKanade, warp: Rotation, template: Any, coarse: list[PyramidLevel], params: Tensor
+    ) -> Tensor:
+        """``(G,)`` cost over the median cost of the grid (``inf`` where too little of the keyframe lands inside)."""
+        depth = len(coarse)
+        costs = lk.cost_at(template, coarse, params)
+        cost = costs.cost[-depth:]  # (depth, G)
+        valid = (costs.overlap[-1] >= self.min_overlap) & torch.isfinite(cost).all(0)
+        if int(valid.sum()) < MIN_GRID_POINTS:
+            return torch.full_like(cost[0], math.inf)
+        median = cost[:, valid].median(dim=1).values.clamp_min(torch.finfo(cost.dtype).tiny)
+        return torch.where(valid, (cost / median[:, None]).mean(0), torch.full_like(cost[0], math.inf))
+
+    def _gray(self, image: Tensor, stride: float, keyframe: int | None = None) -> PyramidLevel:
+        """The gray Gaussian level of ``image`` ``(1, 3, H, W)`` whose stride is about ``stride`` (at least 8 pixels a
+        side), kept per keyframe: the correlation costs the same whatever pyramid the tracker aligns with."""
+        if keyframe is not None and keyframe in self._grays:
+            return self._grays[keyframe]
+        depth = max(1, round(math.log2(max(stride, 1.0)))) + 1
+        level = ImagePyramid(depth, mode="gray", min_size=8)(image.float())[-1]
+        if keyframe is not None:
+            self._grays[keyframe] = level
+        return level
+
+    def _correlation(self, warp: Rotation, template: PyramidLevel, reference: PyramidLevel, params: Tensor) -> Tensor:
+        """``(G,)`` minus the gradient correlation of two gray levels (``inf`` where too little overlaps)."""
+        scores = []
+        for chunk in params.split(CHUNK):
+            ncc, used = warped_gradient_ncc(template, reference, warp.matrix(chunk), min_valid=self.min_overlap)
+            scores.append(torch.where(used >= self.min_overlap, -ncc, torch.full_like(ncc, math.inf)))
+        return torch.cat(scores)
+
+    @torch.no_grad()
+    def search(
+        self,
+        lk: LucasKanade,
+        keyframes: KeyframeMap,
+        frame: Tensor,
+        levels: Sequence[PyramidLevel],
+        last: Tensor | None,
+    ) -> list[SearchStart]:
+        """The most promising starts (at most ``starts``, best first, no two within a grid step of each other).
+
+        Args:
+            lk: the tracker's LK layer (its :class:`~kornia_lk.warps.Rotation` warp and options).
+            keyframes: the map; every keyframe is a centre, from its own pose.
+            frame: ``(1, 3, H, W)`` the frame (scored with ``rank="correlation"``).
+            levels: the frame's pyramid, finest first (batch 1; its coarsest level sets the grid's step, and is
+                scored with ``rank="cost"``).
+            last: ``(3, 3)`` last tracked pose, a centre too (against the keyframe that overlaps it most), or
+                ``None``.
+        """
+        if not len(keyframes):
+            return []
+        depth = min(self.levels, len(levels))
+        coarse = list(levels[-depth:])
+        stride = float(max(coarse[-1].stride))
+        offsets = self.offsets(keyframes.K, keyframes.size, stride)
+        warp = Rotation(keyframes.K)
+        image = self._gray(frame, stride) if self.rank == "correlation" else None
+        centres = [(j, keyframes[j].rotation) for j in range(len(keyframes))]
+        if last is not None:
+            centres.insert(0, (keyframe_order(keyframes.overlaps(last))[0], last))
+        scores, owners, poses = [], [], []
+        for index, centre in centres:
+            poses_c = centre @ offsets  # (G, 3, 3) R_wf
+            params = warp.from_rotation_matrix(poses_c.transpose(-1, -2) @ keyframes[index].rotation)
+            template = self._coarse(keyframes, index)
+            if self.rank == "cost":
+                score = self._score(lk, warp, template, coarse, params)
+            else:
+                score = self._correlation(warp, self._gray(keyframes[index].image, stride, index), image, params)
+            if not bool(torch.isfinite(score).any()):
+                continue
+            scores.append(score)
+            owners.append(torch.full_like(score, index, dtype=torch.long))
+            poses.append(poses_c)
+        if not scores:
+            return []
+        score, owner, pose = torch.cat(scores), torch.cat(owners), torch.cat(poses)
+        focal = float(keyframes.K[0, 0] + keyframes.K[1, 1]) / 2.0
+        apart = 2.0 * self.spacing * stride  # input pixels: two grid steps
+        chosen: list[SearchStart] = []
+        for k in torch.argsort(score, stable=True).tolist():
+            if not math.isfinite(float(score[k])) or len(chosen) == self.starts:
+                break
+            picked = [start.rotation for start in chosen]
+            if picked and bool((shift_pixels(pose[k], torch.stack(picked), focal) < apart).any()):
+                continue
+            chosen.append(SearchStart(int(owner[k]), pose[k], float(score[k])))
+        return chosen
