@@ -11,7 +11,8 @@ angle, so it does not depend on the image scale: the Adobe sequences (gray, down
 Every tracked frame of the winning run is projected onto an equirectangular panorama and feather-blended
 (:func:`kornia_lk.mosaic.render_panorama`). Writes ``OUT/<name>.png`` (``<name>_vgg16.png`` with ``--pyramid vgg16``)
 and ``OUT/<name>_poses.json`` (the field-of-view search, ``K``, and per frame the file, world-from-camera rotation,
-keyframe and tracked flags, cost and quality), and prints a table.
+keyframe and tracked flags, how it was found (``tracked``, ``searched``, ``relocalised``, ``lost``), cost and
+quality), and prints a table.
 
 Run: ``python examples/mosaic_panorama.py [--sequences halfdome,goldengate,weir] [--pyramid rgb|vgg16]
 [--fovs 30,40,50,60,70,80] [--refine 5] [--fov DEG] [--max-size 480] [--keyframe-overlap 0.9] [--out out/mosaic]
@@ -144,6 +145,7 @@ def _poses(paths: list[Path], trials: list[FovTrial], pyramid: str) -> dict[str,
                 "rotation": frame.rotation.double().cpu().tolist(),
                 "keyframe": frame.keyframe,
                 "tracked": frame.tracked,
+                "found": frame.found,
                 "cost": frame.cost if math.isfinite(frame.cost) else None,
                 "quality": frame.quality,
             }

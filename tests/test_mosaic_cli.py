@@ -26,6 +26,7 @@ FRAME_KEYS = {
     "rotation",
     "keyframe",
     "tracked",
+    "found",
     "cost",
     "keyframe_index",
     "overlap",
@@ -80,6 +81,8 @@ def test_mosaic_writes_panorama_and_poses(sequence, tmp_path, capsys):
     assert [entry["file"] for entry in frames] == sequence["paths"]
     assert all(FRAME_KEYS <= set(entry) for entry in frames)
     assert all(entry["tracked"] for entry in frames) and frames[0]["keyframe"]
+    assert {entry["found"] for entry in frames} <= {"tracked", "searched", "relocalised"}
+    assert document["search"] == {"starts": 4, "spacing": 2.0, "roll": 0.0}
     assert len(document["keyframes"]) >= 2, "the pan must add keyframes"
     assert document["keyframes"] == [entry["index"] for entry in frames if entry["keyframe"]]
     errors = [
@@ -151,6 +154,8 @@ def bad_inputs(sequence) -> dict:
         (["--fov", "40"], "FRAMES"),
         (["{frame}", "--fov", "40", "--pyramid", "hog"], "--pyramid"),
         (["{frame}", "--fov", "40", "--keyframe-overlap", "1.5"], "--keyframe-overlap"),
+        (["{frame}", "--fov", "40", "--search-starts", "0"], "--search-starts"),
+        (["{frame}", "--fov", "40", "--search-roll", "90"], "--search-roll"),
         (["{frame}", "--fov", "40", "--poses", "no_dir/poses.json"], "--poses"),
         (["{frame}", "--fov", "40", "--pyramid", "vgg16", "--weights", "missing.pt"], "--weights"),
     ],
@@ -170,3 +175,34 @@ def test_bad_output_path(bad_inputs, out, word, tmp_path, monkeypatch, capsys):
     assert main(["mosaic", bad_inputs["frame"], "--fov", "40", "--out", out]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--out" in err[0] and word in err[0], err
+
+
+@pytest.fixture(scope="module")
+def jump(tmp_path_factory) -> list[str]:
+    """Two views of graf1.jpg 23 degrees apart (60 degree field of view): beyond LK's reach from the first pose."""
+    source = bundled_image("graf1.jpg")
+    rotations = pan_tilt_rotation(torch.deg2rad(torch.tensor([0.0, 20.0])), torch.deg2rad(torch.tensor([0.0, 12.0])))
+    size = (120, 160)
+    K_source = intrinsics_from_fov(130.0, *source.shape[-2:])
+    frames, _ = render_rotation_sequence(source, K_source, intrinsics_from_fov(60.0, *size), rotations, size)
+    folder = tmp_path_factory.mktemp("jump")
+    return [_save(folder / f"jump_{t}.png", frame) for t, frame in enumerate(frames)]
+
+
+def test_search_flags_and_found(jump, tmp_path, capsys):
+    argv = ["mosaic", *jump, "--fov", "60", "--pyramid", "gray", "--out", str(tmp_path / "pano.png")]
+    assert main([*argv, "--poses", str(tmp_path / "on.json"), "--search-starts", "2"]) == 0
+    assert "tracked: 2 (searched 1, relocalised 0)   lost: 0" in capsys.readouterr().out
+    on = json.loads((tmp_path / "on.json").read_text())
+    assert [entry["found"] for entry in on["frames"]] == ["tracked", "searched"]
+    assert on["search"]["starts"] == 2 and on["frames"][1]["attempts"] <= 1 + 4 + 2
+    assert main([*argv, "--poses", str(tmp_path / "off.json"), "--no-search"]) == 0
+    off = json.loads((tmp_path / "off.json").read_text())
+    assert [entry["found"] for entry in off["frames"]] == ["tracked", "lost"] and off["search"] is None
+
+
+def test_help_states_the_search_defaults(capsys):
+    assert main(["mosaic", "--help"]) == 0
+    text = " ".join(capsys.readouterr().out.split())
+    assert "--no-search" in text and "(default: search)" in text
+    assert f"(default: {mosaic.TrackerConfig().search_starts})" in text

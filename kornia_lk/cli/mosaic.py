@@ -15,7 +15,6 @@ import dataclasses
 import math
 import sys
 import time
-from dataclasses import dataclass, field
 from typing import Any
 
 import torch
@@ -31,7 +30,6 @@ from kornia_lk.cli.common import (
     check_image_output,
     check_writable,
     device_option,
-    finite_or_none,
     fraction,
     image_size,
     int_at_least,
@@ -47,16 +45,15 @@ from kornia_lk.cli.features import (
     add_channels_option,
     add_feature_options,
     channels_record,
-    channels_summary,
     make_pyramid,
     read_channels,
 )
+from kornia_lk.cli.mosaic_poses import MosaicRun, document, frame_record, kept, summary
 from kornia_lk.io import save_image
-from kornia_lk.mosaic import RotationTracker, TrackedFrame, TrackerConfig, render_panorama
+from kornia_lk.mosaic import RotationTracker, TrackerConfig, render_panorama
 from kornia_lk.mosaic.projection import footprint_extent
 from kornia_lk.mosaic.tracker import TRACKER_VGG16_LEVELS
 from kornia_lk.pyramids.resize import fit_size, resize_images
-from kornia_lk.solver import Status
 
 __all__ = ["MAX_PANORAMA_PIXELS", "MAX_PANORAMA_WIDTH", "add_parser", "run"]
 
@@ -72,6 +69,16 @@ def _pano_width(text: str) -> int:
     value = int_at_least(16)(text)
     if value > MAX_PANORAMA_WIDTH:
         raise argparse.ArgumentTypeError(f"must be at most {MAX_PANORAMA_WIDTH} pixels, got {value}")
+    return value
+
+
+def _roll(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a number of degrees, got {text!r}") from None
+    if not 0.0 <= value < 90.0:
+        raise argparse.ArgumentTypeError(f"must be in [0, 90) degrees, got {text}")
     return value
 
 
@@ -123,6 +130,29 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         default=None,
         help="a tracked frame whose view overlaps every keyframe by less than F becomes a keyframe (default: "
         f"{defaults['keyframe_overlap']:g}; sparse photo sets with large steps need more, e.g. 0.9)",
+    )
+    parser.add_argument(
+        "--no-search",
+        dest="search",
+        action="store_false",
+        help="report a frame lost when the prediction and the recovery fail, without the global search over "
+        "rotations around the last pose and every keyframe (default: search)",
+    )
+    parser.add_argument(
+        "--search-starts",
+        metavar="N",
+        type=int_at_least(1),
+        default=None,
+        help="full alignments the global search runs at most for one frame, from its N best grid rotations (default: "
+        f"{defaults['search_starts']})",
+    )
+    parser.add_argument(
+        "--search-roll",
+        metavar="DEG",
+        type=_roll,
+        default=None,
+        help=f"largest roll the global search tries, degrees in [0, 90) (default: {defaults['search_roll']:g}: pan and "
+        "tilt only)",
     )
     parser.add_argument(
         "--pano-width",
@@ -179,6 +209,11 @@ def _make_tracker(args: argparse.Namespace, K: Tensor, device: torch.device) -> 
         options["iterations"] = args.iterations
     if args.keyframe_overlap is not None:
         options["keyframe_overlap"] = args.keyframe_overlap
+    options["search"] = args.search
+    if args.search_starts is not None:
+        options["search_starts"] = args.search_starts
+    if args.search_roll is not None:
+        options["search_roll"] = args.search_roll
     pyramid = make_pyramid(args, vgg_levels=TRACKER_VGG16_LEVELS)
     selection = read_channels(args.channels)
     try:
@@ -189,35 +224,7 @@ def _make_tracker(args: argparse.Namespace, K: Tensor, device: torch.device) -> 
 
 
 # -- tracking -------------------------------------------------------------------------------------------------------
-@dataclass
-class _Run:
-    """What the tracking loop produced so far."""
-
-    records: list[dict[str, Any]] = field(default_factory=list)
-    images: list[Tensor] = field(default_factory=list)
-    seconds: float = 0.0
-    channels: dict[str, Any] | None = None  #: the --channels record (channels_record)
-
-
-def _record(path: str, tracked: TrackedFrame) -> dict[str, Any]:
-    """The JSON entry of one tracked frame."""
-    return {
-        "file": path,
-        "index": int(tracked.index),
-        "rotation": tracked.rotation.double().cpu().tolist(),
-        "keyframe": bool(tracked.keyframe),
-        "tracked": bool(tracked.tracked),
-        "cost": finite_or_none(float(tracked.cost)),
-        "keyframe_index": int(tracked.keyframe_index),
-        "overlap": finite_or_none(float(tracked.overlap)),
-        "quality": finite_or_none(float(tracked.quality)),
-        "status": Status(int(tracked.status)).name if int(tracked.status) >= 0 else None,
-        "attempts": int(tracked.attempts),
-        "strong": bool(tracked.strong),
-    }
-
-
-def _track(args: argparse.Namespace, tracker: RotationTracker, size: tuple[int, int], run: _Run) -> None:
+def _track(args: argparse.Namespace, tracker: RotationTracker, size: tuple[int, int], run: MosaicRun) -> None:
     """Track every frame in order, appending to ``run`` as it goes (so an interruption keeps what was done)."""
     from tqdm import tqdm
 
@@ -232,33 +239,12 @@ def _track(args: argparse.Namespace, tracker: RotationTracker, size: tuple[int, 
                 tracked = tracker.track(frame)
             synchronize(device)
             run.seconds += time.perf_counter() - start
-            run.records.append(_record(path, tracked))
+            run.records.append(frame_record(path, tracked))
             run.images.append(frame.cpu())
             lost = sum(not record["tracked"] for record in run.records)
             bar.set_postfix(keyframes=len(tracker.keyframes), lost=lost, refresh=False)
     finally:
         bar.close()
-
-
-def _document(args: argparse.Namespace, K: Tensor, size_in: tuple[int, int], size: tuple[int, int], run: _Run) -> dict:
-    """The ``--poses`` JSON document (``channels``: the ``--channels`` file, rule and channels kept, or ``null``)."""
-    return {
-        "convention": (
-            "rotation: 3x3 world-from-camera (a ray r in the camera maps to R r in the world; world = the first "
-            "tracked frame); "
-            "K: intrinsics in the pixels of the tracked frames (size, height x width), pixel centres at integers"
-        ),
-        "K": K.double().cpu().tolist(),
-        "fov": args.fov,
-        "input_size": list(size_in),
-        "size": list(size),
-        "pyramid": args.pyramid,
-        "channels": run.channels,
-        "frames_total": len(args.frames),
-        "frames": run.records,
-        "keyframes": [record["index"] for record in run.records if record["keyframe"]],
-        "tracking_seconds": run.seconds,
-    }
 
 
 # -- panorama -------------------------------------------------------------------------------------------------------
@@ -282,7 +268,7 @@ def _panorama_size(width: int, rotations: Tensor, K: Tensor, size: tuple[int, in
     return height, width
 
 
-def _panorama(args: argparse.Namespace, tracker: RotationTracker, K: Tensor, run: _Run) -> Any:
+def _panorama(args: argparse.Namespace, tracker: RotationTracker, K: Tensor, run: MosaicRun) -> Any:
     """Composite the tracked frames (or the keyframes) onto the sphere; ``None`` when no frame was tracked."""
     device = args.device
     if args.keyframes_only:
@@ -303,37 +289,7 @@ def _panorama(args: argparse.Namespace, tracker: RotationTracker, K: Tensor, run
         return render_panorama(stack, rotation, K.to(device=device, dtype=stack.dtype), size=size)
 
 
-def _summary(document: dict, run: _Run, panorama: Any, out: str) -> str:
-    frames = document["frames"]
-    tracked = sum(record["tracked"] for record in frames)
-    fps = len(frames) / run.seconds if run.seconds > 0 else math.nan
-    lines = [
-        f"frames: {len(frames)}   tracked: {tracked}   lost: {len(frames) - tracked}   "
-        f"keyframes: {len(document['keyframes'])}   ({document['size'][1]}x{document['size'][0]} px, "
-        f"{document['pyramid']} pyramid)",
-        f"tracking: {run.seconds:.2f} s, {fps:.2f} frames/s (features included, loading excluded)",
-    ]
-    lines += [channels_summary(document["channels"])] if document["channels"] is not None else []
-    if panorama is None:
-        lines.append(f"panorama: none written to {out} (no frame was tracked)")
-    else:
-        height, width = panorama.image.shape[-2:]
-        lines.append(f"panorama: {width}x{height} px -> {out}")
-    return "\n".join(lines)
-
-
 # -- the subcommand -------------------------------------------------------------------------------------------------
-def _kept(args: argparse.Namespace, run: _Run) -> str:
-    """What an interrupted run kept of the poses."""
-    count = len(run.records)
-    frames = f"{count} frame{'' if count == 1 else 's'} tracked"
-    if args.poses is None:
-        return "no poses written"
-    if args.poses == STDOUT:
-        return f"the poses of the {frames} went to standard output"
-    return f"{args.poses} holds the poses of the {frames}"
-
-
 def run(args: argparse.Namespace) -> int:
     """The ``mosaic`` subcommand: track every frame, write the panorama and (``--poses``) the rotations.
 
@@ -356,22 +312,22 @@ def run(args: argparse.Namespace) -> int:
     size = fit_size(*size_in, args.max_size)
     K = intrinsics(args, size_in, size)
     tracker = _make_tracker(args, K, args.device)
-    summary = summary_stream(args.poses)
+    stream = summary_stream(args.poses)
 
-    run_ = _Run(channels=channels_record(args.channels, tracker.channels))
+    run_ = MosaicRun(channels=channels_record(args.channels, tracker.channels))
     try:
         _track(args, tracker, size, run_)
     except KeyboardInterrupt:
-        write_json(args.poses, _document(args, K, size_in, size, run_), "--poses")
+        write_json(args.poses, document(args, K, size_in, size, run_, tracker.config), "--poses")
         print(
-            f"interrupted after {len(run_.records)} of {len(args.frames)} frames: {_kept(args, run_)}; no panorama "
+            f"interrupted after {len(run_.records)} of {len(args.frames)} frames: {kept(args, run_)}; no panorama "
             "written",
             file=sys.stderr,
         )
         return 130
-    document = _document(args, K, size_in, size, run_)
+    poses = document(args, K, size_in, size, run_, tracker.config)
     if args.poses != STDOUT:  # kept whatever happens to the panorama; standard output gets the final document once
-        write_json(args.poses, document, "--poses")
+        write_json(args.poses, poses, "--poses")
     try:
         panorama = _panorama(args, tracker, K, run_)
         if panorama is not None:
@@ -381,20 +337,20 @@ def run(args: argparse.Namespace) -> int:
                 raise CliError(f"--out {args.out}: cannot write: {error.strerror or error}") from None
     except KeyboardInterrupt:
         if args.poses == STDOUT:
-            write_json(args.poses, document, "--poses")
-        print(f"interrupted while compositing: {_kept(args, run_)}; no panorama written", file=sys.stderr)
+            write_json(args.poses, poses, "--poses")
+        print(f"interrupted while compositing: {kept(args, run_)}; no panorama written", file=sys.stderr)
         return 130
     except CliError:
         if args.poses == STDOUT:
-            write_json(args.poses, document, "--poses")
+            write_json(args.poses, poses, "--poses")
         raise
     if panorama is not None:
         extent = [float(value) for value in panorama.extent]
-        document["panorama"] = {"file": args.out, "size": list(panorama.size), "extent": extent}
-        write_json(args.poses, document, "--poses")
+        poses["panorama"] = {"file": args.out, "size": list(panorama.size), "extent": extent}
+        write_json(args.poses, poses, "--poses")
     elif args.poses == STDOUT:
-        write_json(args.poses, document, "--poses")
-    print(_summary(document, run_, panorama, args.out), file=summary)
+        write_json(args.poses, poses, "--poses")
+    print(summary(poses, run_, panorama, args.out), file=stream)
     if args.poses is not None and args.poses != STDOUT:
-        print(f"poses: {args.poses}", file=summary)
+        print(f"poses: {args.poses}", file=stream)
     return 0
