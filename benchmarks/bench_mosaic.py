@@ -29,14 +29,16 @@ frame; a lost frame is scored at the pose the tracker reports for it (the last t
 ``--precisions`` entry (``bf16``: ``VGG16Pyramid(precision="bf16")``); ``--recovery`` lists the recovery settings
 to run: ``budget`` (the tracker's defaults: ``recovery_budget`` alignments at most, in order of promise) and
 ``exhaustive`` (``recovery_budget=8, recovery_batch=None``: every candidate in one batch, the search of earlier
-versions), so that both are timed in one run. The fps of a run is its frames after the first (which only starts
-the map) over their wall time, recovery included; with ``--rounds R`` every run is repeated R times in turn and
-each frame timed by its median (the poses are the same every round), so that a run and the one it is compared with
-meet the same load. With ``--channels FILE`` (a :class:`~kornia_lk.selection.ChannelSelection` with chosen
-channels, scored on VGG-16 with ``hed`` weights and covering ``--vgg-levels``, e.g. ``selection_webcam.json`` of
-``benchmarks/bench_selection.py`` or ``kornia-lk select``) every VGG-16 run is repeated on the selected channels
-(``RotationTracker(channels=...)``: the method ``vgg16-selected``, ``vgg16-bf16-selected``), in the same run and
-on the same sequences, so that part 3 compares their fps and poses with the all-channel run's.
+versions), so that both are timed in one run; ``nosearch`` is ``budget`` without the global search over rotations
+(``search=False``: a frame the recovery misses is lost there, as before the search). The fps of a run is its frames
+after the first (which only starts the map) over their wall time, recovery included; with ``--rounds R`` every run
+is repeated R times in turn and each frame timed by its median (the poses are the same every round), so that a run
+and the one it is compared with meet the same load. With ``--channels FILE`` (a
+:class:`~kornia_lk.selection.ChannelSelection` with chosen channels, scored on VGG-16 with ``hed`` weights and
+covering ``--vgg-levels``, e.g. ``selection_webcam.json`` of ``benchmarks/bench_selection.py`` or ``kornia-lk
+select``) every VGG-16 run is repeated on the selected channels (``RotationTracker(channels=...)``: the method
+``vgg16-selected``, ``vgg16-bf16-selected``), in the same run and on the same sequences, so that part 3 compares
+their fps and poses with the all-channel run's.
 
 Part 3 (speed target): the runs of part 1 side by side: fps, alignments per frame, lost frames and errors, and for
 ``bf16`` the largest angle between its pose and the ``fp32`` run's on the same frame, for a selected run the
@@ -91,7 +93,11 @@ SIZE, FOV = (224, 224), 60.0
 LIGHTINGS = ("constant", "sweep", "relight", "steps")
 PRECISIONS = ("fp32", "bf16")
 #: ``--recovery`` settings: TrackerConfig overrides.
-RECOVERY = {"budget": {}, "exhaustive": {"recovery_budget": 8, "recovery_batch": None}}
+RECOVERY = {
+    "budget": {},
+    "exhaustive": {"recovery_budget": 8, "recovery_batch": None},
+    "nosearch": {"search": False},
+}
 #: The speed target of VGG-16 tracking (frames per second, 224x224) and its pose tolerance against fp32 (degrees).
 TARGET_FPS, TARGET_POSE = 8.0, 0.1
 #: Frames that show one source under ``steps`` lighting before the next takes over.
@@ -711,8 +717,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         "--recovery",
         type=lambda s: _names(s, tuple(RECOVERY)),
         default=["budget"],
-        help="recovery settings to run: budget (the tracker's defaults), exhaustive (the former search); default: "
-        "budget",
+        help="recovery settings to run: budget (the tracker's defaults), exhaustive (the former search), nosearch "
+        "(budget without the global search); default: budget",
     )
     parser.add_argument(
         "--lighting",

@@ -1,0 +1,259 @@
+"""Real photo sets: frames registered and time per frame of kornia-lk's rotation tracker (RGB and VGG-16, the global
+search off and on) against OpenCV's ``cv2.Stitcher`` on the same frames.
+
+The sets are under ``../shared/data/panoramas`` (the benchmark is skipped, with a message, when that folder is
+absent): ``adobe_lowres`` halfdome (14 frames) and goldengate (6), ``openstitching`` weir_1..3 and the ``vlfeat``
+river and roofs pairs; frames larger than ``--max-size`` are downscaled (antialiased) first, for both methods.
+
+kornia-lk runs :class:`~kornia_lk.mosaic.RotationTracker` with the defaults of ``kornia-lk mosaic`` (the global
+search on; ``search=False`` gives the tracker as it was before the search); the sets have no calibration, so, as in
+``examples/mosaic_panorama.py``, every run is repeated at each field of view of ``--fovs`` and the one with the
+highest sum of its tracked frames' qualities is kept (the first frame counts 1); ``--fov-of FILE`` takes instead the
+fov an earlier RGB run (its ``--json``) chose for each set and search setting, so VGG-16 runs once per setting.
+"registered" counts the tracked
+frames of that run, the first included; "s/frame" is its tracking time (features included) over all frames of the
+set, "search s" the time of all its field-of-view candidates. OpenCV registers what ``stitch`` keeps in its final
+panorama (``Stitcher.component()``; none when ``stitch`` fails), in ``PANORAMA`` mode with its own defaults.
+Panoramas of both go to ``--out`` (kornia-lk's of the search-on runs; the weir set carries no licence, so keep them
+out of the repository).
+
+``goldengate`` is held back: the search's defaults were not tuned on it, and it is reported in a table of its own.
+
+Run: ``python benchmarks/bench_panoramas.py [--sets halfdome,goldengate,weir,river,roofs] [--pyramids rgb,vgg16]
+[--fovs 30,40,50,60] [--fov-of F] [--max-size 480] [--no-opencv] [--out out/panoramas] [--threads 1] [--markdown F]
+[--json F]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from _common import DATA_ROOT, Report, environment, load_average, shared_data_absent, write_outputs
+from torch import Tensor
+from tqdm import tqdm
+
+from kornia_lk.io import load_image, save_image
+from kornia_lk.mosaic import RotationTracker, TrackerConfig, render_panorama
+from kornia_lk.pyramids import fit_size, resize_images
+
+#: ``name: (folder under panoramas, file pattern)``, in the order of the report.
+SETS = {
+    "halfdome": ("adobe_lowres/halfdome", "halfdome-*.png"),
+    "goldengate": ("adobe_lowres/goldengate", "goldengate-*.png"),
+    "weir": ("openstitching", "weir_*.jpg"),
+    "river": ("vlfeat", "river*.jpg"),
+    "roofs": ("vlfeat", "roofs*.jpg"),
+}
+
+#: The set the search was not tuned on.
+HELD_OUT = "goldengate"
+
+
+def load_set(name: str, max_size: int) -> tuple[list[Path], Tensor]:
+    """The files of a set and its frames ``(N, 3, H, W)`` in ``[0, 1]``, the longer side at most ``max_size``."""
+    folder, pattern = SETS[name]
+    paths = sorted((DATA_ROOT / "panoramas" / folder).glob(pattern))
+    frames = torch.cat([load_image(path) for path in paths])
+    size = fit_size(*frames.shape[-2:], max_size)
+    if size != tuple(frames.shape[-2:]):
+        frames = resize_images(frames, size).clamp(0, 1)
+    return paths, frames
+
+
+def track(frames: Tensor, pyramid: Any, fov: float, search: bool) -> dict[str, Any]:
+    """One run of the tracker over the frames at one field of view."""
+    tracker = RotationTracker(pyramid=pyramid, config=TrackerConfig(fov=fov, search=search))
+    start = time.perf_counter()
+    results = [tracker.track(frame[None]) for frame in frames]
+    seconds = time.perf_counter() - start
+    score = sum(r.quality if i else 1.0 for i, r in enumerate(results) if r.tracked)
+    return {"fov": fov, "results": results, "tracker": tracker, "seconds": seconds, "score": score}
+
+
+def chosen_fovs(path: Path | None) -> dict[tuple[str, bool], float]:
+    """``{(set, search): fov}`` chosen by the RGB runs of an earlier ``--json`` file (``--fov-of``), or empty."""
+    if path is None:
+        return {}
+    sets = json.loads(path.read_text())["sets"]
+    return {(name, search): run[key]["fov"] for name, run in sets.items() for key, search in
+            (("rgb", False), ("rgb_search", True)) if key in run}  # fmt: skip
+
+
+def run_kornia(frames: Tensor, pyramid: Any, fovs: list[float], search: bool, label: str) -> dict[str, Any]:
+    """Every field of view of ``fovs``; the best-scoring run with its counts."""
+    trials = [track(frames, pyramid, fov, search) for fov in tqdm(fovs, desc=label, unit="fov", leave=False)]
+    best = max(trials, key=lambda trial: trial["score"])
+    found = [r.found for r in best["results"]]
+    tracked = [r.quality for r in best["results"][1:] if r.tracked]
+    return {
+        **best,
+        "registered": sum(r.tracked for r in best["results"]),
+        "searched": found.count("searched"),
+        "relocalised": found.count("relocalised"),
+        "lost_frames": [i for i, f in enumerate(found) if f == "lost"],
+        "mean_quality": sum(tracked) / len(tracked) if tracked else float("nan"),
+        "attempts": sum(r.attempts for r in best["results"]),
+        "search_seconds": sum(trial["seconds"] for trial in trials),
+        "candidates": {trial["fov"]: sum(r.tracked for r in trial["results"]) for trial in trials},
+    }
+
+
+def run_opencv(frames: Tensor, threads: int | None) -> dict[str, Any]:
+    """``cv2.Stitcher`` (``PANORAMA``) on the same frames: status, frames kept, seconds, the panorama (BGR)."""
+    import cv2
+
+    if threads is not None:
+        cv2.setNumThreads(threads)
+    images = [
+        np.ascontiguousarray((frame.permute(1, 2, 0).numpy()[..., ::-1] * 255.0).round().astype(np.uint8))
+        for frame in frames
+    ]
+    stitcher = cv2.Stitcher.create(cv2.Stitcher_PANORAMA)
+    start = time.perf_counter()
+    status, panorama = stitcher.stitch(images)
+    seconds = time.perf_counter() - start
+    names = {getattr(cv2, n): n.removeprefix("Stitcher_") for n in dir(cv2) if n.startswith("Stitcher_ERR")}
+    names[cv2.Stitcher_OK] = "OK"
+    registered = len(np.asarray(stitcher.component()).reshape(-1)) if status == cv2.Stitcher_OK else 0
+    return {"status": names.get(status, str(status)), "registered": registered, "seconds": seconds, "image": panorama}
+
+
+def _panorama(run: dict[str, Any], frames: Tensor, path: Path) -> str:
+    chosen = [i for i, r in enumerate(run["results"]) if r.tracked]
+    rotations = torch.stack([run["results"][i].rotation for i in chosen]).to(frames)
+    with torch.no_grad():
+        panorama = render_panorama(frames[chosen], rotations, run["tracker"].K.to(frames))
+    save_image(path, panorama.image)
+    return f"{panorama.size[1]}x{panorama.size[0]}"
+
+
+def _names(text: str, allowed: tuple[str, ...]) -> list[str]:
+    names = [item.strip() for item in text.split(",") if item.strip()]
+    if not names or any(name not in allowed for name in names):
+        raise argparse.ArgumentTypeError(f"choose from {', '.join(allowed)} (comma-separated), got {text!r}")
+    return names
+
+
+def _fovs(text: str) -> list[float]:
+    values = [float(item) for item in text.split(",") if item.strip()]
+    if not values or any(not 0 < v < 180 for v in values):
+        raise argparse.ArgumentTypeError(f"fields of view must be in (0, 180) degrees, got {text!r}")
+    return values
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--sets", type=lambda s: _names(s, tuple(SETS)), default=list(SETS), help="comma-separated")
+    parser.add_argument("--pyramids", type=lambda s: _names(s, ("rgb", "vgg16")), default=["rgb", "vgg16"])
+    parser.add_argument("--fovs", type=_fovs, default=_fovs("30,40,50,60"), help="candidate fovs (default: 30..60)")
+    parser.add_argument(
+        "--fov-of",
+        type=Path,
+        default=None,
+        help="a --json file of an earlier RGB run: use the fov it chose per set and search setting (VGG-16 runs at "
+        "RGB's fov, one run instead of one per candidate)",
+    )
+    parser.add_argument("--max-size", type=int, default=480, help="longer side of the frames (default: 480)")
+    parser.add_argument("--no-opencv", action="store_true", help="leave out cv2.Stitcher")
+    parser.add_argument("--out", type=Path, default=Path("out/panoramas"), help="panoramas (default: out/panoramas)")
+    parser.add_argument("--threads", type=int, default=None, help="torch and OpenCV threads (default: theirs)")
+    parser.add_argument("--json", type=Path, default=None, help="write every measured number to this JSON file")
+    parser.add_argument("--markdown", type=Path, default=None, help="write the printed tables to this Markdown file")
+    args = parser.parse_args(argv)
+    if shared_data_absent():
+        return 0
+    if args.threads is not None:
+        torch.set_num_threads(args.threads)
+    args.out.mkdir(parents=True, exist_ok=True)
+    fov_of = chosen_fovs(args.fov_of)
+    report = Report(write=tqdm.write)
+    report.heading("Panoramas of real photo sets: frames registered and time per frame")
+    fovs = f"those RGB chose in {args.fov_of}" if fov_of else str(args.fovs)
+    report.line(f"load average at the start: {load_average()[0]:.2f}; fovs tried: {fovs}")
+    rows: dict[bool, list[list[object]]] = {False: [], True: []}
+    output: dict[str, Any] = {"environment": environment(), "fovs": args.fovs, "sets": {}}
+    for name in tqdm(args.sets, desc="sets", unit="set"):
+        paths, frames = load_set(name, args.max_size)
+        size = f"{frames.shape[-1]}x{frames.shape[-2]}"
+        record: dict[str, Any] = {"frames": len(paths), "size": size}
+        for pyramid in args.pyramids:
+            for search in (False, True):
+                label = f"{name} {pyramid} search {'on' if search else 'off'}"
+                fovs = [fov_of[name, search]] if (name, search) in fov_of else args.fovs
+                run = run_kornia(frames, pyramid, fovs, search, label)
+                picture = ""
+                if search:
+                    picture = _panorama(run, frames, args.out / f"{name}_{pyramid}.png")
+                key = f"{pyramid}_search" if search else pyramid
+                record[key] = {k: v for k, v in run.items() if k not in ("results", "tracker")}
+                record[key]["found"] = [r.found for r in run["results"]]
+                record[key]["quality"] = [r.quality for r in run["results"]]
+                rows[name == HELD_OUT].append(
+                    [
+                        name,
+                        size,
+                        f"kornia-lk {pyramid}",
+                        "on" if search else "off",
+                        f"{run['registered']} / {len(paths)}",
+                        run["searched"] + run["relocalised"],
+                        run["fov"],
+                        run["mean_quality"],
+                        run["seconds"] / len(paths),
+                        run["search_seconds"],
+                        picture,
+                    ]
+                )
+        if not args.no_opencv:
+            cv = run_opencv(frames, args.threads)
+            picture = ""
+            if cv["image"] is not None and cv["status"] == "OK":
+                image = torch.from_numpy(cv["image"][..., ::-1].copy()).permute(2, 0, 1)[None].float() / 255.0
+                save_image(args.out / f"{name}_opencv.png", image)
+                picture = f"{image.shape[-1]}x{image.shape[-2]}"
+            record["opencv"] = {k: v for k, v in cv.items() if k != "image"}
+            rows[name == HELD_OUT].append(
+                [
+                    name,
+                    size,
+                    "cv2.Stitcher",
+                    cv["status"],
+                    f"{cv['registered']} / {len(paths)}",
+                    "",
+                    "",
+                    "",
+                    cv["seconds"] / len(paths),
+                    "",
+                    picture,
+                ]
+            )
+        output["sets"][name] = record
+    headers = [
+        "set",
+        "size",
+        "method",
+        "search",
+        "registered",
+        "by search",
+        "fov",
+        "quality",
+        "s/frame",
+        "all fovs s",
+        "panorama",
+    ]
+    if rows[False]:
+        report.table("Sets the search was tuned on", headers, rows[False])
+    if rows[True]:
+        report.table(f"Held back: {HELD_OUT}", headers, rows[True])
+    report.line(f"load average at the end: {load_average()[0]:.2f}")
+    write_outputs(output, report, args.json, args.markdown)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
