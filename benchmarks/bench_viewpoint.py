@@ -1,12 +1,14 @@
 """VGG-16 against the gray pyramid under viewpoint change, with and without pre-warping the reference.
 
 Pairs (320 px on the long side): Oxford graf 1 -> 2..4 and boat 1 -> 2..4 (viewpoint, zoom and rotation; the pairs
-the pre-warp was designed on), HPatches v_churchill 1 -> 2..6 (viewpoint) and Oxford leuven 1 -> 4..6 (lighting:
-the check that lighting robustness is kept) held out. Start: the truth with each corner moved by up to 4% of the
-width (seeded); homography warp, 50 iterations per level; corner error after alignment and the wall time of one
-``LucasKanade`` call (pyramids included), for ``prewarp=False`` (the schedule as it was) and the default (the
-reference resampled through the start, :mod:`kornia_lk.prewarp`). Target: VGG-16 within max(1 px, 1.5x gray's
-better error) of the truth wherever gray is below 2 px.
+the pre-warp was designed on), HPatches v_churchill 1 -> 2..6 (viewpoint), Oxford leuven 1 -> 4..6 (lighting: the
+check that lighting robustness is kept) and bikes 1 -> 4..6 (blur) held out. Start: the truth with each corner moved
+by up to 4% of the width (seeded); homography warp; corner error after alignment and the wall time of one
+``LucasKanade`` call (pyramids included), for ``prewarp=False`` with 50 iterations on every level (the schedule as it
+was), the pre-warp (the reference resampled through the start, :mod:`kornia_lk.prewarp`) on all 13 VGG-16 levels,
+and the layer's defaults (pre-warp, and the default schedule, which skips VGG-16's relu1_1 for homographies).
+Target: VGG-16 within max(1 px, 1.5x gray's better error) of the truth wherever gray is below 2 px. With
+``--figure`` each alignment runs one level at a time (the same result, and the error after every level).
 
 Run::
 
@@ -29,14 +31,16 @@ from tqdm import tqdm
 from kornia_lk import LucasKanade
 from kornia_lk.geometry import apply_matrix, corner_error
 from kornia_lk.io import image_size, load_matrix
-from kornia_lk.prewarp import mask_levels, resample_reference
+from kornia_lk.prewarp import mask_levels, resample_reference, uses_prewarp
 from kornia_lk.pyramids import VGG16Pyramid, make_pyramid
+from kornia_lk.stepwise import align_each_level
 
 PAIRS = (
     *[("oxford", "graf", t) for t in (2, 3, 4)],
     *[("oxford", "boat", t) for t in (2, 3, 4)],
     *[("hpatches", "v_churchill", t) for t in (2, 3, 4, 5, 6)],
     *[("oxford", "leuven", t) for t in (4, 5, 6)],
+    *[("oxford", "bikes", t) for t in (4, 5, 6)],
 )
 
 
@@ -64,38 +68,40 @@ def perturbed(truth: torch.Tensor, height: int, width: int, fraction: float, see
     return kornia.geometry.get_perspective_transform(corners, moved)
 
 
+#: The methods compared: pyramid, ``prewarp`` and ``iterations`` of the layer. "as before" is the schedule without
+#: the pre-warp (every level, 50 iterations); "default" is what ``LucasKanade`` does unless told otherwise.
+METHODS = {
+    "gray as before": ("gray", False, 50),
+    "gray default": ("gray", None, None),
+    "vgg16 as before": ("vgg16", False, 50),
+    "vgg16 pre-warp, 13 levels": ("vgg16", None, 50),
+    "vgg16 default": ("vgg16", None, None),
+}
+
+
 def errors_per_level(
-    pyramid: object,
-    template: torch.Tensor,
-    reference: torch.Tensor,
-    init: torch.Tensor,
-    truth: torch.Tensor,
-    iterations: int,
-    prewarp: bool,
-) -> list[float]:
-    """Corner error after each level of the coarse-to-fine schedule (coarsest first), with or without the
-    pre-warp: the schedule run one level at a time, each level starting where the coarser one ended."""
+    lk: LucasKanade, template: torch.Tensor, reference: torch.Tensor, init: torch.Tensor, truth: torch.Tensor
+) -> tuple[list[tuple[int, float]], int]:
+    """``(level, corner error)`` after each level of ``lk``'s schedule that runs (coarsest first), pre-warped as
+    ``lk`` would: the schedule run one level at a time, each level starting where the coarser one ended; and the
+    number of levels."""
     height, width = template.shape[-2:]
-    lk = LucasKanade("homography", pyramid=pyramid, iterations=iterations, prewarp=False).eval()
     template_levels = lk.levels(template)
-    if prewarp:
+    if uses_prewarp(lk.prewarp, lk.warp, init, reference.shape[0]):
         moved, valid = resample_reference(reference, init, (height, width))
         reference_levels, start, params = mask_levels(lk.levels(moved), valid), init, None
     else:
         reference_levels, start, params = lk.levels(reference), torch.eye(3)[None], init
-    count, errors = len(template_levels), []
-    for level in reversed(range(count)):
-        schedule = [iterations if index == level else 0 for index in range(count)]
-        step = LucasKanade("homography", pyramid=None, iterations=schedule, detach=True)
-        result = step.align_levels(template_levels, reference_levels, params)
-        params = result.params
-        errors.append(float(corner_error(start @ result.matrix, truth[None], height, width)))
-    return errors
+    steps = [
+        (level, float(corner_error(start @ result.matrix, truth[None], height, width)))
+        for level, result in align_each_level(lk, template_levels, reference_levels, params)
+    ]
+    return steps, len(template_levels)
 
 
 def plot(rows: list[dict], path: Path) -> None:
-    """One panel per pair: the error after each level, coarse to fine, gray and VGG-16, before and with the
-    pre-warp (log scale; gray's levels spread over VGG-16's 13)."""
+    """Corner error after each level, per pair, for gray and VGG-16 without the pre-warp, with it on all 13 levels
+    and the default (log scale; levels placed by their depth, gray's spread over VGG-16's 13)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -107,15 +113,16 @@ def plot(rows: list[dict], path: Path) -> None:
     )
     styles = {
         "gray as before": ("tab:gray", "--"),
-        "gray pre-warp": ("tab:gray", "-"),
+        "gray default": ("tab:gray", "-"),
         "vgg16 as before": ("tab:red", "--"),
-        "vgg16 pre-warp": ("tab:blue", "-"),
+        "vgg16 pre-warp, 13 levels": ("tab:orange", ":"),
+        "vgg16 default": ("tab:blue", "-"),
     }
     for axis, row in zip(axes.flat, rows, strict=False):
         for method, (colour, line) in styles.items():
-            errors = row["per_level"][method]
-            positions = [12 * index / max(len(errors) - 1, 1) for index in range(len(errors))]
-            axis.plot(positions, errors, line, color=colour, marker=".", label=method)
+            steps, count = row["per_level"][method], row["levels"][method]
+            positions = [12 * (count - 1 - level) / max(count - 1, 1) for level, _ in steps]
+            axis.plot(positions, [error for _, error in steps], line, color=colour, marker=".", label=method)
         axis.set_yscale("log")
         axis.set_title(row["pair"], fontsize=9)
         axis.set_xticks([0, 12], ["coarsest", "finest"])
@@ -157,30 +164,36 @@ def main(argv: list[str] | None = None) -> int:
         init = perturbed(truth, height, width, args.fraction, args.seed)
         row = {"pair": f"{scene} 1->{target}", "start": float(corner_error(init, truth[None], height, width))}
         for name, pyramid in pyramids.items():
-            for prewarp in (False, None):
-                lk = LucasKanade("homography", pyramid=pyramid, iterations=args.iterations, prewarp=prewarp)
-                started = time.perf_counter()
-                result = lk.eval()(template, reference, init)
-                seconds = time.perf_counter() - started
-                key = f"{name} {'pre-warp' if prewarp is None else 'as before'}"
-                row[key] = float(corner_error(result.matrix, truth[None], height, width))
-                row[f"{key} s"] = seconds
-                if args.figure is not None:
-                    per_level = row.setdefault("per_level", {})
-                    per_level[key] = errors_per_level(
-                        pyramid, template, reference, init, truth, args.iterations, prewarp is None
-                    )
-        gray = min(row["gray as before"], row["gray pre-warp"])
+            started = time.perf_counter()
+            pyramid(torch.cat([template, reference]))
+            row[f"{name} features s"] = time.perf_counter() - started  # both images, one forward call
+        for method, (name, prewarp, iterations) in METHODS.items():
+            if iterations == 50 and args.iterations != 50:
+                iterations = args.iterations
+            lk = LucasKanade("homography", pyramid=pyramids[name], iterations=iterations, prewarp=prewarp).eval()
+            started = time.perf_counter()
+            if args.figure is None:
+                result = lk(template, reference, init)
+                row[method] = float(corner_error(result.matrix, truth[None], height, width))
+            else:  # the same alignment, one level at a time; its last step is the single call's result
+                steps, count = errors_per_level(lk, template, reference, init, truth)
+                row.setdefault("per_level", {})[method] = steps
+                row.setdefault("levels", {})[method] = count
+                row[method] = steps[-1][1]
+            row[f"{method} s"] = time.perf_counter() - started
+        gray = min(row["gray as before"], row["gray default"])
         row["target"] = max(1.0, 1.5 * gray) if gray < 2.0 else float("nan")
         rows.append(row)
     report = Report()
-    report.heading("VGG-16 and gray under viewpoint change, before and with the pre-warp")
+    report.heading("VGG-16 and gray under viewpoint change: the schedule as before, pre-warped, and the default")
     report.note(
         f"{args.long_side} px long side; start: truth, corners moved by up to {100 * args.fraction:g}% of the width "
-        f"(seed {args.seed}); homography, {args.iterations} iterations per level; corner error in pixels; "
-        "target: max(1 px, 1.5x gray's better error) where gray is below 2 px"
+        f"(seed {args.seed}); homography; 'as before': no pre-warp, {args.iterations} iterations on every level; "
+        f"'pre-warp, 13 levels': pre-warped, every level; 'default': LucasKanade's defaults (pre-warp, 50 "
+        "iterations per level, relu1_1 skipped); corner error in pixels (time of one call, s); target: max(1 px, "
+        "1.5x gray's better error) where gray is below 2 px"
     )
-    methods = ["gray as before", "gray pre-warp", "vgg16 as before", "vgg16 pre-warp"]
+    methods = list(METHODS)
     report.table(
         "corner error after alignment, px (time, s)",
         ["pair", "start", *methods, "target", "met"],
@@ -190,7 +203,21 @@ def main(argv: list[str] | None = None) -> int:
                 row["start"],
                 *[f"{row[m]:.2f} ({row[m + ' s']:.2f})" for m in methods],
                 row["target"],
-                "-" if row["target"] != row["target"] else ("yes" if row["vgg16 pre-warp"] <= row["target"] else "no"),
+                "-" if row["target"] != row["target"] else ("yes" if row["vgg16 default"] <= row["target"] else "no"),
+            ]
+            for row in rows
+        ],
+    )
+    report.table(
+        "time of one call, s: features of both images, the rest (the solver) and gray's whole call",
+        ["pair", "vgg16 features", "vgg16 default, solver", "gray features", "gray default, whole call"],
+        [
+            [
+                row["pair"],
+                row["vgg16 features s"],
+                row["vgg16 default s"] - row["vgg16 features s"],
+                row["gray features s"],
+                row["gray default s"],
             ]
             for row in rows
         ],
