@@ -10,7 +10,8 @@ A traceback points at the line of the markdown page.
 work: ``kornia-lk align`` lines whose input files exist are run; other ``kornia-lk`` lines are parsed by
 :func:`kornia_lk.cli.build_parser` (``train`` by LightningCLI with ``--print_config``); ``python SCRIPT ...``
 lines are parsed by the script's own ``main`` (stopped right after its ``parse_args``); ``make TARGET`` names a
-target of the Makefile.
+target of the Makefile. A ``text`` block that is a synopsis (``kornia-lk COMMAND ...``) names exactly the options
+of the command's parser, and every option of every subcommand is named on some page.
 
 A block is skipped (it must still compile) when the page says so right before it, with the reason::
 
@@ -67,7 +68,7 @@ class Block:
 
 
 def extract(page: Path) -> tuple[list[Block], list[str]]:
-    """The page's python and bash blocks, and the problems of its ``docs-test`` markers."""
+    """The page's python, bash and synopsis blocks, and the problems of its ``docs-test`` markers."""
     lines = page.read_text(encoding="utf-8").splitlines()
     blocks: list[Block] = []
     problems: list[str] = []
