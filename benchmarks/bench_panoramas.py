@@ -19,9 +19,18 @@ out of the repository).
 
 ``goldengate`` is held back: the search's defaults were not tuned on it, and it is reported in a table of its own.
 
+``--refinement`` measures instead the joint refinement of the keyframe rotations
+(:func:`~kornia_lk.mosaic.consistency.refine_map`) on each set: ``cv2.Stitcher`` runs first and gives its cameras
+(``Stitcher.cameras()``: rotation and focal length of every frame it kept, after its bundle adjustment); the tracker
+runs once (global search on) at the field of view of OpenCV's median focal length, so that the two sets of rotations
+are comparable, and its poses before and after the refinement are compared with OpenCV's: the mean and largest
+angle of ``(R_i^T R_j)^T C_i^T C_j`` over every pair of frames both registered (``R`` ours, ``C`` OpenCV's;
+independent of either world frame). Both panoramas go to ``--out`` (``<set>_<pyramid>_tracked.png`` and
+``_refined.png``).
+
 Run: ``python benchmarks/bench_panoramas.py [--sets halfdome,goldengate,weir,river,roofs] [--pyramids rgb,vgg16]
-[--fovs 30,40,50,60] [--fov-of F] [--max-size 480] [--no-opencv] [--out out/panoramas] [--threads 1] [--markdown F]
-[--json F]``.
+[--fovs 30,40,50,60] [--fov-of F] [--max-size 480] [--no-opencv] [--refinement] [--out out/panoramas] [--threads 1]
+[--markdown F] [--json F]``.
 """
 
 from __future__ import annotations
@@ -40,6 +49,7 @@ from tqdm import tqdm
 
 from kornia_lk.io import load_image, save_image
 from kornia_lk.mosaic import RotationTracker, TrackerConfig, render_panorama
+from kornia_lk.mosaic.consistency import refine_map
 from kornia_lk.pyramids import fit_size, resize_images
 
 #: ``name: (folder under panoramas, file pattern)``, in the order of the report.
@@ -124,6 +134,83 @@ def run_opencv(frames: Tensor, threads: int | None) -> dict[str, Any]:
     return {"status": names.get(status, str(status)), "registered": registered, "seconds": seconds, "image": panorama}
 
 
+def opencv_cameras(frames: Tensor) -> tuple[dict[int, np.ndarray], float | None]:
+    """``cv2.Stitcher``'s rotation of every frame it kept (``{index: (3, 3)}``) and its median focal length."""
+    import cv2
+
+    images = [
+        np.ascontiguousarray((frame.permute(1, 2, 0).numpy()[..., ::-1] * 255.0).round().astype(np.uint8))
+        for frame in frames
+    ]
+    stitcher = cv2.Stitcher.create(cv2.Stitcher_PANORAMA)
+    if stitcher.stitch(images)[0] != cv2.Stitcher_OK:
+        return {}, None
+    kept = np.asarray(stitcher.component()).reshape(-1)
+    cameras = stitcher.cameras()
+    rotations = {int(i): np.asarray(camera.R, dtype=np.float64) for i, camera in zip(kept, cameras, strict=True)}
+    return rotations, float(np.median([camera.focal for camera in cameras]))
+
+
+def pairwise_degrees(ours: dict[int, np.ndarray], theirs: dict[int, np.ndarray]) -> tuple[float, float]:
+    """Mean and largest angle (degrees) between the relative rotations of every pair of frames in both."""
+    common = sorted(set(ours) & set(theirs))
+    angles = []
+    for a, i in enumerate(common):
+        for j in common[a + 1 :]:
+            error = (ours[i].T @ ours[j]).T @ (theirs[i].T @ theirs[j])
+            angles.append(np.degrees(np.arccos(np.clip((np.trace(error) - 1.0) / 2.0, -1.0, 1.0))))
+    return (float(np.mean(angles)), float(np.max(angles))) if angles else (float("nan"), float("nan"))
+
+
+def run_refinement(name: str, frames: Tensor, pyramid: str, out: Path) -> tuple[list[object], dict[str, Any]]:
+    """The tracker at OpenCV's focal length, before and after the refinement, against OpenCV's cameras."""
+    cameras, focal = opencv_cameras(frames)
+    width = frames.shape[-1]
+    fov = float(np.degrees(2.0 * np.arctan(width / 2.0 / focal))) if focal else 40.0
+    tracker = RotationTracker(pyramid=pyramid, config=TrackerConfig(fov=fov))
+    start = time.perf_counter()
+    results = [tracker.track(frame[None]) for frame in frames]
+    seconds = time.perf_counter() - start
+
+    def poses() -> dict[int, np.ndarray]:
+        return {r.index: r.rotation.double().numpy() for r in tracker.history if r.tracked}
+
+    def picture(suffix: str) -> None:
+        chosen = [r.index for r in tracker.history if r.tracked]
+        rotations = torch.stack([tracker.history[i].rotation for i in chosen]).to(frames)
+        with torch.no_grad():
+            panorama = render_panorama(frames[chosen], rotations, tracker.K.to(frames))
+        save_image(out / f"{name}_{pyramid}_{suffix}.png", panorama.image)
+
+    before = pairwise_degrees(poses(), cameras)
+    picture("tracked")
+    start = time.perf_counter()
+    refinement = refine_map(tracker)
+    refine_seconds = time.perf_counter() - start
+    after = pairwise_degrees(poses(), cameras)
+    picture("refined")
+    record = refinement.record() if refinement is not None else {}
+    nan = float("nan")
+    registered = sum(r.tracked for r in results)
+    row = [
+        name,
+        pyramid,
+        round(fov, 2),
+        f"{registered} / {len(frames)}",
+        len(cameras),
+        f"{record.get('pairs_accepted', 0)} / {record.get('pairs_aligned', 0)}",
+        record.get("loop_edges", 0),
+        f"{record.get('mean_edge_degrees_before', nan):.3f} -> {record.get('mean_edge_degrees_after', nan):.3f}",
+        f"{before[0]:.3f} -> {after[0]:.3f}",
+        f"{before[1]:.3f} -> {after[1]:.3f}",
+        seconds / len(frames),
+        refine_seconds,
+    ]
+    extra = {"opencv_mean_before": before[0], "opencv_mean_after": after[0], "opencv_max_before": before[1]}
+    extra |= {"opencv_max_after": after[1], "seconds": seconds, "refine_seconds": refine_seconds}
+    return row, {"fov": fov, "registered": registered, "opencv_registered": len(cameras), **record, **extra}
+
+
 def _panorama(run: dict[str, Any], frames: Tensor, path: Path) -> str:
     chosen = [i for i, r in enumerate(run["results"]) if r.tracked]
     rotations = torch.stack([run["results"][i].rotation for i in chosen]).to(frames)
@@ -161,6 +248,11 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--max-size", type=int, default=480, help="longer side of the frames (default: 480)")
     parser.add_argument("--no-opencv", action="store_true", help="leave out cv2.Stitcher")
+    parser.add_argument(
+        "--refinement",
+        action="store_true",
+        help="measure the joint refinement of the keyframe rotations against cv2.Stitcher's cameras instead",
+    )
     parser.add_argument("--out", type=Path, default=Path("out/panoramas"), help="panoramas (default: out/panoramas)")
     parser.add_argument("--threads", type=int, default=None, help="torch and OpenCV threads (default: theirs)")
     parser.add_argument("--json", type=Path, default=None, help="write every measured number to this JSON file")
@@ -173,6 +265,8 @@ def main(argv: list[str] | None = None) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     fov_of = chosen_fovs(args.fov_of)
     report = Report(write=tqdm.write)
+    if args.refinement:
+        return _refinement_report(args, report)
     report.heading("Panoramas of real photo sets: frames registered and time per frame")
     fovs = f"those RGB chose in {args.fov_of}" if fov_of else str(args.fovs)
     report.line(f"load average at the start: {load_average()[0]:.2f}; fovs tried: {fovs}")
@@ -250,6 +344,23 @@ def main(argv: list[str] | None = None) -> int:
         report.table("Sets the search was tuned on", headers, rows[False])
     if rows[True]:
         report.table(f"Held back: {HELD_OUT}", headers, rows[True])
+    report.line(f"load average at the end: {load_average()[0]:.2f}")
+    write_outputs(output, report, args.json, args.markdown)
+    return 0
+
+
+def _refinement_report(args: argparse.Namespace, report: Report) -> int:
+    report.heading("Joint refinement of the keyframe rotations, against cv2.Stitcher's cameras")
+    report.line(f"load average at the start: {load_average()[0]:.2f}")
+    rows, output = [], {"environment": environment(), "sets": {}}
+    for name in tqdm(args.sets, desc="sets", unit="set"):
+        _, frames = load_set(name, args.max_size)
+        for pyramid in args.pyramids:
+            row, record = run_refinement(name, frames, pyramid, args.out)
+            rows.append(row)
+            output["sets"][f"{name}_{pyramid}"] = record
+    headers = ["set", "pyramid", "fov", "registered", "cv2", "pairs", "loop edges", "mean pair deg", "vs cv2 mean deg"]
+    report.table("Before -> after the refinement", [*headers, "vs cv2 max deg", "s/frame", "refine s"], rows)
     report.line(f"load average at the end: {load_average()[0]:.2f}")
     write_outputs(output, report, args.json, args.markdown)
     return 0

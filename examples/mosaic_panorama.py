@@ -8,7 +8,9 @@ tracker's normalised cross-correlation of image gradients after the warp, which 
 angle, so it does not depend on the image scale: the Adobe sequences (gray, downscaled 0.25x, see their
 ``NOTE_SCALE.txt``) need no correction, and the weir photographs are downscaled to ``--max-size`` pixels first.
 
-Every tracked frame of the winning run is projected onto an equirectangular panorama and feather-blended
+The winning run's keyframe rotations are refined jointly over every pair of overlapping keyframes
+(:func:`kornia_lk.mosaic.consistency.refine_map`). Every tracked frame of the winning run is projected onto an
+equirectangular panorama and feather-blended
 (:func:`kornia_lk.mosaic.render_panorama`). Writes ``OUT/<name>.png`` (``<name>_vgg16.png`` with ``--pyramid vgg16``)
 and ``OUT/<name>_poses.json`` (the field-of-view search, ``K``, and per frame the file, world-from-camera rotation,
 keyframe and tracked flags, how it was found (``tracked``, ``searched``, ``relocalised``, ``lost``), cost and
@@ -34,6 +36,7 @@ from tqdm import tqdm
 
 from kornia_lk.io import load_image, save_image, write_json_atomic
 from kornia_lk.mosaic import RotationTracker, TrackedFrame, TrackerConfig, render_panorama
+from kornia_lk.mosaic.consistency import refine_map
 from kornia_lk.mosaic.tracker import TRACKER_VGG16_LEVELS
 from kornia_lk.pyramids import VGG16Pyramid
 from kornia_lk.pyramids.resize import fit_size, resize_images
@@ -160,6 +163,8 @@ def build(name: str, args: argparse.Namespace) -> dict[str, Any]:
     paths, frames = load_frames(sequence, args.max_size if sequence.large else None)
     trials = search_fov(frames, args, name)
     best = trials[0]
+    refine_map(best.tracker)  # every overlapping keyframe pair aligned, the keyframe rotations refined jointly
+    best = trials[0] = best._replace(frames=list(best.tracker.history))
     chosen = [i for i, frame in enumerate(best.frames) if frame.tracked]
     rotations = torch.stack([best.frames[i].rotation for i in chosen])
     with torch.no_grad():

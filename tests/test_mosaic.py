@@ -731,7 +731,8 @@ class TestTrackerConfig:
         assert config.quality_level == 1 and config.quality_source in QUALITY_SOURCES
         assert config.motion_model in MOTION_MODELS and config.lk_options == {}
         assert (config.search, config.search_starts, config.search_rank) == (True, 4, "correlation")
-        assert len(TrackerConfig.field_names()) == 26
+        assert (config.refine, config.refine_overlap) == (True, 0.3)
+        assert len(TrackerConfig.field_names()) == 28
 
     @pytest.mark.parametrize(
         ("field", "value"),

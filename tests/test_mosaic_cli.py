@@ -83,6 +83,9 @@ def test_mosaic_writes_panorama_and_poses(sequence, tmp_path, capsys):
     assert all(entry["tracked"] for entry in frames) and frames[0]["keyframe"]
     assert {entry["found"] for entry in frames} <= {"tracked", "searched", "relocalised"}
     assert document["search"] == {"starts": 4, "spacing": 2.0, "roll": 0.0}
+    refined = document["refinement"]  # on by default: keyframe pairs aligned, edge angles before and after
+    assert refined["pairs_accepted"] >= len(document["keyframes"]) - 1 and "refinement:" in stdout
+    assert refined["mean_edge_degrees_after"] <= refined["mean_edge_degrees_before"] + 1e-9
     assert len(document["keyframes"]) >= 2, "the pan must add keyframes"
     assert document["keyframes"] == [entry["index"] for entry in frames if entry["keyframe"]]
     errors = [
@@ -108,6 +111,20 @@ def test_intrinsics_file_with_downscaling(sequence, tmp_path):
         for entry, truth in zip(document["frames"], sequence["truth"], strict=False)
     ]
     assert max(errors) < 0.3, f"rotation errors (degrees) at 64x64: {[round(e, 3) for e in errors]}"
+
+
+def test_no_refine_keeps_the_tracked_poses(sequence, tmp_path, capsys):
+    pano, poses = tmp_path / "pano.png", tmp_path / "poses.json"
+    argv = ["mosaic", *sequence["paths"][:6], "--fov", str(FOV), "--out", str(pano), "--poses", str(poses)]
+    assert main([*argv, "--no-refine"]) == 0
+    assert "refinement:" not in capsys.readouterr().out
+    document = json.loads(poses.read_text())
+    assert document["refinement"] is None
+    tracker = mosaic.RotationTracker(sequence["K"].float())
+    for path in sequence["paths"][:6]:
+        tracker.track(torch.from_numpy(np.asarray(Image.open(path), dtype=np.float32) / 255.0).permute(2, 0, 1))
+    tracked = torch.tensor([entry["rotation"] for entry in document["frames"]], dtype=torch.float64)
+    assert torch.allclose(tracked, tracker.rotations.double(), atol=1e-6)  # the poses as tracked
 
 
 def test_interrupt_keeps_the_frames_tracked(sequence, tmp_path, monkeypatch, capsys):
@@ -205,4 +222,5 @@ def test_help_states_the_search_defaults(capsys):
     assert main(["mosaic", "--help"]) == 0
     text = " ".join(capsys.readouterr().out.split())
     assert "--no-search" in text and "(default: search)" in text
+    assert "--no-refine" in text and "(default: refine;" in text and mosaic.TrackerConfig().refine
     assert f"(default: {mosaic.TrackerConfig().search_starts})" in text

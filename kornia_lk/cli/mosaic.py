@@ -48,7 +48,7 @@ from kornia_lk.cli.features import (
     make_pyramid,
     read_channels,
 )
-from kornia_lk.cli.mosaic_poses import MosaicRun, document, frame_record, kept, summary
+from kornia_lk.cli.mosaic_poses import MosaicRun, document, frame_record, kept, refine, summary
 from kornia_lk.io import save_image
 from kornia_lk.mosaic import RotationTracker, TrackerConfig, render_panorama
 from kornia_lk.mosaic.projection import footprint_extent
@@ -155,6 +155,13 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         "tilt only)",
     )
     parser.add_argument(
+        "--no-refine",
+        dest="refine",
+        action="store_false",
+        help="keep the poses as tracked, without aligning every pair of overlapping keyframes and refining the "
+        "keyframe rotations jointly after tracking (default: refine; closes the seam of a loop or a second row)",
+    )
+    parser.add_argument(
         "--pano-width",
         metavar="N",
         type=_pano_width,
@@ -210,6 +217,7 @@ def _make_tracker(args: argparse.Namespace, K: Tensor, device: torch.device) -> 
     if args.keyframe_overlap is not None:
         options["keyframe_overlap"] = args.keyframe_overlap
     options["search"] = args.search
+    options["refine"] = args.refine
     if args.search_starts is not None:
         options["search_starts"] = args.search_starts
     if args.search_roll is not None:
@@ -317,6 +325,7 @@ def run(args: argparse.Namespace) -> int:
     run_ = MosaicRun(channels=channels_record(args.channels, tracker.channels))
     try:
         _track(args, tracker, size, run_)
+        refine(tracker, run_)
     except KeyboardInterrupt:
         write_json(args.poses, document(args, K, size_in, size, run_, tracker.config), "--poses")
         print(

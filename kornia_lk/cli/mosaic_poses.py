@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import time
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -12,10 +13,11 @@ from torch import Tensor
 
 from kornia_lk.cli.common import STDOUT, finite_or_none
 from kornia_lk.cli.features import channels_summary
-from kornia_lk.mosaic import TrackedFrame, TrackerConfig
+from kornia_lk.mosaic import RotationTracker, TrackedFrame, TrackerConfig
+from kornia_lk.mosaic.consistency import refine_map
 from kornia_lk.solver import Status
 
-__all__ = ["MosaicRun", "document", "frame_record", "kept", "summary"]
+__all__ = ["MosaicRun", "document", "frame_record", "kept", "refine", "summary"]
 
 
 @dataclass
@@ -26,6 +28,7 @@ class MosaicRun:
     images: list[Tensor] = field(default_factory=list)
     seconds: float = 0.0
     channels: dict[str, Any] | None = None  #: the --channels record (channels_record)
+    refinement: dict[str, Any] | None = None  #: MapRefinement.record() plus its seconds; None when not refined
 
 
 def frame_record(path: str, tracked: TrackedFrame) -> dict[str, Any]:
@@ -47,6 +50,21 @@ def frame_record(path: str, tracked: TrackedFrame) -> dict[str, Any]:
     }
 
 
+def refine(tracker: RotationTracker, run: MosaicRun) -> None:
+    """Refine the map after tracking (unless the tracker's ``refine`` is off): the records take the refined
+    rotations and ``run.refinement`` the before/after edge angles."""
+    start = time.perf_counter()
+    refinement = refine_map(tracker)
+    if refinement is None:
+        return
+    for record, tracked in zip(run.records, tracker.history, strict=True):
+        record["rotation"] = tracked.rotation.double().cpu().tolist()
+    run.refinement = {**refinement.record(), "seconds": time.perf_counter() - start}
+    run.refinement = {
+        key: finite_or_none(value) if isinstance(value, float) else value for key, value in run.refinement.items()
+    }
+
+
 def document(
     args: argparse.Namespace,
     K: Tensor,
@@ -56,7 +74,9 @@ def document(
     config: TrackerConfig,
 ) -> dict:
     """The ``--poses`` JSON document (``channels``: the ``--channels`` file, rule and channels kept, or ``null``;
-    ``search``: the global search's settings, ``null`` when it was off)."""
+    ``search``: the global search's settings, ``null`` when it was off; ``refinement``: the keyframe pairs aligned
+    after tracking and the mean and largest angle (degrees) between the poses and those pairs' measured relative
+    rotations before and after the joint refinement, ``null`` when it did not run)."""
     search = None
     if config.search:
         search = {"starts": config.search_starts, "spacing": config.search_spacing, "roll": config.search_roll}
@@ -73,6 +93,7 @@ def document(
         "pyramid": args.pyramid,
         "channels": run.channels,
         "search": search,
+        "refinement": run.refinement,
         "frames_total": len(args.frames),
         "frames": run.records,
         "keyframes": [record["index"] for record in run.records if record["keyframe"]],
@@ -96,12 +117,23 @@ def summary(document: dict, run: MosaicRun, panorama: Any, out: str) -> str:
         f"tracking: {run.seconds:.2f} s, {fps:.2f} frames/s (features included, loading excluded)",
     ]
     lines += [channels_summary(document["channels"])] if document["channels"] is not None else []
+    refined = document.get("refinement")
+    if refined is not None:
+        lines.append(
+            f"refinement: {refined['pairs_accepted']} of {refined['pairs_aligned']} keyframe pairs aligned "
+            f"({refined['loop_edges']} besides the tracked ones), mean pair angle error "
+            f"{_degrees(refined['mean_edge_degrees_before'])} -> {_degrees(refined['mean_edge_degrees_after'])}"
+        )
     if panorama is None:
         lines.append(f"panorama: none written to {out} (no frame was tracked)")
     else:
         height, width = panorama.image.shape[-2:]
         lines.append(f"panorama: {width}x{height} px -> {out}")
     return "\n".join(lines)
+
+
+def _degrees(value: float | None) -> str:
+    return "n/a" if value is None else f"{value:.3f} deg"
 
 
 def kept(args: argparse.Namespace, run: MosaicRun) -> str:

@@ -4,7 +4,9 @@ The stages are separate, as in a stitching pipeline: :class:`RotationTracker` es
 (:mod:`~kornia_lk.mosaic.tracker`; its settings :class:`TrackerConfig` in :mod:`~kornia_lk.mosaic.config`, its parts
 in :mod:`~kornia_lk.mosaic.quality`, :mod:`~kornia_lk.mosaic.prediction`, :mod:`~kornia_lk.mosaic.recovery`, the
 global search :mod:`~kornia_lk.mosaic.search`, :mod:`~kornia_lk.mosaic.tracked` and the map in
-:mod:`~kornia_lk.mosaic.keyframes`), :func:`project_to_panorama` warps images onto the sphere
+:mod:`~kornia_lk.mosaic.keyframes`; after tracking, :func:`refine_map` aligns every pair of overlapping keyframes
+and refines their rotations jointly, :mod:`~kornia_lk.mosaic.consistency` and :mod:`~kornia_lk.mosaic.graph`),
+:func:`project_to_panorama` warps images onto the sphere
 (:mod:`~kornia_lk.mosaic.projection`, which also states the axes), and :func:`feather_composite` blends them
 (:mod:`~kornia_lk.mosaic.compositing`); :func:`render_panorama` chains the last two.
 :func:`render_rotation_sequence` renders test sequences of a camera rotating in front of a real image. Inputs are
@@ -15,6 +17,7 @@ from __future__ import annotations
 
 from kornia_lk.mosaic.compositing import Panorama, feather_composite, feather_weights, render_panorama
 from kornia_lk.mosaic.config import MOTION_MODELS, QUALITY_SOURCES, TrackerConfig
+from kornia_lk.mosaic.consistency import MapRefinement, refine_map
 from kornia_lk.mosaic.keyframes import Keyframe, KeyframeMap, view_overlap
 from kornia_lk.mosaic.projection import (
     camera_rays,
@@ -41,6 +44,7 @@ __all__ = [
     "TRACKER_VGG16_LEVELS",
     "Keyframe",
     "KeyframeMap",
+    "MapRefinement",
     "Panorama",
     "RotationSearch",
     "RotationTracker",
@@ -57,6 +61,7 @@ __all__ = [
     "panorama_size",
     "project_to_panorama",
     "rays_to_lonlat",
+    "refine_map",
     "relight",
     "render_panorama",
     "render_rotation_sequence",

@@ -9,6 +9,7 @@ mosaic needs besides.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import torch
 from kornia.geometry.liegroup import So3
@@ -26,6 +27,7 @@ __all__ = [
     "check_intrinsics",
     "check_pose_guess",
     "check_rotations",
+    "check_sequence_frame",
     "check_size",
 ]
 
@@ -120,6 +122,20 @@ def check_frame(frame: Tensor, name: str = "frame") -> Tensor:
     if min(frame.shape[-2:]) < 8:
         raise ValueError(f"{name} must be at least 8x8 pixels, got {tuple(frame.shape[-2:])}")
     check_frame_values(frame, name)
+    return frame
+
+
+def check_sequence_frame(
+    frame: Tensor, size: tuple[int, int] | None, setup: Callable[[Tensor], None], name: str = "frame"
+) -> Tensor:
+    """A frame of a tracked sequence: :func:`check_frame`, then ``setup(frame)`` for the first one (``size`` still
+    ``None``), else the same ``(H, W)`` as the first frame (``size``) or a ``ValueError``. Returns the frame
+    ``(1, 3, H, W)``; the trackers of :mod:`kornia_lk.mosaic` and :mod:`kornia_lk.tracking` share this rule."""
+    frame = check_frame(frame, name)
+    if size is None:
+        setup(frame)
+    elif tuple(frame.shape[-2:]) != tuple(size):
+        raise ValueError(f"{name} must be {tuple(size)} (H, W) like the first frame, got {tuple(frame.shape[-2:])}")
     return frame
 
 

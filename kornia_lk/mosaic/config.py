@@ -64,6 +64,10 @@ class TrackerConfig:
             correlation, the measure the quality check thresholds, of gray levels at the coarsest level's stride) or
             ``"cost"`` (the LK cost of the coarsest ``search_levels`` levels,
             :meth:`~kornia_lk.lk.LucasKanade.cost_at`, over its median).
+        refine: after tracking, align every pair of overlapping keyframes and refine the keyframe rotations
+            jointly (:func:`~kornia_lk.mosaic.consistency.refine_map`, which ``kornia-lk mosaic`` calls; tracking
+            itself is the same either way); ``False`` keeps the poses as tracked.
+        refine_overlap: smallest view overlap of a keyframe pair aligned for the refinement, in ``(0, 1]``.
         min_texture: smallest standard deviation of a frame's gray image (values in [0, 1]) for it to be tracked,
             ``>= 0``.
         overlap_grid: grid points per side on which view overlaps are measured, ``>= 1``.
@@ -107,6 +111,8 @@ class TrackerConfig:
     search_levels: int = 1
     search_roll: float = 0.0
     search_rank: str = "correlation"
+    refine: bool = True
+    refine_overlap: float = 0.3
     min_texture: float = 0.01
     overlap_grid: int = 16
     tol: float = 1e-3
@@ -171,6 +177,10 @@ class TrackerConfig:
             raise ValueError(f"search_roll must be in [0, 90) degrees, got {self.search_roll}")
         if self.search_rank not in SEARCH_RANKS:
             raise ValueError(f"search_rank must be one of {SEARCH_RANKS}, got {self.search_rank!r}")
+        if not isinstance(self.refine, bool):
+            raise ValueError(f"refine must be True or False, got {self.refine!r}")
+        if not 0.0 < self.refine_overlap <= 1.0:
+            raise ValueError(f"refine_overlap must be in (0, 1], got {self.refine_overlap}")
         if not self.min_texture >= 0.0:
             raise ValueError(f"min_texture must be >= 0, got {self.min_texture}")
         if self.overlap_grid < 1:

@@ -133,6 +133,13 @@ class KeyframeMap(Sequence[Keyframe]):
         self._rotations = None
         return len(self._keyframes) - 1
 
+    def set_rotations(self, rotations: Tensor) -> None:
+        """Replace the keyframes' rotations by ``(N, 3, 3)`` ones (a refined map), in order."""
+        rotations = check_rotations(rotations, "rotations", batch=len(self._keyframes))
+        for keyframe, rotation in zip(self._keyframes, rotations, strict=True):
+            keyframe.rotation = rotation.to(keyframe.rotation).clone()
+        self._rotations = None
+
     def overlaps(self, rotation: Tensor) -> Tensor:
         """Fraction of a view of rotation ``(3, 3)`` (or ``(B, 3, 3)``) seen by each keyframe: ``(N,)`` (``(B, N)``)."""
         if not self._keyframes:

@@ -18,7 +18,7 @@ from torch import Tensor, nn
 from tqdm.auto import tqdm
 
 from kornia_lk.lk import LucasKanade
-from kornia_lk.mosaic.checks import check_frame, check_intrinsics, check_pose_guess
+from kornia_lk.mosaic.checks import check_intrinsics, check_pose_guess, check_sequence_frame
 from kornia_lk.mosaic.config import TrackerConfig
 from kornia_lk.mosaic.features import CNN_BORDER_CROP, TRACKER_VGG16_LEVELS, tracker_pyramid
 from kornia_lk.mosaic.keyframes import Keyframe, KeyframeMap
@@ -211,13 +211,8 @@ class RotationTracker:
             self.pyramid.to(self.device)
 
     def _check_frame(self, frame: Tensor) -> Tensor:
-        """The boundary check of a frame (:func:`~kornia_lk.mosaic.checks.check_frame`), the first frame's size."""
-        frame = check_frame(frame, "frame")
-        if self.size is None:
-            self._setup(frame)
-        elif tuple(frame.shape[-2:]) != self.size:
-            raise ValueError(f"frame must be {self.size} (H, W) like the first frame, got {tuple(frame.shape[-2:])}")
-        return frame.to(self.device, self.dtype)
+        """The boundary check of a frame (:func:`~kornia_lk.mosaic.checks.check_sequence_frame`)."""
+        return check_sequence_frame(frame, self.size, self._setup).to(self.device, self.dtype)
 
     # -- tracking -----------------------------------------------------------------------------------------------
     def _textured(self, frame: Tensor) -> bool:

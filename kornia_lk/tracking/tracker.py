@@ -19,7 +19,7 @@ from tqdm.auto import tqdm
 
 from kornia_lk.geometry import apply_matrix
 from kornia_lk.lk import LucasKanade
-from kornia_lk.mosaic.checks import check_frame
+from kornia_lk.mosaic.checks import check_sequence_frame
 from kornia_lk.mosaic.features import tracker_pyramid
 from kornia_lk.pyramids import PyramidLevel, ResizedPyramid
 from kornia_lk.quality import quality_level, warped_gradient_ncc
@@ -180,12 +180,7 @@ class PlanarTracker:
             self.pyramid.to(self.device)
 
     def _check_frame(self, frame: Tensor) -> Tensor:
-        frame = check_frame(frame, "frame")
-        if self.size is None:
-            self._setup(frame)
-        elif tuple(frame.shape[-2:]) != self.size:
-            raise ValueError(f"frame must be {self.size} (H, W) like the first frame, got {tuple(frame.shape[-2:])}")
-        return frame.to(self.device, self.dtype)
+        return check_sequence_frame(frame, self.size, self._setup).to(self.device, self.dtype)
 
     # -- tracking -------------------------------------------------------------------------------------------------
     @torch.no_grad()
