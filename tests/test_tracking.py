@@ -36,6 +36,8 @@ SIZE = 128
 CROP = torch.tensor([[1.0, 0.0, -96.0], [0.0, 1.0, -64.0], [0.0, 0.0, 1.0]])
 CORNERS = torch.tensor([[0.0, 0.0], [SIZE - 1.0, 0.0], [SIZE - 1.0, SIZE - 1.0], [0.0, SIZE - 1.0]])
 
+pytestmark = pytest.mark.usefixtures("one_thread")
+
 
 def smooth_homographies(count: int, seed: int, step: float = 1.5) -> torch.Tensor:
     """``(count, 3, 3)`` first-frame -> frame homographies whose corners wander smoothly (up to ``step`` px a frame
@@ -62,14 +64,6 @@ def region_error(estimate: torch.Tensor, truth: torch.Tensor, roi: tuple[int, in
 
 def other_scene() -> torch.Tensor:
     return bundled_image("leuven1.jpg")[..., 40 : 40 + SIZE, 60 : 60 + SIZE]
-
-
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)  # the machine's cores are shared: one thread is faster than two contended ones
-    yield
-    torch.set_num_threads(threads)
 
 
 @pytest.fixture(scope="module")
@@ -327,6 +321,9 @@ def test_track_interrupt_writes_what_was_done(files, tmp_path, monkeypatch, caps
         (["--warp", "rotation"], "--warp rotation needs intrinsics"),
         (["--video", "out.gif"], "unknown video extension '.gif'"),
         (["--min-quality", "2"], "must be in [-1, 1]"),
+        (["--min-quality", "high"], "expected a number in [-1, 1], got 'high'"),
+        (["--keyframe-overlap", "0"], "must be in (0, 1], got 0"),
+        (["--roi=-1,0,64,64"], "expected X,Y,W,H (4 ints >= 0"),
         (["--json", "SELF"], "refusing to overwrite an input"),
         (["--json", "missing/dir/x.json"], "does not exist"),
     ],

@@ -22,7 +22,6 @@ from kornia_lk.cli.common import (
     device_option,
     finite_or_none,
     int_at_least,
-    intrinsics,
     max_size,
     positive_float,
     read_image,
@@ -42,6 +41,7 @@ from kornia_lk.cli.features import (
     make_pyramid,
     read_channels,
 )
+from kornia_lk.cli.inputs import region, rotation_intrinsics
 from kornia_lk.io import save_image
 from kornia_lk.pyramids import VGG16_LEVEL_NAMES
 from kornia_lk.result import AlignmentResult
@@ -89,7 +89,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--roi",
         metavar="X,Y,W,H",
-        type=_region,
+        type=region,
         help="align only this region of the template (first column, first row, width, height in template pixels); "
         "the matrix still maps full template pixels to reference pixels (default: the whole template)",
     )
@@ -137,18 +137,6 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     parser.set_defaults(handler=run)
 
 
-def _region(text: str) -> tuple[int, int, int, int]:
-    """The option type of ``--roi``: ``X,Y,W,H`` ints (checked against the template once it is read)."""
-    parts = text.replace(" ", "").split(",")
-    try:
-        values = tuple(int(part) for part in parts)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected X,Y,W,H (4 ints, e.g. 40,30,128,96), got {text!r}") from None
-    if len(values) != 4 or min(values) < 0:
-        raise argparse.ArgumentTypeError(f"expected X,Y,W,H (4 ints >= 0, e.g. 40,30,128,96), got {text!r}")
-    return values
-
-
 def _mask(args: argparse.Namespace, height: int, width: int) -> Tensor | None:
     """``--mask`` as a ``(1, 1, H, W)`` bool tensor (nonzero in any channel = use), checked against the template's
     size and, with ``--roi``, for a pixel to use inside the region."""
@@ -166,17 +154,6 @@ def _mask(args: argparse.Namespace, height: int, width: int) -> Tensor | None:
         where = f" inside --roi {','.join(map(str, args.roi))}" if args.roi is not None else ""
         raise CliError(f"--mask {args.mask}: no pixel to align{where} (the mask is zero everywhere)")
     return mask
-
-
-def _intrinsics(args: argparse.Namespace, height: int, width: int) -> Tensor | None:
-    """``K`` ``(3, 3)`` float64 for a rotation from ``--K`` or ``--fov``, else ``None``."""
-    if args.warp != "rotation":
-        if args.fov is not None or args.intrinsics is not None:
-            raise CliError(f"--fov and --K only apply to --warp rotation, not --warp {args.warp}")
-        return None
-    if args.fov is None and args.intrinsics is None:
-        raise CliError("--warp rotation needs intrinsics: pass --fov DEG or --K FILE")
-    return intrinsics(args, (height, width))
 
 
 def _initial_warp(args: argparse.Namespace, K: Tensor | None) -> Tensor | None:
@@ -340,7 +317,7 @@ def run(args: argparse.Namespace) -> int:
         except ValueError as error:
             raise CliError(f"{error} ({args.template})") from None
     mask = _mask(args, height, width)
-    K = _intrinsics(args, height, width)
+    K = rotation_intrinsics(args, (height, width))
     init = _initial_warp(args, K)
     sizes = {"template": (height, width), "reference": tuple(reference.shape[-2:])}
 

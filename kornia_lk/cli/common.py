@@ -55,6 +55,7 @@ __all__ = [
     "int_at_least",
     "intrinsics",
     "max_size",
+    "number_in",
     "positive_float",
     "read_image",
     "read_matrix",
@@ -131,20 +132,28 @@ def positive_float(text: str) -> float:
     return value
 
 
+def number_in(low: float, high: float, *, open_low: bool = False, open_high: bool = False) -> Callable[[str], float]:
+    """The option type of a number in ``[low, high]``, an end excluded where ``open_low`` / ``open_high`` says so:
+    ``number_in(0, 1, open_low=True)`` takes the numbers in ``(0, 1]``."""
+
+    def parse(text: str) -> float:
+        interval = f"{'(' if open_low else '['}{low:g}, {high:g}{')' if open_high else ']'}"
+        value = _number(text, f"a number in {interval}")
+        if not ((low < value if open_low else low <= value) and (value < high if open_high else value <= high)):
+            raise argparse.ArgumentTypeError(f"must be in {interval}, got {text}")
+        return value
+
+    return parse
+
+
 def fraction(text: str) -> float:
     """The option type of a number in ``(0, 1)``."""
-    value = _number(text, "a number in (0, 1)")
-    if not 0.0 < value < 1.0:
-        raise argparse.ArgumentTypeError(f"must be in (0, 1), got {text}")
-    return value
+    return number_in(0, 1, open_low=True, open_high=True)(text)
 
 
 def fraction_up_to_one(text: str) -> float:
     """The option type of a share in ``(0, 1]`` (e.g. of a level's channels)."""
-    value = _number(text, "a number in (0, 1]")
-    if not 0.0 < value <= 1.0:
-        raise argparse.ArgumentTypeError(f"must be in (0, 1], got {text}")
-    return value
+    return number_in(0, 1, open_low=True)(text)
 
 
 def field_of_view(text: str) -> float:

@@ -13,7 +13,6 @@ Ctrl-C writes the JSON (and the video) of the frames done and exits with 130.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import os
 import sys
 import tempfile
@@ -34,10 +33,10 @@ from kornia_lk.cli.common import (
     check_writable,
     device_option,
     finite_or_none,
-    image_size,
+    fraction_up_to_one,
     int_at_least,
-    intrinsics,
     max_size,
+    number_in,
     read_image,
     summary_stream,
     synchronize,
@@ -45,6 +44,7 @@ from kornia_lk.cli.common import (
     write_json,
 )
 from kornia_lk.cli.features import add_feature_options, make_pyramid
+from kornia_lk.cli.inputs import add_frames_argument, config_defaults, frame_size, region, rotation_intrinsics
 from kornia_lk.io import file_mode, save_image
 from kornia_lk.mosaic.features import TRACKER_VGG16_LEVELS
 from kornia_lk.tracking import TRACKING_WARPS, FrameTrack, PlanarTracker, TrackingConfig, check_region
@@ -56,45 +56,9 @@ __all__ = ["VIDEO_CODECS", "add_parser", "run"]
 VIDEO_CODECS = {".mp4": "mp4v", ".avi": "MJPG"}
 
 
-def _defaults() -> dict[str, Any]:
-    return {f.name: f.default for f in dataclasses.fields(TrackingConfig) if f.default is not dataclasses.MISSING}
-
-
-def _region(text: str) -> tuple[int, int, int, int]:
-    """The option type of ``--roi``: ``X,Y,W,H`` ints (checked against the first frame once its size is known)."""
-    parts = text.replace(" ", "").split(",")
-    try:
-        values = tuple(int(part) for part in parts)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected X,Y,W,H (4 ints, e.g. 40,30,128,96), got {text!r}") from None
-    if len(values) != 4:
-        raise argparse.ArgumentTypeError(f"expected X,Y,W,H (4 ints, e.g. 40,30,128,96), got {text!r}")
-    return values
-
-
-def _quality(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number in [-1, 1], got {text!r}") from None
-    if not -1.0 <= value <= 1.0:
-        raise argparse.ArgumentTypeError(f"must be in [-1, 1], got {text}")
-    return value
-
-
-def _overlap(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number in (0, 1], got {text!r}") from None
-    if not 0.0 < value <= 1.0:
-        raise argparse.ArgumentTypeError(f"must be in (0, 1], got {text}")
-    return value
-
-
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
     """Register the ``track`` subcommand on the ``kornia-lk`` subparsers."""
-    defaults = _defaults()
+    defaults = config_defaults(TrackingConfig)
     parser = add_command(
         subparsers,
         "track",
@@ -105,12 +69,12 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
             "--out-frames DIR or --video FILE writes the frames stabilised into the first frame's geometry."
         ),
     )
-    parser.add_argument("frames", metavar="FRAMES", nargs="+", help="image files of one sequence, all of one size")
+    add_frames_argument(parser)
     parser.add_argument("--warp", choices=TRACKING_WARPS, default="homography", help="warp model")
     parser.add_argument(
         "--roi",
         metavar="X,Y,W,H",
-        type=_region,
+        type=region,
         help="track only this region of the first frame (first column, first row, width, height in its pixels, at "
         "least 8x8); the matrices still map the whole first frame (default: the whole frame)",
     )
@@ -137,7 +101,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--min-quality",
         metavar="Q",
-        type=_quality,
+        type=number_in(-1, 1),
         default=defaults["min_quality"],
         help="smallest quality (gradient NCC against the keyframe, in [-1, 1]) of a tracked frame; below it after "
         "recovery the frame is lost",
@@ -145,7 +109,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--keyframe-overlap",
         metavar="F",
-        type=_overlap,
+        type=fraction_up_to_one,
         default=defaults["keyframe_overlap"],
         help="a frame that sees less than F of its keyframe's region becomes a keyframe",
     )
@@ -171,19 +135,6 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
 
 
 # -- checks ---------------------------------------------------------------------------------------------------------
-def _check_frames(paths: list[str]) -> tuple[int, int]:
-    """The common ``(height, width)`` of all frames, every file checked before any work starts."""
-    first = image_size(paths[0], "FRAMES")
-    for path in paths[1:]:
-        size = image_size(path, "FRAMES")
-        if size != first:
-            raise CliError(
-                f"FRAMES: all frames must have the same size, got {first[1]}x{first[0]} ({paths[0]}) and "
-                f"{size[1]}x{size[0]} ({path})"
-            )
-    return first
-
-
 def _frame_path(folder: str, index: int) -> str:
     return str(Path(folder) / f"frame_{index:06d}.png")
 
@@ -214,16 +165,6 @@ def _check_outputs(args: argparse.Namespace) -> None:
                 f"--video {args.video}: writing a video needs OpenCV (pip install opencv-python-headless); or "
                 "write the frames with --out-frames DIR"
             ) from None
-
-
-def _intrinsics(args: argparse.Namespace, size: tuple[int, int]) -> Tensor | None:
-    if args.warp != "rotation":
-        if args.fov is not None or args.intrinsics is not None:
-            raise CliError(f"--fov and --K only apply to --warp rotation, not --warp {args.warp}")
-        return None
-    if args.fov is None and args.intrinsics is None:
-        raise CliError("--warp rotation needs intrinsics: pass --fov DEG or --K FILE")
-    return intrinsics(args, size)
 
 
 # -- outputs --------------------------------------------------------------------------------------------------------
@@ -309,19 +250,19 @@ def run(args: argparse.Namespace) -> int:
 
     if args.json is None and args.out_frames is None and args.video is None:
         raise CliError("nothing to write: give --json FILE, --out-frames DIR and/or --video FILE")
-    size = _check_frames(args.frames)
+    size = frame_size(args.frames)
     try:
         roi = None if args.roi is None else check_region(args.roi, size)
     except ValueError as error:
         raise CliError(f"--roi {','.join(map(str, args.roi))}: {error}") from None
-    K = _intrinsics(args, size)
+    K = rotation_intrinsics(args, size)
     _check_outputs(args)
     check_device(args.device)
     config = TrackingConfig(
         iterations=args.iterations,
         max_size=args.max_size,
         min_quality=args.min_quality,
-        keyframe_quality=max(args.min_quality, _defaults()["keyframe_quality"]),
+        keyframe_quality=max(args.min_quality, config_defaults(TrackingConfig)["keyframe_quality"]),
         keyframe_overlap=args.keyframe_overlap,
     )
     pyramid = make_pyramid(args, vgg_levels=TRACKER_VGG16_LEVELS)
