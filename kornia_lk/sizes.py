@@ -19,8 +19,8 @@ from numbers import Integral
 from torch import Tensor, nn
 
 from kornia_lk.checks import check_images
-from kornia_lk.pyramids.base import PyramidLevel, as_levels, compose_geometry
-from kornia_lk.pyramids.resize import MaxSize, fit_size, resize_geometry, resize_images
+from kornia_lk.pyramids.base import PyramidLevel
+from kornia_lk.pyramids.resize import MaxSize, fit_size, resized_levels
 
 __all__ = ["ScaledPyramid", "pair_scale", "scaled_size"]
 
@@ -91,14 +91,7 @@ class ScaledPyramid(nn.Module):
     def forward(self, images: Tensor) -> list[PyramidLevel]:
         """The wrapped pyramid's levels of ``images`` ``(B, C, H, W)`` resized, geometry in ``images``' pixels."""
         check_images(images, min_side=1)
-        size_in = (images.shape[-2], images.shape[-1])
-        size = scaled_size(size_in, self.scale)
-        outer = resize_geometry(size_in, size)
-        levels = as_levels(self.pyramid(resize_images(images, size)), *size)
-        return [
-            PyramidLevel(level.features, *compose_geometry(outer, (level.stride, level.offset)), level.name)
-            for level in levels
-        ]
+        return resized_levels(self.pyramid, images, scaled_size((images.shape[-2], images.shape[-1]), self.scale))
 
     def extra_repr(self) -> str:
         return f"scale={self.scale!r}"

@@ -12,7 +12,7 @@ from torch import Tensor, nn
 from kornia_lk.checks import check_images
 from kornia_lk.pyramids.base import PyramidLevel, as_levels, compose_geometry
 
-__all__ = ["MaxSize", "ResizedPyramid", "fit_size", "resize_geometry", "resize_images"]
+__all__ = ["MaxSize", "ResizedPyramid", "fit_size", "resize_geometry", "resize_images", "resized_levels"]
 
 #: A ``max_size``: an int (longer side at most that, aspect kept, never up), an exact ``(height, width)`` pair,
 #: or ``None`` (the size unchanged).
@@ -125,6 +125,25 @@ def resize_geometry(size_from: tuple[int, int], size_to: tuple[int, int]) -> Geo
     return (sx, sy), ((sx - 1) / 2, (sy - 1) / 2)
 
 
+def resized_levels(pyramid: nn.Module | Callable, images: Tensor, size: tuple[int, int]) -> list[PyramidLevel]:
+    """The levels of ``pyramid`` run on ``images`` ``(B, C, H, W)`` resized to ``size`` ``(h, w)`` by
+    :func:`resize_images`, their ``stride`` and ``offset`` composed with :func:`resize_geometry`: a level pixel ``u``
+    lies at ``x = stride * u + offset`` in the pixels of ``images``.
+
+    Example:
+        >>> from kornia_lk.pyramids import ImagePyramid
+        >>> levels = resized_levels(ImagePyramid(1, mode="gray"), torch.rand(1, 3, 40, 60), (20, 30))
+        >>> [(tuple(level.features.shape[-2:]), level.stride, level.offset) for level in levels]
+        [((20, 30), (2.0, 2.0), (0.5, 0.5))]
+    """
+    outer = resize_geometry((images.shape[-2], images.shape[-1]), size)
+    levels = as_levels(pyramid(resize_images(images, size)), *size)
+    return [
+        PyramidLevel(level.features, *compose_geometry(outer, (level.stride, level.offset)), level.name)
+        for level in levels
+    ]
+
+
 class ResizedPyramid(nn.Module):
     """Run a pyramid on resized images, with the levels' geometry in the pixels of the images given.
 
@@ -164,14 +183,7 @@ class ResizedPyramid(nn.Module):
     def forward(self, images: Tensor) -> list[PyramidLevel]:
         """The wrapped pyramid's levels of ``images`` ``(B, C, H, W)`` resized, geometry in ``images``' pixels."""
         check_images(images, min_side=1)
-        size_in = (images.shape[-2], images.shape[-1])
-        size = fit_size(*size_in, self.max_size)
-        outer = resize_geometry(size_in, size)
-        levels = as_levels(self.pyramid(resize_images(images, size)), *size)
-        return [
-            PyramidLevel(level.features, *compose_geometry(outer, (level.stride, level.offset)), level.name)
-            for level in levels
-        ]
+        return resized_levels(self.pyramid, images, fit_size(images.shape[-2], images.shape[-1], self.max_size))
 
     def extra_repr(self) -> str:
         return f"max_size={self.max_size!r}"
