@@ -12,14 +12,17 @@ weights raises ``ValueError`` naming it.
 from __future__ import annotations
 
 import contextlib
+import functools
 import importlib.util
 import io
 import os
 import pickle
 import re
 import sys
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
+from urllib.parse import urlparse
 
 import torch
 from torch import Tensor
@@ -34,6 +37,8 @@ __all__ = [
     "WeightsUnavailableError",
     "cache_dir",
     "hed_weights_path",
+    "hub_cache_path",
+    "hub_download",
     "load_hed_state_dict",
     "load_imagenet_state_dict",
     "load_state_dict_file",
@@ -186,30 +191,58 @@ def load_imagenet_state_dict(progress: bool = False) -> dict[str, Tensor]:
             file at by hand.
         ValueError: the cached checkpoint cannot be read (delete it to download it again).
     """
-    import torch.hub
     from torchvision.models import VGG16_Weights
 
     weights = VGG16_Weights.IMAGENET1K_V1
-    cached = Path(torch.hub.get_dir()) / "checkpoints" / Path(weights.url).name
+    load = functools.partial(weights.get_state_dict, progress=progress, check_hash=True)
+    return to_features_layout(hub_download(load, weights.url, "ImageNet VGG-16 weights (weights='imagenet')"))
+
+
+def hub_cache_path(url: str) -> Path:
+    """Where torch.hub keeps the file it downloads from ``url``: ``torch.hub.get_dir()/checkpoints/<file name>``,
+    the file name being the last part of the URL's path (the folder follows ``$TORCH_HOME``).
+
+    Example:
+        >>> hub_cache_path("https://download.pytorch.org/models/vgg16-397923af.pth").name
+        'vgg16-397923af.pth'
+    """
+    import torch.hub
+
+    return Path(torch.hub.get_dir()) / "checkpoints" / Path(urlparse(url).path).name
+
+
+_Loaded = TypeVar("_Loaded")
+
+
+def hub_download(load: Callable[[], _Loaded], url: str, what: str) -> _Loaded:
+    """``load()``, a torch.hub loader of the file at ``url`` (downloaded once into :func:`hub_cache_path`), its
+    download notice sent to standard error (standard output may carry a command's JSON) and its failures turned
+    into errors that name ``what`` (e.g. ``"resnet18 weights 'IMAGENET1K_V1'"``) and say which file to put where.
+
+    Raises:
+        WeightsUnavailableError: the file is not in the cache and cannot be downloaded (no network, a proxy, a
+            corrupt or truncated transfer); the message gives the URL and the path to put the file at by hand.
+        ValueError: the cached file cannot be read (delete it to download it again).
+    """
+    cached = hub_cache_path(url)
     present = cached.is_file()
     try:
         with contextlib.redirect_stdout(sys.stderr):
-            state = weights.get_state_dict(progress=progress, check_hash=True)
+            return load()
     except Exception as error:
-        if present:  # nothing was downloaded: the file torch.hub found is not a checkpoint
+        if present:  # nothing was downloaded: the file in the cache is not these weights
             raise ValueError(
-                f"the cached ImageNet VGG-16 weights (weights='imagenet') {cached} cannot be read "
-                f"({type(error).__name__}: {error}); delete the file to download it again"
+                f"the cached {what} {cached} cannot be read ({type(error).__name__}: {error}); delete the file to "
+                "download it again"
             ) from None
         if not isinstance(error, (OSError, RuntimeError)):  # URLError, timeouts, full disks; a bad hash
             raise
         reason = getattr(error, "reason", None) or error
         raise WeightsUnavailableError(
-            f"the ImageNet VGG-16 weights (weights='imagenet') are not on this machine and could not be downloaded "
-            f"from {weights.url} ({reason}); download that file by hand and put it at {cached} (the folder follows "
-            "$TORCH_HOME), or pass a local state-dict file as the weights"
+            f"the {what} are not on this machine and could not be downloaded from {url} ({reason}); download that "
+            f"file by hand and put it at {cached} (file name {cached.name}; the folder follows $TORCH_HOME), or pass "
+            "a local state-dict file as the weights"
         ) from None
-    return to_features_layout(state)
 
 
 def _torch_load(path: Path, what: str) -> Any:

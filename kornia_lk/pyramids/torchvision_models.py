@@ -14,14 +14,11 @@ A file found there is loaded as it is; torchvision checks the hash in its name o
 
 from __future__ import annotations
 
-import contextlib
 import difflib
 import os
 import re
-import sys
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
-from urllib.parse import urlparse
 
 import torch
 import torchvision
@@ -30,7 +27,7 @@ from torch import nn
 from torchvision.models import WeightsEnum, get_model_builder, get_model_weights, list_models
 
 from kornia_lk.pyramids.backbone import TorchvisionPyramid
-from kornia_lk.weights import WeightsUnavailableError, load_state_dict_file
+from kornia_lk.weights import hub_cache_path, hub_download, load_state_dict_file
 
 __all__ = [
     "BACKBONE_NAMES",
@@ -212,31 +209,17 @@ def weights_cache_path(weights: WeightsEnum) -> Path:
         >>> weights_cache_path(ResNet18_Weights.IMAGENET1K_V1).name
         'resnet18-f37072fd.pth'
     """
-    return Path(torch.hub.get_dir()) / "checkpoints" / Path(urlparse(weights.url).path).name
+    return hub_cache_path(weights.url)
 
 
 def _pretrained(name: str, weights: WeightsEnum, progress: bool) -> nn.Module:
     """``torchvision.models.<name>(weights=weights)``: torchvision's own loading (download once, then the cache),
-    with its failures turned into errors that say which file to put where."""
-    cached = weights_cache_path(weights)
-    present = cached.is_file()
-    try:
-        with contextlib.redirect_stdout(sys.stderr):  # torch.hub's download notice: stdout may carry a JSON report
-            return get_model_builder(name)(weights=weights, progress=progress)
-    except Exception as error:
-        if present:  # nothing was downloaded: the file in the cache is not these weights
-            raise ValueError(
-                f"the cached {name} weights {weights!r} {cached} cannot be read ({type(error).__name__}: {error}); "
-                "delete the file to download it again"
-            ) from None
-        if not isinstance(error, (OSError, RuntimeError)):  # URLError, timeouts, full disks; a bad hash
-            raise
-        reason = getattr(error, "reason", None) or error
-        raise WeightsUnavailableError(
-            f"the {name} weights {weights!r} are not on this machine and could not be downloaded from {weights.url} "
-            f"({reason}); download that file by hand and put it at {cached} (file name {cached.name}; the folder "
-            "follows $TORCH_HOME), or pass a local state-dict file as the weights"
-        ) from None
+    with its failures turned into errors that say which file to put where (:func:`~kornia_lk.weights.hub_download`)."""
+
+    def load() -> nn.Module:
+        return get_model_builder(name)(weights=weights, progress=progress)
+
+    return hub_download(load, weights.url, f"{name} weights {weights!r}")
 
 
 def _load_file(pyramid: TorchvisionPyramid, path: Path) -> None:
