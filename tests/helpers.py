@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import urllib.error
 from pathlib import Path
 
 import kornia
@@ -14,6 +15,18 @@ from kornia_lk.io import load_image, load_matrix
 ROOT = Path(__file__).resolve().parents[1]
 BUNDLED = ROOT / "data"
 SHARED = ROOT.parent / "shared" / "data"
+
+
+def fail_downloads(monkeypatch: pytest.MonkeyPatch) -> list[str]:
+    """Make torch.hub's download fail as it does without a network; the returned list records the URLs asked for."""
+    asked: list[str] = []
+
+    def fail(url: str, *args, **kwargs) -> None:
+        asked.append(url)
+        raise urllib.error.URLError("[Errno -3] Temporary failure in name resolution")
+
+    monkeypatch.setattr(torch.hub, "download_url_to_file", fail)
+    return asked
 
 
 def bundled_image(name: str) -> torch.Tensor:

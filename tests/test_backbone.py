@@ -4,7 +4,6 @@ modules. Nothing here touches the network: torch.hub's download is replaced by o
 from __future__ import annotations
 
 import os
-import urllib.error
 import warnings
 from pathlib import Path
 
@@ -12,7 +11,7 @@ import pytest
 import torch
 import torchvision
 import torchvision.transforms.functional as TF
-from helpers import bundled_image, render
+from helpers import bundled_image, fail_downloads, render
 from torch import nn
 from torchvision.models import (
     MobileNet_V3_Small_Weights,
@@ -287,14 +286,7 @@ def hub(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> list[str]:
     """An empty torch.hub folder in a temporary TORCH_HOME, and a download that fails as it does offline (the URLs
     asked for are recorded): weights come from files the test puts into the cache, or not at all."""
     monkeypatch.setenv("TORCH_HOME", str(tmp_path / "torch_home"))
-    asked: list[str] = []
-
-    def fail(url: str, *args, **kwargs) -> None:
-        asked.append(url)
-        raise urllib.error.URLError("[Errno -3] Temporary failure in name resolution")
-
-    monkeypatch.setattr(torch.hub, "download_url_to_file", fail)
-    return asked
+    return fail_downloads(monkeypatch)
 
 
 def _cache(weights, model: nn.Module) -> Path:

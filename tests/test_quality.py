@@ -24,18 +24,7 @@ from kornia_lk.quality import (
 )
 from kornia_lk.result import AlignmentResult
 
-
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)  # the machine's cores are shared: one thread is faster than two contended ones
-    yield
-    torch.set_num_threads(threads)
-
-
-@pytest.fixture(scope="module")
-def graf() -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    return bundled_image("graf1.jpg"), bundled_image("graf2.jpg"), bundled_matrix("graf_H1to2.txt")
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def shifted(x: float, y: float = 0.0) -> torch.Tensor:

@@ -4,11 +4,11 @@ Nothing here touches the network: downloads are replaced by functions that fail 
 from __future__ import annotations
 
 import os
-import urllib.error
 from pathlib import Path
 
 import pytest
 import torch
+from helpers import fail_downloads
 
 from kornia_lk import weights as kw
 from kornia_lk.cli import main
@@ -28,14 +28,7 @@ def _private_caches(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
 @pytest.fixture
 def offline(monkeypatch: pytest.MonkeyPatch) -> list[str]:
     """torch.hub's download fails as it does without a network; the URLs it was asked for are recorded."""
-    asked: list[str] = []
-
-    def fail(url: str, *args, **kwargs) -> None:
-        asked.append(url)
-        raise urllib.error.URLError("[Errno -3] Temporary failure in name resolution")
-
-    monkeypatch.setattr(torch.hub, "download_url_to_file", fail)
-    return asked
+    return fail_downloads(monkeypatch)
 
 
 def test_offline_imagenet_names_the_weights_and_where_to_put_them(offline, capsys) -> None:
