@@ -563,13 +563,17 @@ def _cli_error(argv: list[str], capsys: pytest.CaptureFixture) -> str:
     return lines[0]
 
 
+#: Where CNN options are refused: they apply to these pyramids only.
+CNN_ONLY = "applies to --pyramid vgg16 and the torchvision backbones"
+
+
 @pytest.mark.parametrize(
     ("options", "match"),
     [
-        (["--pyramid", "rgb", "--weights", "hed"], "--weights hed: applies to --pyramid vgg16 only, not rgb"),
-        (["--pyramid", "sift", "--weights", "none"], "--weights none: applies to --pyramid vgg16 only, not sift"),
-        (["--weights", "imagenet"], "--weights imagenet: applies to --pyramid vgg16 only, not rgb"),
-        (["--pyramid", "gray", "--precision", "bf16"], "--precision bf16: applies to --pyramid vgg16 only"),
+        (["--pyramid", "rgb", "--weights", "hed"], f"--weights hed: {CNN_ONLY}, not rgb"),
+        (["--pyramid", "sift", "--weights", "none"], f"--weights none: {CNN_ONLY}, not sift"),
+        (["--weights", "imagenet"], f"--weights imagenet: {CNN_ONLY}, not rgb"),
+        (["--pyramid", "gray", "--precision", "bf16"], f"--precision bf16: {CNN_ONLY}"),
         (["--pyramid", "vgg16", "--precision", "fp16"], "argument --precision: invalid choice: 'fp16'"),
     ],
 )
