@@ -11,7 +11,6 @@ most :data:`MAX_PANORAMA_PIXELS` pixels in all.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import math
 import sys
 import time
@@ -31,7 +30,6 @@ from kornia_lk.cli.common import (
     check_writable,
     device_option,
     fraction,
-    image_size,
     int_at_least,
     intrinsics,
     max_size,
@@ -48,6 +46,7 @@ from kornia_lk.cli.features import (
     make_pyramid,
     read_channels,
 )
+from kornia_lk.cli.inputs import add_frames_argument, config_defaults, frame_size
 from kornia_lk.cli.mosaic_poses import MosaicRun, document, frame_record, kept, refine, summary
 from kornia_lk.io import save_image
 from kornia_lk.mosaic import RotationTracker, TrackerConfig, render_panorama
@@ -82,14 +81,9 @@ def _roll(text: str) -> float:
     return value
 
 
-def _tracker_defaults() -> dict[str, Any]:
-    """The defaults of the :class:`~kornia_lk.mosaic.TrackerConfig` settings that have one (for the help)."""
-    return {f.name: f.default for f in dataclasses.fields(TrackerConfig) if f.default is not dataclasses.MISSING}
-
-
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
     """Register the ``mosaic`` subcommand on the ``kornia-lk`` subparsers."""
-    defaults = _tracker_defaults()
+    defaults = config_defaults(TrackerConfig)
     parser = add_command(
         subparsers,
         "mosaic",
@@ -100,7 +94,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
             "panorama and write it to --out; --poses writes each frame's world-from-camera rotation as JSON."
         ),
     )
-    parser.add_argument("frames", metavar="FRAMES", nargs="+", help="image files of one sequence, all of one size")
+    add_frames_argument(parser)
     add_intrinsics_options(parser, required=True, applies_to="")
     add_feature_options(
         parser,
@@ -186,21 +180,6 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
 
 
 # -- inputs ---------------------------------------------------------------------------------------------------------
-def _check_frames(paths: list[str]) -> tuple[int, int]:
-    """The common ``(height, width)`` of all frames; every file is checked before any work starts."""
-    if not paths:
-        raise CliError("FRAMES: give at least one image file")
-    first = image_size(paths[0], "FRAMES")
-    for path in paths[1:]:
-        size = image_size(path, "FRAMES")
-        if size != first:
-            raise CliError(
-                f"FRAMES: all frames must have the same size, got {first[1]}x{first[0]} ({paths[0]}) and "
-                f"{size[1]}x{size[0]} ({path})"
-            )
-    return first
-
-
 def _load_frame(path: str, size: tuple[int, int], device: torch.device) -> Tensor:
     image = read_image(path, "FRAMES").to(device)
     if tuple(image.shape[-2:]) != size:
@@ -316,7 +295,7 @@ def run(args: argparse.Namespace) -> int:
     check_image_output(args.out, "--out")
     check_writable(args.poses, "--poses")
     check_device(args.device)
-    size_in = _check_frames(args.frames)
+    size_in = frame_size(args.frames)
     size = fit_size(*size_in, args.max_size)
     K = intrinsics(args, size_in, size)
     tracker = _make_tracker(args, K, args.device)
