@@ -44,6 +44,7 @@ nav:
   - API reference:
       - kornia_lk: api/index.md
       - kornia_lk.lk: api/lk.md
+      - kornia_lk.schedule: api/schedule.md
       - kornia_lk.prepared: api/prepared.md
       - kornia_lk.prewarp: api/prewarp.md
       - kornia_lk.roi: api/roi.md
