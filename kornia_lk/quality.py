@@ -1,4 +1,4 @@
-"""How well an alignment explains the images: the gradient correlation behind :attr:`AlignmentResult.quality`.
+"""How well an alignment explains the images: the gradient correlation behind ``AlignmentResult.quality``.
 
 ``converged`` only says that the last step was small; an alignment can converge far from the truth (raw RGB on a
 day/night pair ends 0.21 rad off from a 0.10 rad start and says "converged"). The score here compares the images
@@ -39,7 +39,7 @@ __all__ = [
 #: Longer side, in pixels, of the gray images :func:`image_quality` compares (larger images are downscaled).
 QUALITY_MAX_SIZE = 320
 
-#: A threshold on :attr:`AlignmentResult.quality`: correct alignments of the measured real pairs score above it,
+#: A threshold on ``AlignmentResult.quality``: correct alignments of the measured real pairs score above it,
 #: wrong ones (a few pixels off at the scoring size, another scene, a converged runaway) below it.
 GOOD_QUALITY = 0.5
 
@@ -219,7 +219,7 @@ def image_quality(
         max_size: longer side of the images compared, ``None`` for their input size.
 
     Returns:
-        ``(B,)`` scores in ``[-1, 1]`` (:attr:`AlignmentResult.quality`), no autograd graph; 0 where less than
+        ``(B,)`` scores in ``[-1, 1]`` (``AlignmentResult.quality``), no autograd graph; 0 where less than
         10% of the template (of the mask) lands inside the reference, or where either image is flat.
 
     Example:
@@ -246,7 +246,7 @@ def image_quality(
 def with_quality(
     result: AlignmentResult, template: Tensor, reference: Tensor, mask: Tensor | None = None
 ) -> AlignmentResult:
-    """``result`` with its :attr:`~kornia_lk.result.AlignmentResult.quality` computed from the images it aligned
+    """``result`` with its ``AlignmentResult.quality`` computed from the images it aligned
     (:func:`image_quality`; for results of :meth:`~kornia_lk.lk.LucasKanade.align_levels`, which has no images).
 
     Args:

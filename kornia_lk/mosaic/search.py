@@ -39,7 +39,7 @@ from kornia_lk.warps import Rotation
 
 __all__ = ["FOUND", "MIN_GRID_POINTS", "RotationSearch", "SearchStart", "search_offsets"]
 
-#: How a tracked frame's pose was found (:attr:`~kornia_lk.mosaic.TrackedFrame.found`): from the prediction or the
+#: How a tracked frame's pose was found (``TrackedFrame.found``): from the prediction or the
 #: recovery, by the global search while tracking, by the global search after lost frames, or not at all.
 FOUND = ("tracked", "searched", "relocalised", "lost")
 
@@ -180,7 +180,11 @@ class RotationSearch:
         Args:
             align: aligns the frame to keyframe indices from ``(3, 3)`` starting rotations, as one batch.
             attempts: the frame's alignments so far.
-            lk, keyframes, frame, levels, last: as in :meth:`search`.
+            lk: as in :meth:`search`.
+            keyframes: as in :meth:`search`.
+            frame: as in :meth:`search`.
+            levels: as in :meth:`search`.
+            last: as in :meth:`search`.
         """
         starts = self.search(lk, keyframes, frame, levels, last)
         if not starts:

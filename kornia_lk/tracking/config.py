@@ -32,7 +32,7 @@ class TrackingConfig:
         tol: LK step tolerance in level pixels, ``>= 0``.
         max_size: frames are aligned on pyramids of copies resized so that the longer side is at most this (an int
             ``>= 16``) or to exactly ``(h, w)``; matrices stay in the frames' own pixels. ``None``: as they are.
-        min_quality: smallest :attr:`~kornia_lk.result.AlignmentResult.quality` (gradient NCC against the keyframe,
+        min_quality: smallest ``AlignmentResult.quality`` (gradient NCC against the keyframe,
             :func:`~kornia_lk.quality.warped_gradient_ncc`) of an accepted alignment, in ``[-1, 1]``; default
             :data:`~kornia_lk.quality.GOOD_QUALITY`.
         keyframe_quality: smallest quality of a *strong* alignment (one that may refresh a keyframe, stop the

@@ -19,7 +19,7 @@ LOST = "lost"
 RELOCALISED = "relocalised"
 
 #: Every status, in the order of precedence a frame's single status takes (a relocalised frame may also be a
-#: keyframe: :attr:`FrameTrack.keyframe` says so).
+#: keyframe: ``FrameTrack.keyframe`` says so).
 STATUSES = (LOST, RELOCALISED, KEYFRAME, TRACKED)
 
 

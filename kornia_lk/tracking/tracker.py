@@ -49,7 +49,7 @@ class PlanarTracker:
     """Track a plane (or the whole frame) through a sequence: per frame the matrix from first-frame pixels to it.
 
     Conventions: ``FrameTrack.matrix`` maps pixels of the first frame (the template) to pixels of the frame,
-    ``x_t ~ M x_0``, pixel centres at integers (as :attr:`~kornia_lk.result.AlignmentResult.matrix`); the first
+    ``x_t ~ M x_0``, pixel centres at integers (as ``AlignmentResult.matrix``); the first
     frame with texture is the template, with the identity. Frames are aligned with
     :meth:`~kornia_lk.lk.LucasKanade.align_levels`, keyframe as template (prepared once) and frame as reference.
     The settings named below are fields of :class:`~kornia_lk.tracking.TrackingConfig`.
