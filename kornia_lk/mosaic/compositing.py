@@ -1,4 +1,8 @@
-"""Feather blending of images projected onto a panorama, and the panorama renderer built on it."""
+"""Feather blending of images projected onto a panorama, and the panorama renderer built on it.
+
+:func:`render_panorama` optionally equalises the images' exposures first (:mod:`kornia_lk.mosaic.exposure`) and
+blends with a Laplacian pyramid instead of feathering (:mod:`kornia_lk.mosaic.blending`).
+"""
 
 from __future__ import annotations
 
@@ -8,6 +12,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from kornia_lk.mosaic.blending import BLEND_MODES, MultibandAccumulator
 from kornia_lk.mosaic.checks import (
     Extent,
     check_extent,
@@ -16,6 +21,7 @@ from kornia_lk.mosaic.checks import (
     check_rotations,
     check_size,
 )
+from kornia_lk.mosaic.exposure import EXPOSURE_MODES, estimate_gains
 from kornia_lk.mosaic.projection import (
     equirectangular_rays,
     footprint_extent,
@@ -115,11 +121,15 @@ class Panorama:
         image: ``(C, Hp, Wp)`` feather-blended colours, 0 where nothing projects.
         weight: ``(1, Hp, Wp)`` total feathering weight, 0 where nothing projects.
         extent: ``(lon_min, lon_max, lat_min, lat_max)`` in radians, the canvas' outer edges.
+        gains: ``(N, C)`` exposure gains the images were multiplied by, or ``None`` (``exposure="none"``).
+        blend: ``"feather"`` or ``"multiband"``, how ``image`` was blended.
     """
 
     image: Tensor
     weight: Tensor
     extent: Extent
+    gains: Tensor | None = None
+    blend: str = "feather"
 
     @property
     def size(self) -> tuple[int, int]:
@@ -149,6 +159,10 @@ def render_panorama(
     *,
     max_size: int = 4096,
     margin: float = math.radians(2.0),
+    exposure: str = "none",
+    per_channel: bool = False,
+    blend: str = "feather",
+    levels: int | None = None,
 ) -> Panorama:
     """Project images taken by a camera rotating in place onto an equirectangular panorama and feather-blend them.
 
@@ -166,9 +180,19 @@ def render_panorama(
             images' bounding box on the sphere plus ``margin``).
         max_size: cap on the longer side when ``size`` is ``None``.
         margin: radians around the footprints when ``extent`` is ``None``.
+        exposure: ``"none"``, or ``"gain"`` to multiply each image by the gain
+            :func:`~kornia_lk.mosaic.exposure.estimate_gains` finds from the overlaps before blending.
+        per_channel: with ``exposure="gain"``, one gain per image and colour channel.
+        blend: ``"feather"`` (weighted mean by :func:`feather_weights`) or ``"multiband"``: each panorama pixel
+            goes to the image whose feather weight is highest there, and these seam masks blend the images'
+            Laplacian pyramids (:class:`~kornia_lk.mosaic.blending.MultibandAccumulator`, one image at a time).
+        levels: multiband pyramid levels below the finest (``None``: :func:`~kornia_lk.mosaic.blending.default_levels`).
 
     Returns:
-        :class:`Panorama` with ``image (C, Hp, Wp)``, ``weight (1, Hp, Wp)`` and the ``extent`` used.
+        :class:`Panorama` with ``image (C, Hp, Wp)``, ``weight (1, Hp, Wp)``, the ``extent`` used and the gains.
+
+    Memory: feathering holds about ``CHUNK_ELEMENTS`` projected values at once; multiband adds the blended pyramid
+    and, per image, about ``8 (C + 2) Hp Wp`` values.
 
     Example:
         >>> K = torch.tensor([[40.0, 0.0, 23.5], [0.0, 40.0, 23.5], [0.0, 0.0, 1.0]])
@@ -177,23 +201,46 @@ def render_panorama(
         >>> pano.image.shape, pano.weight.shape
         (torch.Size([3, 46, 62]), torch.Size([1, 46, 62]))
     """
+    if exposure not in EXPOSURE_MODES:
+        raise ValueError(f"exposure must be one of {EXPOSURE_MODES}, got {exposure!r}")
+    if blend not in BLEND_MODES:
+        raise ValueError(f"blend must be one of {BLEND_MODES}, got {blend!r}")
     images = check_image_batch(images, "images")
     count, channels, height, width = images.shape
     rotations = check_rotations(rotations, "rotations", batch=count)
     K = check_intrinsics(K, batch=count)
     extent = footprint_extent(rotations, K, (height, width), margin) if extent is None else check_extent(extent)
     size = panorama_size(extent, K, max_size) if size is None else check_size(size)
+    gains = None
+    if exposure == "gain":
+        gains = estimate_gains(images, rotations, K, extent, size, per_channel=per_channel)
+        images = images * gains[:, :, None, None]
     rays = equirectangular_rays(extent, size, device=images.device, dtype=images.dtype)
     feather = feather_weights(height, width, device=images.device, dtype=images.dtype)
     chunk = max(1, CHUNK_ELEMENTS // ((channels + 1) * size[0] * size[1]))
     total = images.new_zeros(channels, *size)
     weight = images.new_zeros(1, *size)
-    for start in range(0, count, chunk):
-        part = slice(start, start + chunk)
+    strongest = images.new_zeros(1, *size)
+
+    def project(part: slice) -> tuple[Tensor, Tensor, Tensor]:
         block = images[part]
         stacked = torch.cat([block, feather.expand(block.shape[0], -1, -1, -1)], dim=1)
         k_part = K if K.shape[0] == 1 else K[part]
         values, valid = project_to_panorama(stacked, rotations[part], k_part, rays)
-        part_total, part_weight = _accumulate(values[:, :channels], values[:, channels:] * valid.to(values.dtype))
+        return values[:, :channels], values[:, channels:] * valid.to(values.dtype), valid
+
+    for start in range(0, count, chunk):
+        values, weights, _ = project(slice(start, start + chunk))
+        part_total, part_weight = _accumulate(values, weights)
         total, weight = total + part_total, weight + part_weight
-    return Panorama(_normalise(total, weight), weight, extent)
+        strongest = torch.maximum(strongest, torch.nan_to_num(weights, nan=0.0).amax(0))
+    if blend == "feather":
+        return Panorama(_normalise(total, weight), weight, extent, gains, blend)
+    accumulator = MultibandAccumulator(channels, size, levels, images.device, images.dtype)
+    for index in range(count):
+        values, weights, valid = project(slice(index, index + 1))
+        seam = ((weights >= strongest) & (weights > 0)).to(values.dtype)
+        accumulator.add(values, seam, valid)
+    image, _ = accumulator.result()
+    image = torch.where(weight > 0, image, torch.zeros_like(image))
+    return Panorama(image, weight, extent, gains, blend)
