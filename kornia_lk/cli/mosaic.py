@@ -50,6 +50,8 @@ from kornia_lk.cli.inputs import add_frames_argument, config_defaults, frame_siz
 from kornia_lk.cli.mosaic_poses import MosaicRun, document, frame_record, kept, refine, summary
 from kornia_lk.io import save_image
 from kornia_lk.mosaic import RotationTracker, TrackerConfig, render_panorama
+from kornia_lk.mosaic.blending import BLEND_MODES
+from kornia_lk.mosaic.exposure import EXPOSURE_MODES
 from kornia_lk.mosaic.projection import footprint_extent
 from kornia_lk.mosaic.tracker import TRACKER_VGG16_LEVELS
 from kornia_lk.pyramids.resize import fit_size, resize_images
@@ -168,6 +170,20 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         action="store_true",
         help="composite the keyframes only, not every tracked frame (less ghosting, less coverage)",
     )
+    parser.add_argument(
+        "--exposure",
+        choices=EXPOSURE_MODES,
+        default="gain",
+        help="exposure compensation before blending: gain multiplies each frame by one gain fitted by least squares "
+        "to its overlaps with the others (docs/mosaic.md, Seams); none keeps the frames as they are",
+    )
+    parser.add_argument(
+        "--blend",
+        choices=BLEND_MODES,
+        default="feather",
+        help="feather: weighted mean by distance to each frame's border; multiband: Laplacian pyramid blending "
+        "along the seams of the frames' centres (sharper where the poses are exact, a step where they are not)",
+    )
     parser.add_argument("--out", metavar="FILE", required=True, help="panorama image file (.png, .jpg, ...)")
     parser.add_argument(
         "--poses",
@@ -273,7 +289,8 @@ def _panorama(args: argparse.Namespace, tracker: RotationTracker, K: Tensor, run
     if args.pano_width is not None:
         size = _panorama_size(args.pano_width, rotation, K.to(stack), tuple(stack.shape[-2:]))
     with torch.no_grad():
-        return render_panorama(stack, rotation, K.to(device=device, dtype=stack.dtype), size=size)
+        K_stack = K.to(device=device, dtype=stack.dtype)
+        return render_panorama(stack, rotation, K_stack, size=size, exposure=args.exposure, blend=args.blend)
 
 
 # -- the subcommand -------------------------------------------------------------------------------------------------
@@ -335,6 +352,8 @@ def run(args: argparse.Namespace) -> int:
     if panorama is not None:
         extent = [float(value) for value in panorama.extent]
         poses["panorama"] = {"file": args.out, "size": list(panorama.size), "extent": extent}
+        gains = None if panorama.gains is None else [float(g) for g in panorama.gains[:, 0]]
+        poses["panorama"].update(exposure="none" if gains is None else "gain", gains=gains, blend=panorama.blend)
         write_json(args.poses, poses, "--poses")
     elif args.poses == STDOUT:
         write_json(args.poses, poses, "--poses")
