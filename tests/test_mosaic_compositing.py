@@ -151,6 +151,19 @@ class TestMultiband:
         assert smooth[0, :, 0] == pytest.approx(torch.full((height,), 0.4), abs=1e-5)
         assert smooth[0, :, -1] == pytest.approx(torch.full((height,), 0.6), abs=1e-5)
 
+    def test_window_matches_the_whole_canvas(self, texture, monkeypatch):
+        canvas = torch.zeros(2, 3, 160, 256)
+        valid = torch.zeros(2, 1, 160, 256, dtype=torch.bool)
+        valid[0, :, 20:116, 10:138] = True
+        valid[1, :, 50:146, 90:218] = True
+        canvas[0, :, 20:116, 10:138] = texture[0]
+        canvas[1, :, 50:146, 90:218] = texture[0] * 1.2
+        seams = torch.stack([valid[0] & ~valid[1], valid[1]]).float()
+        windowed = multiband_composite(canvas, seams, levels=3, valid=valid)
+        monkeypatch.setattr(MultibandAccumulator, "_window", lambda self, _: (slice(0, 160), slice(0, 256)))
+        whole = multiband_composite(canvas, seams, levels=3, valid=valid)
+        assert (windowed - whole).abs().max() < 1e-5
+
     def test_fill_outside_keeps_valid_pixels(self, texture):
         valid = torch.zeros(1, 1, 96, 128, dtype=torch.bool)
         valid[..., 20:70, 30:90] = True

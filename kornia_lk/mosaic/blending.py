@@ -94,7 +94,8 @@ class MultibandAccumulator:
         device, dtype: of the accumulated layers.
 
     Memory: the accumulated pyramid is about ``4/3 (C + 1) Hp Wp`` values; each :meth:`add` of ``n`` images needs
-    about ``8 n (C + 1) Hp Wp`` more while it runs.
+    about ``8 n (C + 1)`` values per pixel of the images' bounding box on the canvas (plus a margin of
+    ``4 * 2**levels`` pixels) while it runs: a pyramid is built over that window only.
 
     Example:
         >>> acc = MultibandAccumulator(1, (8, 8), levels=2)
@@ -129,6 +130,20 @@ class MultibandAccumulator:
         pad_h, pad_w = self.padded[0] - self.size[0], self.padded[1] - self.size[1]
         return F.pad(layers, (0, pad_w, 0, pad_h)) if pad_h or pad_w else layers
 
+    def _window(self, valid: Tensor) -> tuple[slice | None, slice | None]:
+        """Rows and columns of the padded canvas an image's pyramid needs: its valid pixels' bounding box and a
+        margin the coarsest band's weights do not reach past, on the coarsest level's grid (``None``: empty)."""
+        found = []
+        step, margin = 1 << self.levels, 4 << self.levels
+        for axis, stop in ((1, self.padded[0]), (0, self.padded[1])):
+            where = valid.any(axis).nonzero()
+            if where.numel() == 0:
+                return None, None
+            low = max(0, (int(where[0]) - margin) // step * step)
+            high = min(stop, -(-(int(where[-1]) + 1 + margin) // step) * step)
+            found.append(slice(low, high))
+        return found[0], found[1]
+
     def add(self, values: Tensor, weights: Tensor, valid: Tensor) -> None:
         """Blend ``n`` more images in.
 
@@ -153,16 +168,20 @@ class MultibandAccumulator:
             valid, weights.to(dtype).clamp_min(0.0), torch.zeros((), dtype=dtype, device=values.device)
         )
         self.covered |= (weights > 0).any(0)
-        image = fill_outside(self._pad(values), self._pad(valid), self.levels)
-        weight = self._pad(weights)
+        rows, columns = self._window(valid.any(0)[0])
+        if rows is None:
+            return
+        values, valid, weight = (self._pad(t)[..., rows, columns] for t in (values, valid, weights))
+        image = fill_outside(values, valid, self.levels)
         for k in range(self.levels + 1):
             if k < self.levels:
                 coarser = pyrdown(image)
                 band = image - _up(coarser, image.shape[-2:])
             else:
                 band = image
-            self.sums[k] += (band * weight).sum(0)
-            self.weights[k] += weight.sum(0)
+            window = (slice(rows.start >> k, rows.stop >> k), slice(columns.start >> k, columns.stop >> k))
+            self.sums[k][:, window[0], window[1]] += (band * weight).sum(0)
+            self.weights[k][:, window[0], window[1]] += weight.sum(0)
             if k < self.levels:
                 image, weight = coarser, pyrdown(weight)
 

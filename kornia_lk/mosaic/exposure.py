@@ -184,10 +184,11 @@ def estimate_gains(
     scale = min(1.0, math.sqrt(max_pixels / (height * width)))
     coarse = (max(1, int(height * scale)), max(1, int(width * scale)))
     rays = equirectangular_rays(extent, coarse, device=images.device, dtype=images.dtype)
+    chunk = max(1, (1 << 25) // (channels * coarse[0] * coarse[1]))
     values, valid = [], []
-    for index in range(count):
-        k_one = K if K.shape[0] == 1 else K[index : index + 1]
-        v, m = project_to_panorama(images[index : index + 1], rotations[index : index + 1], k_one, rays)
+    for start in range(0, count, chunk):
+        part = slice(start, start + chunk)
+        v, m = project_to_panorama(images[part], rotations[part], K if K.shape[0] == 1 else K[part], rays)
         values.append(v.flatten(2))
         valid.append(m.flatten(2))
     values, valid = torch.cat(values), torch.cat(valid)
