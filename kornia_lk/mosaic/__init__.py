@@ -9,15 +9,19 @@ and refines their rotations jointly, :mod:`~kornia_lk.mosaic.consistency` and :m
 :func:`project_to_panorama` warps images onto the sphere
 (:mod:`~kornia_lk.mosaic.projection`, which also states the axes), and :func:`feather_composite` blends them
 (:mod:`~kornia_lk.mosaic.compositing`); :func:`render_panorama` chains the last two.
+Frames of different sizes are centred on one canvas (:mod:`~kornia_lk.mosaic.canvas`, :func:`render_frames`);
+:func:`estimate_fov` finds the field of view of an uncalibrated sequence (:mod:`~kornia_lk.mosaic.focal`).
 :func:`render_rotation_sequence` renders test sequences of a camera rotating in front of a real image. Inputs are
 checked at these boundaries (:mod:`~kornia_lk.mosaic.checks`).
 """
 
 from __future__ import annotations
 
+from kornia_lk.mosaic.canvas import FrameCanvas, canvas_size, render_frames
 from kornia_lk.mosaic.compositing import Panorama, feather_composite, feather_weights, render_panorama
 from kornia_lk.mosaic.config import MOTION_MODELS, QUALITY_SOURCES, TrackerConfig
 from kornia_lk.mosaic.consistency import MapRefinement, refine_map
+from kornia_lk.mosaic.focal import FovEstimate, estimate_fov
 from kornia_lk.mosaic.keyframes import Keyframe, KeyframeMap, view_overlap
 from kornia_lk.mosaic.projection import (
     camera_rays,
@@ -42,6 +46,8 @@ __all__ = [
     "MOTION_MODELS",
     "QUALITY_SOURCES",
     "TRACKER_VGG16_LEVELS",
+    "FovEstimate",
+    "FrameCanvas",
     "Keyframe",
     "KeyframeMap",
     "MapRefinement",
@@ -52,7 +58,9 @@ __all__ = [
     "TrackedFrame",
     "TrackerConfig",
     "camera_rays",
+    "canvas_size",
     "equirectangular_rays",
+    "estimate_fov",
     "feather_composite",
     "feather_weights",
     "footprint_extent",
@@ -63,6 +71,7 @@ __all__ = [
     "rays_to_lonlat",
     "refine_map",
     "relight",
+    "render_frames",
     "render_panorama",
     "render_rotation_sequence",
     "sample_panorama",

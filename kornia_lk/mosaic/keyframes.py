@@ -3,7 +3,7 @@ view overlaps by which keyframes are chosen."""
 
 from __future__ import annotations
 
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 
 import torch
@@ -65,7 +65,7 @@ class Keyframe:
     """A frame kept as an alignment template.
 
     Attributes:
-        image: ``(1, 3, H, W)`` the frame.
+        image: ``(1, 3, H, W)`` the frame (on the canvas, with a tracker's ``canvas``: :mod:`~kornia_lk.mosaic.canvas`).
         levels: its pyramid levels (finest first), computed once when the frame was tracked.
         rotation: ``(3, 3)`` world-from-camera rotation ``R_wk`` (camera rays to world rays).
         frame_index: index of the frame in the tracked sequence.
@@ -76,6 +76,7 @@ class Keyframe:
         prepared: its levels prepared as an LK template (gradients and their products,
             :meth:`~kornia_lk.lk.LucasKanade.prepare`), kept so that alignments to this keyframe do not recompute
             them; ``None`` if not kept.
+        region: ``(x, y, w, h)`` of the frame on the canvas, ``None`` when the frame is the whole image.
     """
 
     image: Tensor
@@ -86,6 +87,15 @@ class Keyframe:
     best_quality: float = 0.0
     last_quality: float = 1.0
     prepared: PreparedTemplate | None = None
+    region: tuple[int, int, int, int] | None = None
+
+    @property
+    def frame(self) -> Tensor:
+        """``(1, 3, h, w)`` the frame itself: :attr:`image` cropped to :attr:`region`."""
+        if self.region is None:
+            return self.image
+        x, y, width, height = self.region
+        return self.image[..., y : y + height, x : x + width]
 
 
 class KeyframeMap(Sequence[Keyframe]):
@@ -145,6 +155,10 @@ class KeyframeMap(Sequence[Keyframe]):
         if not self._keyframes:
             return rotation.new_zeros(*rotation.shape[:-2], 0)
         return view_overlap(self.K, rotation, self.rotations, self.size, self.grid)
+
+    def fractions(self, indices: Sequence[int], fraction: Callable[[tuple | None], float]) -> Tensor:
+        """``(len(indices),)`` ``fraction(region)`` of keyframes ``indices`` (the canvas they cover)."""
+        return self.K.new_tensor([fraction(self._keyframes[i].region) for i in indices])
 
     def templates(self, indices: Sequence[int]) -> PreparedTemplate | list[PyramidLevel]:
         """The templates of keyframes ``indices`` as one batch (batch ``len(indices)``, in order): their prepared

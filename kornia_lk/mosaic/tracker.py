@@ -9,6 +9,7 @@ each frame as a :class:`~kornia_lk.mosaic.tracked.TrackedFrame`.
 from __future__ import annotations
 
 import functools
+import math
 from collections.abc import Callable, Iterable
 from typing import Any
 
@@ -18,7 +19,8 @@ from torch import Tensor, nn
 from tqdm.auto import tqdm
 
 from kornia_lk.lk import LucasKanade
-from kornia_lk.mosaic.checks import check_intrinsics, check_pose_guess, check_sequence_frame
+from kornia_lk.mosaic.canvas import FrameCanvas
+from kornia_lk.mosaic.checks import check_frame, check_intrinsics, check_pose_guess, check_sequence_frame
 from kornia_lk.mosaic.config import TrackerConfig
 from kornia_lk.mosaic.features import CNN_BORDER_CROP, TRACKER_VGG16_LEVELS, tracker_pyramid
 from kornia_lk.mosaic.keyframes import Keyframe, KeyframeMap
@@ -86,7 +88,7 @@ class RotationTracker:
         config: the :class:`~kornia_lk.mosaic.TrackerConfig` in use.
         border_crop: level pixels cropped from every side (``config.border_crop`` with ``None`` resolved).
         K: ``(3, 3)`` intrinsics in use (``None`` before the first frame when built from ``fov``).
-        size: ``(H, W)`` of the frames (set by the first frame).
+        size: ``(H, W)`` of the frames (set by the first frame), or of the canvas where one is given.
         history: :class:`TrackedFrame` of every frame tracked since the last :meth:`reset`.
         map: the :class:`~kornia_lk.mosaic.keyframes.KeyframeMap` (``keyframes`` lists it).
 
@@ -101,6 +103,8 @@ class RotationTracker:
         pyramid_options: constructor arguments of a named pyramid (e.g. ``{"levels": [...]}`` for VGG-16).
         channels: a :class:`~kornia_lk.selection.ChannelSelection` with chosen channels, scored on this pyramid:
             frames are aligned on those channels only (:class:`~kornia_lk.selection.SelectedPyramid`).
+        canvas: ``(H, W)`` for frames of different sizes up to it, each centred on it, its principal point at its own
+            centre (:mod:`~kornia_lk.mosaic.canvas`); ``K`` (or ``fov``, across ``W``) is then the canvas'.
         **overrides: :class:`~kornia_lk.mosaic.TrackerConfig` fields replacing those of ``config``
             (``RotationTracker(K, min_quality=0.4)``); any other name is a ``TypeError``.
 
@@ -126,6 +130,7 @@ class RotationTracker:
         dtype: torch.dtype | None = None,
         pyramid_options: dict | None = None,
         channels: ChannelSelection | None = None,
+        canvas: tuple[int, int] | None = None,
         **overrides: Any,
     ) -> None:
         if config is None:
@@ -145,6 +150,7 @@ class RotationTracker:
             pyramid, pyramid_options, self.config.border_crop, channels
         )
         self._quality_level = QualityLevel(self.config.quality_source, self.config.quality_level)
+        self._canvas = FrameCanvas(canvas, self.border_crop)
         self._device = torch.device(device) if device is not None else None
         self._dtype = dtype
         self._make_lk(torch.eye(3))  # checks the LK options now rather than at the first frame
@@ -211,7 +217,8 @@ class RotationTracker:
             self.pyramid.to(self.device)
 
     def _check_frame(self, frame: Tensor) -> Tensor:
-        """The boundary check of a frame (:func:`~kornia_lk.mosaic.checks.check_sequence_frame`)."""
+        """The boundary check of a frame (:func:`~kornia_lk.mosaic.checks.check_sequence_frame`), on the canvas."""
+        frame, self._region = self._canvas.place(check_frame(frame))
         return check_sequence_frame(frame, self.size, self._setup).to(self.device, self.dtype)
 
     # -- tracking -----------------------------------------------------------------------------------------------
@@ -245,8 +252,8 @@ class RotationTracker:
         assert self.map is not None and self.K is not None
         if not self._textured(frame):
             return self._record_lost(index)
-        levels = self._cropped(frame)
-        score_level = self._quality_level(frame, levels)
+        levels = self._canvas.mask(self._cropped(frame), self._region)
+        score_level = self._canvas.mask([self._quality_level(frame, levels)], self._region)[0]
         if not len(self.map):
             return self._start_map(frame, levels, score_level, index, guess)
         prediction = self._motion.predict() if guess is None else guess
@@ -322,7 +329,7 @@ class RotationTracker:
     ) -> Keyframe:
         assert self.lk is not None
         prepared = self.lk.prepare(levels) if self.config.cache_templates else None
-        return Keyframe(frame, levels, rotation, index, score_level, prepared=prepared)
+        return Keyframe(frame, levels, rotation, index, score_level, prepared=prepared, region=self._region)
 
     def _align(
         self, levels: list[PyramidLevel], score_level: PyramidLevel, indices: list[int], inits: list[Tensor]
@@ -334,6 +341,7 @@ class RotationTracker:
         init = Rotation(self.K).from_rotation_matrix(predicted.transpose(-1, -2) @ keyframe_rotations)
         references = [level.with_features(level.features.expand(len(indices), -1, -1, -1)) for level in levels]
         result = self.lk.align_levels(self.map.templates(indices), references, init)
+        result.overlap = result.overlap / self.map.fractions(indices, self._canvas.fraction).to(result.overlap)
         relative = So3.exp(result.params).matrix()  # R = R_wf^T R_wk
         rotations = keyframe_rotations @ relative.transpose(-1, -2)  # R_wf = R_wk R^T
         quality, _ = warped_gradient_ncc(self.map.score_levels(indices), score_level, result.matrix)
@@ -343,7 +351,7 @@ class RotationTracker:
         self,
         index: int,
         keyframe_index: int = -1,
-        cost: float = float("nan"),
+        cost: float = math.nan,
         quality: float = 0.0,
         status: int = -1,
         attempts: int = 0,
@@ -351,18 +359,8 @@ class RotationTracker:
         last = self._motion.last
         rotation = torch.eye(3, device=self.device, dtype=self.dtype) if last is None else last.clone()
         self._motion.miss()
-        result = TrackedFrame(
-            index,
-            rotation,
-            tracked=False,
-            keyframe=False,
-            keyframe_index=keyframe_index,
-            cost=cost,
-            overlap=0.0,
-            quality=quality,
-            status=status,
-            attempts=attempts,
-        )
+        # TrackedFrame(index, rotation, tracked, keyframe, keyframe_index, cost, overlap, quality, ...)
+        result = TrackedFrame(index, rotation, False, False, keyframe_index, cost, 0.0, quality, 0.0, status, attempts)
         self.history.append(result)
         return result
 
