@@ -1,8 +1,9 @@
 """Example: spherical panoramas of real image sequences with :class:`kornia_lk.mosaic.RotationTracker`.
 
 The sequences come from ``../shared/data/panoramas`` and have no calibration, so the horizontal field of view is
-searched: the sequence is tracked once per candidate field of view (``--fovs``, then ``--refine`` degrees either
-side of the best), and the candidate with the highest sum of the qualities of its tracked frames wins (the
+searched with :func:`kornia_lk.mosaic.focal.estimate_fov`: the sequence is tracked once per candidate field of view
+(``--fovs``, then ``--refine`` degrees either side of the best), and the candidate with the highest sum of the
+qualities of its tracked frames wins (the
 tracker's normalised cross-correlation of image gradients after the warp, which drops when the rotation warp
 ``K R K^-1`` does not fit the images, as it does with a wrong ``K``; the first frame counts 1). A field of view is an
 angle, so it does not depend on the image scale: the Adobe sequences (gray, downscaled 0.25x, see their
@@ -26,7 +27,6 @@ from __future__ import annotations
 import argparse
 import math
 import sys
-import time
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -35,8 +35,9 @@ from torch import Tensor
 from tqdm import tqdm
 
 from kornia_lk.io import load_image, save_image, write_json_atomic
-from kornia_lk.mosaic import RotationTracker, TrackedFrame, TrackerConfig, render_panorama
+from kornia_lk.mosaic import TrackerConfig, render_panorama
 from kornia_lk.mosaic.consistency import refine_map
+from kornia_lk.mosaic.focal import FovTrial, estimate_fov, track_at_fov
 from kornia_lk.mosaic.tracker import TRACKER_VGG16_LEVELS
 from kornia_lk.pyramids import VGG16Pyramid
 from kornia_lk.pyramids.resize import fit_size, resize_images
@@ -63,32 +64,6 @@ SEQUENCES = {
 }
 
 
-class FovTrial(NamedTuple):
-    """One tracking run at one field of view."""
-
-    fov: float
-    frames: list[TrackedFrame]
-    tracker: RotationTracker
-    seconds: float
-
-    @property
-    def tracked(self) -> int:
-        """Frames tracked (the first included)."""
-        return sum(frame.tracked for frame in self.frames)
-
-    @property
-    def quality(self) -> float:
-        """Mean quality of the tracked frames after the first (0 when none)."""
-        scores = [frame.quality for frame in self.frames[1:] if frame.tracked]
-        return sum(scores) / len(scores) if scores else 0.0
-
-    @property
-    def score(self) -> float:
-        """Tracked frames weighted by their quality (the first counts 1): a wrong field of view may still track
-        frames, but poorly registered ones."""
-        return sum(frame.quality if index else 1.0 for index, frame in enumerate(self.frames) if frame.tracked)
-
-
 def load_frames(sequence: Sequence, max_size: int | None) -> tuple[list[Path], Tensor]:
     """The sequence's files and frames ``(N, 3, H, W)`` (gray read as RGB), downscaled so that the longer side is
     at most ``max_size`` pixels (:func:`~kornia_lk.pyramids.resize.fit_size`)."""
@@ -108,28 +83,34 @@ def _pyramid(name: str) -> str | torch.nn.Module:
 
 def track(frames: Tensor, fov: float, args: argparse.Namespace, label: str) -> FovTrial:
     """Track ``frames`` with a fresh tracker at horizontal field of view ``fov`` degrees."""
-    config = TrackerConfig(fov=fov, keyframe_overlap=args.keyframe_overlap)
-    tracker = RotationTracker(pyramid=_pyramid(args.pyramid), config=config)
-    start = time.perf_counter()
-    results = tracker.track_sequence(list(frames[:, None]), progress=False)
-    tqdm.write(
-        f"  {label}: fov {fov:5.1f}  tracked {sum(r.tracked for r in results)}/{len(results)}  "
-        f"keyframes {len(tracker.keyframes)}"
-    )
-    return FovTrial(fov, results, tracker, time.perf_counter() - start)
+    config = TrackerConfig(keyframe_overlap=args.keyframe_overlap)
+    trial = track_at_fov(list(frames[:, None]), fov, _pyramid(args.pyramid), config)
+    keyframes = len(trial.tracker.keyframes)
+    tqdm.write(f"  {label}: fov {fov:5.1f}  tracked {trial.tracked}/{len(trial.frames)}  keyframes {keyframes}")
+    return trial
 
 
 def search_fov(frames: Tensor, args: argparse.Namespace, label: str) -> list[FovTrial]:
-    """Track at every candidate of ``--fovs``, then ``--refine`` degrees either side of the best (or at ``--fov``
-    only); the best trial first."""
-    fovs, refine = ([args.fov], 0.0) if args.fov is not None else (args.fovs, args.refine)
-    trials = [track(frames, fov, args, label) for fov in tqdm(fovs, desc=f"{label}: fov", unit="fov", leave=False)]
-    best = max(trials, key=lambda trial: trial.score)
-    if refine > 0:
-        tried = {trial.fov for trial in trials}
-        extra = [fov for fov in (best.fov - refine, best.fov + refine) if 0 < fov < 180 and fov not in tried]
-        trials += [track(frames, fov, args, label) for fov in extra]
-    return sorted(trials, key=lambda trial: trial.score, reverse=True)
+    """Track at every candidate of ``--fovs``, then ``--refine`` degrees either side of the best
+    (:func:`~kornia_lk.mosaic.focal.estimate_fov` over every frame), or at ``--fov`` only; the best trial first."""
+    if args.fov is not None:
+        return [track(frames, args.fov, args, label)]
+    config = TrackerConfig(keyframe_overlap=args.keyframe_overlap)
+    refine = (args.refine,) if args.refine > 0 else ()
+    estimate = estimate_fov(
+        list(frames[:, None]),
+        _pyramid(args.pyramid),
+        args.fovs,
+        refine=refine,
+        config=config,
+        max_frames=None,
+        search=True,
+    )
+    for trial in estimate.trials:
+        tqdm.write(
+            f"  {label}: fov {trial.fov:5.1f}  tracked {trial.tracked}/{len(trial.frames)}  score {trial.score:.2f}"
+        )
+    return estimate.trials
 
 
 def _poses(paths: list[Path], trials: list[FovTrial], pyramid: str) -> dict[str, Any]:
@@ -164,7 +145,7 @@ def build(name: str, args: argparse.Namespace) -> dict[str, Any]:
     trials = search_fov(frames, args, name)
     best = trials[0]
     refine_map(best.tracker)  # every overlapping keyframe pair aligned, the keyframe rotations refined jointly
-    best = trials[0] = best._replace(frames=list(best.tracker.history))
+    best.frames = list(best.tracker.history)
     chosen = [i for i, frame in enumerate(best.frames) if frame.tracked]
     rotations = torch.stack([best.frames[i].rotation for i in chosen])
     with torch.no_grad():

@@ -161,7 +161,11 @@ def bad_inputs(sequence) -> dict:
     [
         (["{frame}", "missing.png", "--fov", "40"], "missing.png"),
         (["{frame}", "{folder}/text.png", "--fov", "40"], "cannot read image"),
-        (["{frame}", "{folder}/small.png", "--fov", "40"], "same size"),
+        (["{frame}", "{folder}/small.png", "--fov", "40", "--max-size", "64"], "--max-size"),
+        (["{frame}", "{folder}/small.png", "--fov", "auto", "--fov-frames", "1"], "--fov-frames"),
+        (["{frame}", "{folder}/small.png", "--fov", "auto", "--fov-candidates", "30,200"], "--fov-candidates"),
+        (["{frame}", "--fov", "auto"], "two frames"),
+        (["{frame}", "{folder}/small.png", "--fov", "40", "--blend", "multiband"], "--blend"),
         (["{frame}", "--K", "{folder}/K_2x2.txt"], "3x3"),
         (["{frame}", "--K", "{folder}/K_row.txt"], "last row"),
         (["{frame}", "--K", "missing_K.txt"], "--K"),
@@ -224,3 +228,54 @@ def test_help_states_the_search_defaults(capsys):
     assert "--no-search" in text and "(default: search)" in text
     assert "--no-refine" in text and "(default: refine;" in text and mosaic.TrackerConfig().refine
     assert f"(default: {mosaic.TrackerConfig().search_starts})" in text
+
+
+def _crop(frame: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+    """The centred ``size`` crop: the same camera (focal length in pixels), principal point at the crop's centre."""
+    top, left = (frame.shape[-2] - size[0]) // 2, (frame.shape[-1] - size[1]) // 2
+    return frame[..., top : top + size[0], left : left + size[1]]
+
+
+def test_frames_of_different_sizes_are_accepted(tmp_path, capsys):
+    """Landscape 128x96 and portrait 96x128 crops of 128x128 frames at 40 degrees: tracked within 0.2 degree."""
+    source = bundled_image("graf1.jpg")
+    K_source = intrinsics_from_fov(100.0, *source.shape[-2:])
+    canvas = (128, 128)
+    steps = torch.linspace(0.0, 1.0, 9)
+    rotations = pan_tilt_rotation(PAN * (steps - 0.5), TILT * torch.sin(math.pi * steps))
+    frames, rotations = render_rotation_sequence(source, K_source, intrinsics_from_fov(FOV, *canvas), rotations, canvas)
+    sizes = [(128, 128), (96, 128), (128, 96)]
+    paths = [_save(tmp_path / f"f{t}.png", _crop(frame, sizes[t % 3])) for t, frame in enumerate(frames)]
+    pano, poses = tmp_path / "pano.png", tmp_path / "poses.json"
+    argv = ["mosaic", *paths, "--fov", str(FOV), "--out", str(pano), "--poses", str(poses)]
+    assert main(argv) == 0
+    document = json.loads(poses.read_text())
+    assert document["frame_sizes"] == [list(sizes[t % 3]) for t in range(len(paths))]
+    assert document["size"] == list(canvas) and document["fov_search"] is None
+    assert torch.allclose(torch.tensor(document["K"]).double(), intrinsics_from_fov(FOV, *canvas).double())
+    truth = rotations[0].T.double() @ rotations.double()
+    errors = [
+        _angle_degrees(torch.tensor(entry["rotation"], dtype=torch.float64), true)
+        for entry, true in zip(document["frames"], truth, strict=True)
+    ]
+    assert all(entry["tracked"] for entry in document["frames"])
+    assert max(errors) < 0.2, f"rotation errors (degrees): {[round(e, 3) for e in errors]}"
+    width, height = Image.open(pano).size
+    assert width > canvas[1] + 10 and height >= 96
+    assert main([*argv[:-4], "--out", str(tmp_path / "kf.png"), "--keyframes-only"]) == 0
+
+
+def test_fov_auto_estimates_the_field_of_view(sequence, tmp_path, capsys):
+    poses = tmp_path / "poses.json"
+    argv = ["mosaic", *sequence["paths"], "--fov", "auto", "--fov-frames", "8", "--out", str(tmp_path / "p.png")]
+    assert main([*argv, "--poses", str(poses), "--no-refine"]) == 0
+    err = capsys.readouterr().err
+    assert "field of view:" in err and "estimating the field of view on the first 8 frames" in err
+    document = json.loads(poses.read_text())
+    search = document["fov_search"]
+    assert search["frames"] == 8 and search["fov"] == document["fov"]
+    assert abs(document["fov"] - FOV) <= 5.0, search["trials"]
+    assert torch.allclose(torch.tensor(document["K"]).double(), intrinsics_from_fov(document["fov"], *SIZE).double())
+    assert [trial["score"] for trial in search["trials"]] == sorted(
+        (t["score"] for t in search["trials"]), reverse=True
+    )

@@ -11,6 +11,7 @@ most :data:`MAX_PANORAMA_PIXELS` pixels in all.
 from __future__ import annotations
 
 import argparse
+import functools
 import math
 import sys
 import time
@@ -31,7 +32,6 @@ from kornia_lk.cli.common import (
     device_option,
     fraction,
     int_at_least,
-    intrinsics,
     max_size,
     read_image,
     summary_stream,
@@ -46,15 +46,23 @@ from kornia_lk.cli.features import (
     make_pyramid,
     read_channels,
 )
-from kornia_lk.cli.inputs import add_frames_argument, config_defaults, frame_size
+from kornia_lk.cli.inputs import add_frames_argument, config_defaults
+from kornia_lk.cli.mosaic_frames import (
+    AUTO,
+    add_fov_options,
+    estimate_frames_fov,
+    fov_search_record,
+    mosaic_frames,
+)
 from kornia_lk.cli.mosaic_poses import MosaicRun, document, frame_record, kept, refine, summary
 from kornia_lk.io import save_image
 from kornia_lk.mosaic import RotationTracker, TrackerConfig, render_panorama
 from kornia_lk.mosaic.blending import BLEND_MODES
+from kornia_lk.mosaic.canvas import render_frames
 from kornia_lk.mosaic.exposure import EXPOSURE_MODES
 from kornia_lk.mosaic.projection import footprint_extent
 from kornia_lk.mosaic.tracker import TRACKER_VGG16_LEVELS
-from kornia_lk.pyramids.resize import fit_size, resize_images
+from kornia_lk.pyramids.resize import resize_images
 
 __all__ = ["MAX_PANORAMA_PIXELS", "MAX_PANORAMA_WIDTH", "add_parser", "run"]
 
@@ -97,7 +105,10 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         ),
     )
     add_frames_argument(parser)
+    frames = next(action for action in parser._actions if action.dest == "frames")
+    frames.help = "image files of one sequence, in order (of different sizes: centred on one canvas)"
     add_intrinsics_options(parser, required=True, applies_to="")
+    add_fov_options(parser)
     add_feature_options(
         parser,
         "features to track: rgb or gray (Gaussian pyramids), vgg16 (VGG-16 ReLU outputs), sift (dense SIFT)",
@@ -196,16 +207,29 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
 
 
 # -- inputs ---------------------------------------------------------------------------------------------------------
-def _load_frame(path: str, size: tuple[int, int], device: torch.device) -> Tensor:
+def _load_frame(path: str, size: tuple[int, int] | None, device: torch.device) -> Tensor:
     image = read_image(path, "FRAMES").to(device)
-    if tuple(image.shape[-2:]) != size:
+    if size is not None and tuple(image.shape[-2:]) != size:
         image = resize_images(image, size).clamp(0, 1)
     return image
 
 
-def _make_tracker(args: argparse.Namespace, K: Tensor, device: torch.device) -> RotationTracker:
+def _make_tracker(
+    args: argparse.Namespace, K: Tensor, device: torch.device, canvas: tuple[int, int] | None = None
+) -> RotationTracker:
     """The tracker of the options: a :class:`~kornia_lk.mosaic.TrackerConfig` with its defaults where none is
-    given, aligning on the channels of ``--channels`` where given."""
+    given, aligning on the channels of ``--channels`` where given (frames of different sizes on ``canvas``)."""
+    options = _tracker_options(args, device)
+    try:
+        return RotationTracker(K.float(), canvas=canvas, **options)
+    except ValueError as error:
+        selected = options["channels"] is not None and "channel selection" in str(error)
+        where = f"--channels {args.channels}: " if selected else ""
+        raise CliError(f"{where}{error}") from None
+
+
+def _tracker_options(args: argparse.Namespace, device: torch.device) -> dict[str, Any]:
+    """The tracker's pyramid, config, channels and device from the options (what ``--fov auto`` shares)."""
     options: dict[str, Any] = {}
     if args.iterations is not None:
         options["iterations"] = args.iterations
@@ -219,15 +243,11 @@ def _make_tracker(args: argparse.Namespace, K: Tensor, device: torch.device) -> 
         options["search_roll"] = args.search_roll
     pyramid = make_pyramid(args, vgg_levels=TRACKER_VGG16_LEVELS)
     selection = read_channels(args.channels)
-    try:
-        return RotationTracker(K.float(), pyramid, config=TrackerConfig(**options), device=device, channels=selection)
-    except ValueError as error:
-        where = f"--channels {args.channels}: " if selection is not None and "channel selection" in str(error) else ""
-        raise CliError(f"{where}{error}") from None
+    return {"pyramid": pyramid, "config": TrackerConfig(**options), "device": device, "channels": selection}
 
 
 # -- tracking -------------------------------------------------------------------------------------------------------
-def _track(args: argparse.Namespace, tracker: RotationTracker, size: tuple[int, int], run: MosaicRun) -> None:
+def _track(args: argparse.Namespace, tracker: RotationTracker, size: tuple[int, int] | None, run: MosaicRun) -> None:
     """Track every frame in order, appending to ``run`` as it goes (so an interruption keeps what was done)."""
     from tqdm import tqdm
 
@@ -271,11 +291,13 @@ def _panorama_size(width: int, rotations: Tensor, K: Tensor, size: tuple[int, in
     return height, width
 
 
-def _panorama(args: argparse.Namespace, tracker: RotationTracker, K: Tensor, run: MosaicRun) -> Any:
+def _panorama(
+    args: argparse.Namespace, tracker: RotationTracker, K: Tensor, run: MosaicRun, canvas: tuple[int, int] | None
+) -> Any:
     """Composite the tracked frames (or the keyframes) onto the sphere; ``None`` when no frame was tracked."""
     device = args.device
     if args.keyframes_only:
-        images = [keyframe.image for keyframe in tracker.keyframes]
+        images = [keyframe.frame for keyframe in tracker.keyframes]
         rotations = [keyframe.rotation for keyframe in tracker.keyframes]
     else:
         chosen = [i for i, record in enumerate(run.records) if record["tracked"]]
@@ -283,6 +305,11 @@ def _panorama(args: argparse.Namespace, tracker: RotationTracker, K: Tensor, run
         rotations = [torch.tensor(run.records[i]["rotation"], dtype=torch.float64) for i in chosen]
     if not images:
         return None
+    if canvas is not None:
+        rotation = torch.stack([r.to(device=device, dtype=images[0].dtype) for r in rotations])
+        size = None if args.pano_width is None else _panorama_size(args.pano_width, rotation, K.to(rotation), canvas)
+        with torch.no_grad():
+            return render_frames([image.to(device) for image in images], rotation, K.to(rotation), canvas, size)
     stack = torch.cat([image.to(device) for image in images])
     rotation = torch.stack([r.to(device=device, dtype=stack.dtype) for r in rotations])
     size = None
@@ -312,15 +339,25 @@ def run(args: argparse.Namespace) -> int:
     check_image_output(args.out, "--out")
     check_writable(args.poses, "--poses")
     check_device(args.device)
-    size_in = frame_size(args.frames)
-    size = fit_size(*size_in, args.max_size)
-    K = intrinsics(args, size_in, size)
-    tracker = _make_tracker(args, K, args.device)
+    frames = mosaic_frames(args.frames, args.max_size)
+    if frames.canvas is not None and args.blend != "feather":
+        raise CliError(f"--blend {args.blend}: frames of different sizes are feather-blended (without exposure gains)")
+    size_in, size = frames.size_in, frames.size
+    estimate = None
+    if args.fov == AUTO:
+        load = functools.partial(_load_frame, size=frames.load_size, device=args.device)
+        estimate = estimate_frames_fov(args, frames, load, _tracker_options(args, args.device))
+        if estimate is None:
+            return 130
+        args.fov = estimate.fov
+    K = frames.intrinsics(args)
+    tracker = _make_tracker(args, K, args.device, frames.canvas)
     stream = summary_stream(args.poses)
 
-    run_ = MosaicRun(channels=channels_record(args.channels, tracker.channels))
+    run_ = MosaicRun(channels=channels_record(args.channels, tracker.channels), frame_sizes=frames.record())
+    run_.fov_search = fov_search_record(estimate)
     try:
-        _track(args, tracker, size, run_)
+        _track(args, tracker, frames.load_size, run_)
         refine(tracker, run_)
     except KeyboardInterrupt:
         write_json(args.poses, document(args, K, size_in, size, run_, tracker.config), "--poses")
@@ -334,7 +371,7 @@ def run(args: argparse.Namespace) -> int:
     if args.poses != STDOUT:  # kept whatever happens to the panorama; standard output gets the final document once
         write_json(args.poses, poses, "--poses")
     try:
-        panorama = _panorama(args, tracker, K, run_)
+        panorama = _panorama(args, tracker, K, run_, frames.canvas)
         if panorama is not None:
             try:
                 save_image(args.out, panorama.image)

@@ -29,6 +29,8 @@ class MosaicRun:
     seconds: float = 0.0
     channels: dict[str, Any] | None = None  #: the --channels record (channels_record)
     refinement: dict[str, Any] | None = None  #: MapRefinement.record() plus its seconds; None when not refined
+    frame_sizes: list[list[int]] | None = None  #: [H, W] of every file when they differ (centred on a canvas)
+    fov_search: dict[str, Any] | None = None  #: the --fov auto estimate (fov_search_record); None when given
 
 
 def frame_record(path: str, tracked: TrackedFrame) -> dict[str, Any]:
@@ -84,12 +86,15 @@ def document(
         "convention": (
             "rotation: 3x3 world-from-camera (a ray r in the camera maps to R r in the world; world = the first "
             "tracked frame); "
-            "K: intrinsics in the pixels of the tracked frames (size, height x width), pixel centres at integers"
+            "K: intrinsics in the pixels of the tracked frames (size, height x width), pixel centres at integers; "
+            "frames of different sizes (frame_sizes) are centred on a canvas of size, K its intrinsics"
         ),
         "K": K.double().cpu().tolist(),
         "fov": args.fov,
         "input_size": list(size_in),
         "size": list(size),
+        "frame_sizes": run.frame_sizes,
+        "fov_search": run.fov_search,
         "pyramid": args.pyramid,
         "channels": run.channels,
         "search": search,
