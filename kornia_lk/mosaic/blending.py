@@ -91,7 +91,8 @@ class MultibandAccumulator:
         channels: ``C``.
         size: ``(Hp, Wp)`` of the panorama.
         levels: pyramid levels below the finest (``None``: :func:`default_levels`); 0 is a plain weighted mean.
-        device, dtype: of the accumulated layers.
+        device: of the accumulated layers.
+        dtype: of the accumulated layers.
 
     Memory: the accumulated pyramid is about ``4/3 (C + 1) Hp Wp`` values; each :meth:`add` of ``n`` images needs
     about ``8 n (C + 1)`` values per pixel of the images' bounding box on the canvas (plus a margin of

@@ -91,7 +91,7 @@ class Keyframe:
 
     @property
     def frame(self) -> Tensor:
-        """``(1, 3, h, w)`` the frame itself: :attr:`image` cropped to :attr:`region`."""
+        """``(1, 3, h, w)`` the frame itself: ``image`` cropped to ``region``."""
         if self.region is None:
             return self.image
         x, y, width, height = self.region
