@@ -13,8 +13,9 @@ each of ``--rotation-pyramids``. Intensity pyramids are pulled away by the light
 
 The coarse-to-fine schedule is run one level at a time (:func:`kornia_lk.stepwise.align_each_level` over the
 precomputed pyramids, carrying the warp from the level before), which gives the same result as one call and the
-error after every level. Writes ``report.json`` (errors against the ground truth, after each level too,
-convergence, iterations and status per level, times) and ``demo.png`` (the images, the reference warped back into
+error after every level. Writes ``report.json`` (errors against the ground truth, after each level too, the
+result's quality (:mod:`kornia_lk.quality`: low where a "converged" alignment is wrong), convergence, iterations
+and status per level, times) and ``demo.png`` (the images, the reference warped back into
 the template frame as a checkerboard with the template, before and after the alignment, and the error after each
 level), and prints a table.
 
@@ -45,6 +46,7 @@ import kornia_lk
 from kornia_lk.geometry import apply_matrix, corner_error, image_corners
 from kornia_lk.io import load_image, load_matrix, write_atomic
 from kornia_lk.pyramids import DenseSIFTPyramid, ImagePyramid, PyramidLevel, ResizedPyramid, VGG16Pyramid
+from kornia_lk.quality import with_quality
 from kornia_lk.stepwise import align_each_level
 from kornia_lk.visualize import checkerboard, warp_to_template
 from kornia_lk.warps import Rotation, intrinsics_from_fov
@@ -382,12 +384,13 @@ def run_demo(
             # The layer's default schedule (homographies skip VGG-16's relu1_1), capped per pyramid.
             lk.iterations = tuple(min(n, ITERATIONS.get(name, n)) for n in lk.schedule(template_levels))
             run = run_levels(lk, template_levels, reference_levels, init, record["error"])
-        result = run["result"]
+        result = with_quality(run["result"], template, reference)  # beside converged: is the warp right?
         record["results"][name] = {
             "initial_error": record["initial_error"],
             "final_error": run["error_per_level"][-1],
             "error_unit": record["unit"],
             "converged": bool(result.converged[0]),
+            "quality": float(result.quality[0]),
             "max_iterations_per_level": list(lk.iterations),
             "levels": run["levels"],
             "error_per_level": run["error_per_level"],
@@ -452,7 +455,8 @@ def _pair_report(record: dict[str, Any]) -> dict[str, Any]:
 
 def _table(report: dict[str, Any]) -> str:
     header = (
-        f"{'pair':<11} {'pyramid':<14} {'start':>9} {'final':>9} {'unit':>4} {'converged':>9} {'seconds':>8}  "
+        f"{'pair':<11} {'pyramid':<14} {'start':>9} {'final':>9} {'unit':>4} {'converged':>9} {'quality':>7} "
+        f"{'seconds':>8}  "
         "iterations (finest first)"
     )
     lines = [header, "-" * len(header)]
@@ -461,8 +465,8 @@ def _table(report: dict[str, Any]) -> str:
             digits = 2 if result["error_unit"] == "px" else 4
             lines.append(
                 f"{pair:<11} {name:<14} {result['initial_error']:9.{digits}f} {result['final_error']:9.{digits}f} "
-                f"{result['error_unit']:>4} {'yes' if result['converged'] else 'no':>9} {result['seconds']:8.2f}  "
-                + " ".join(map(str, result["iterations"]))
+                f"{result['error_unit']:>4} {'yes' if result['converged'] else 'no':>9} {result['quality']:7.2f} "
+                f"{result['seconds']:8.2f}  " + " ".join(map(str, result["iterations"]))
             )
     return "\n".join(lines)
 
