@@ -27,6 +27,7 @@ from kornia_lk.tracking import (
     check_region,
 )
 from kornia_lk.tracking.keyframes import MatrixPredictor
+from kornia_lk.tracking.prewarped import prewarps_by_default
 from kornia_lk.tracking.region import inside_fraction, region_points
 from kornia_lk.visualize import warp_to_template
 from kornia_lk.warps import intrinsics_from_fov
@@ -84,6 +85,20 @@ class TestPlanarTracker:
         assert all(f.quality > 0.9 and f.converged for f in track.frames) and not track.lost
         # The corners moved by several pixels overall: tracking had something to do.
         assert float(corner_error(torch.eye(3)[None], truth[-1:], SIZE, SIZE)) > 3.0
+
+    def test_prewarped_tracking_follows_the_sequence(self, sequence):
+        """``prewarp=True`` (the default of CNN pyramids) tracks the same sequence as closely, and the default is
+        chosen by the pyramid and the warp."""
+        frames, truth = sequence
+        tracker = PlanarTracker("homography", pyramid="rgb", prewarp=True)
+        assert tracker.prewarp and not PlanarTracker("homography", pyramid="rgb").prewarp
+        track = tracker.track_sequence(frames, progress=False)
+        errors = corner_error(track.matrices.float(), truth, SIZE, SIZE)
+        assert float(errors.max()) < 0.1, errors
+        assert not track.lost and all(f.quality > 0.9 for f in track.frames)
+        cnn = torch.nn.Conv2d(3, 4, 3, padding=1)
+        assert prewarps_by_default("homography", cnn) and prewarps_by_default("affine", cnn)
+        assert not prewarps_by_default("translation", cnn) and not prewarps_by_default("homography", lambda x: [x])
 
     def test_other_scene_is_lost_and_the_next_frame_relocalised(self, sequence):
         frames, truth = sequence
@@ -202,6 +217,7 @@ class TestParts:
             ("max_size", 8, "max_size must be >= 16"),
             ("motion_model", "jerk", "motion_model must be one of"),
             ("recovery_budget", 1.5, "recovery_budget must be an int"),
+            ("prewarp", "yes", "prewarp must be None"),
         ]:
             with pytest.raises(ValueError, match=words):
                 TrackingConfig(**{field: value})

@@ -55,6 +55,11 @@ class TrackingConfig:
             ``None``: :data:`~kornia_lk.mosaic.CNN_BORDER_CROP` for the convolutional backbones, else 0.
         cache_templates: keep each keyframe's prepared template (:meth:`~kornia_lk.lk.LucasKanade.prepare`, about
             twice the memory of its levels) so that alignments to it do not recompute it.
+        prewarp: align each frame through the pre-warp (:func:`~kornia_lk.tracking.prewarped.align_prewarped`: the
+            frame resampled into the keyframe's geometry by the start, its pyramid computed again per start);
+            ``None``: for CNN pyramids and every warp but a translation
+            (:func:`~kornia_lk.tracking.prewarped.prewarps_by_default`), whose features are not equivariant to the
+            scale and shear of a viewpoint change.
         lk_options: further :class:`~kornia_lk.LucasKanade` arguments (``robust``, ``damping``, ``border``, ...).
 
     Example:
@@ -81,6 +86,7 @@ class TrackingConfig:
     overlap_grid: int = 16
     border_crop: int | None = None
     cache_templates: bool = True
+    prewarp: bool | None = None
     lk_options: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -140,6 +146,8 @@ class TrackingConfig:
             or self.border_crop < 0
         ):
             raise ValueError(f"border_crop must be an int >= 0 or None, got {self.border_crop!r}")
+        if self.prewarp not in (None, True, False):
+            raise ValueError(f"prewarp must be None (automatic), True or False, got {self.prewarp!r}")
         if not isinstance(self.lk_options, dict):
             raise ValueError(
                 f"lk_options must be a dict of LucasKanade arguments, got {type(self.lk_options).__name__}"

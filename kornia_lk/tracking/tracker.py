@@ -25,6 +25,7 @@ from kornia_lk.pyramids import PyramidLevel, ResizedPyramid
 from kornia_lk.quality import quality_level, warped_gradient_ncc
 from kornia_lk.tracking.config import TRACKING_WARPS, TrackingConfig
 from kornia_lk.tracking.keyframes import Attempts, MatrixPredictor, PlaneKeyframe
+from kornia_lk.tracking.prewarped import align_prewarped, prewarps_by_default
 from kornia_lk.tracking.region import (
     Region,
     check_region,
@@ -139,6 +140,7 @@ class PlanarTracker:
             raise ValueError(f"dtype must be a floating-point dtype, got {dtype}")
         self.pyramid, aligned, self.border_crop = tracker_pyramid(pyramid, pyramid_options, self.config.border_crop)
         self._aligned = aligned if self.config.max_size is None else ResizedPyramid(aligned, self.config.max_size)
+        self.prewarp = self.config.prewarp if self.config.prewarp is not None else prewarps_by_default(warp, aligned)
         self._make_lk(make_warp(warp, torch.eye(3) if warp == "rotation" else None))  # checks the LK options now
         self._device = torch.device(device) if device is not None else None
         self._dtype = dtype
@@ -217,10 +219,10 @@ class PlanarTracker:
         prediction = self._motion.predict()
         assert prediction is not None
         candidates = self._candidates(prediction)
-        attempts = self._align(levels, score, *candidates[0])
+        attempts = self._align(levels, score, *candidates[0], frame)
         if not bool(attempts.strong[0]):
             for keyframe, inits in self._batches(candidates[1 : 1 + self.config.recovery_budget]):
-                attempts = attempts + self._align(levels, score, keyframe, inits)
+                attempts = attempts + self._align(levels, score, keyframe, inits, frame)
                 if bool(attempts.strong.any()):
                     break
         k = attempts.best()
@@ -241,7 +243,7 @@ class PlanarTracker:
         is_keyframe = overlap < config.keyframe_overlap or (faded and bool(attempts.strong[k]))
         anchored = False
         if is_keyframe and config.anchor_keyframes and j != 0:
-            anchor = self._align(levels, score, 0, [matrix])
+            anchor = self._align(levels, score, 0, [matrix], frame)
             count += 1
             if bool(anchor.strong[0]) and float(anchor.quality[0]) > self._score(0, score, matrix):
                 anchored, j = True, 0
@@ -320,13 +322,19 @@ class PlanarTracker:
                 batches.append((j, list(starts)))
         return batches
 
-    def _align(self, levels: list[PyramidLevel], score: PyramidLevel, j: int, starts: list[Tensor]) -> Attempts:
-        """Align the frame to keyframe ``j`` from first-frame -> frame ``starts``, as one batch."""
+    def _align(
+        self, levels: list[PyramidLevel], score: PyramidLevel, j: int, starts: list[Tensor], frame: Tensor
+    ) -> Attempts:
+        """Align the frame to keyframe ``j`` from first-frame -> frame ``starts``, as one batch (pre-warped where
+        the ``prewarp`` setting says so: the frame's pyramid is then computed again per start)."""
         assert self.lk is not None and self.size is not None
         keyframe = self.keyframes[j]
         back = torch.linalg.inv(keyframe.matrix)
         init = torch.stack([start @ back for start in starts]).to(self.dtype)
-        result = self.lk.align_levels(keyframe.template, levels, init)
+        if self.prewarp:
+            result = align_prewarped(self.lk, keyframe.template, frame, init, self.size)
+        else:
+            result = self.lk.align_levels(keyframe.template, levels, init)
         quality, _ = warped_gradient_ncc(keyframe.score_level, score, result.matrix, mask=keyframe.score_mask)
         overlap = inside_fraction(result.matrix, keyframe.points, self.size)
         matrices = result.matrix.double() @ keyframe.matrix
