@@ -31,7 +31,7 @@ from tqdm import tqdm
 from kornia_lk import LucasKanade
 from kornia_lk.geometry import apply_matrix, corner_error
 from kornia_lk.io import image_size, load_matrix
-from kornia_lk.prewarp import mask_levels, resample_reference, uses_prewarp
+from kornia_lk.prewarp import prewarped_levels, uses_prewarp
 from kornia_lk.pyramids import VGG16Pyramid, make_pyramid
 from kornia_lk.stepwise import align_each_level
 
@@ -88,8 +88,8 @@ def errors_per_level(
     height, width = template.shape[-2:]
     template_levels = lk.levels(template)
     if uses_prewarp(lk.prewarp, lk.warp, init, reference.shape[0]):
-        moved, valid = resample_reference(reference, init, (height, width))
-        reference_levels, start, params = mask_levels(lk.levels(moved), valid), init, None
+        reference_levels = prewarped_levels(lk.levels, reference, init, (height, width))
+        start, params = init, None
     else:
         reference_levels, start, params = lk.levels(reference), torch.eye(3)[None], init
     steps = [

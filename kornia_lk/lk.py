@@ -23,7 +23,7 @@ from kornia_lk.checks import (
 )
 from kornia_lk.masks import level_weights
 from kornia_lk.prepared import LevelCosts, PreparedTemplate
-from kornia_lk.prewarp import compose_result, mask_levels, resample_reference, uses_prewarp
+from kornia_lk.prewarp import compose_result, prewarped_levels, uses_prewarp
 from kornia_lk.pyramids import PyramidLevel, ResizedPyramid, make_pyramid, pyramid_levels
 from kornia_lk.quality import with_quality
 from kornia_lk.result import AlignmentResult
@@ -298,10 +298,8 @@ class LucasKanade(nn.Module):
         warp = self._warp_for(_solver_like(template), batch)
         start = warp.matrix(self.initial_params(init, batch, _solver_like(template), warp))
         # R'(x) = R(M0 x) on the crop's pixels, x in the full template's pixels: a template-sized image.
-        moved, valid = resample_reference(
-            reference, start if roi is None else start @ full_from_crop.to(start), tuple(crop.shape[-2:])
-        )
-        moved_levels = mask_levels(self.levels(moved), valid)
+        through = start if roi is None else start @ full_from_crop.to(start)
+        moved_levels = prewarped_levels(self.levels, reference, through, tuple(crop.shape[-2:]))
         moved_levels = moved_levels if roi is None else region_levels(moved_levels, roi)
         return compose_result(self.align_levels(template_levels, moved_levels, mask=mask), start)
 

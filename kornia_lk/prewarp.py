@@ -15,6 +15,7 @@ align is a pair of one size. For a region ``roi`` the LK layer passes ``M0 O`` (
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 
 import torch
 from kornia.geometry.transform import warp_perspective
@@ -24,7 +25,7 @@ from kornia_lk.pyramids.base import PyramidLevel
 from kornia_lk.result import AlignmentResult
 from kornia_lk.warps import Translation, Warp
 
-__all__ = ["compose_result", "mask_levels", "resample_reference", "uses_prewarp"]
+__all__ = ["compose_result", "mask_levels", "prewarped_levels", "resample_reference", "uses_prewarp"]
 
 
 def uses_prewarp(prewarp: bool | None, warp: Warp, init: Tensor | None, reference_batch: int) -> bool:
@@ -85,6 +86,19 @@ def mask_levels(levels: list[PyramidLevel], valid: Tensor) -> list[PyramidLevel]
         nan = torch.full_like(level.features, float("nan"))
         masked.append(level.with_features(torch.where(inside, level.features, nan)))
     return masked
+
+
+def prewarped_levels(
+    levels_of: Callable[[Tensor], list[PyramidLevel]], reference: Tensor, matrix: Tensor, size: tuple[int, int]
+) -> list[PyramidLevel]:
+    """The levels of the reference seen through ``matrix`` (:func:`resample_reference`), computed by ``levels_of``
+    (e.g. :meth:`kornia_lk.LucasKanade.levels`), NaN where the resampled pixels lie outside it (:func:`mask_levels`).
+
+    Shape:
+        - reference: ``(B|1, C, H, W)``; matrix: ``(B, 3, 3)`` template -> reference pixels; ``size = (h, w)``.
+    """
+    moved, valid = resample_reference(reference, matrix, size)
+    return mask_levels(levels_of(moved), valid)
 
 
 def compose_result(result: AlignmentResult, start: Tensor) -> AlignmentResult:

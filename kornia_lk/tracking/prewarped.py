@@ -8,7 +8,7 @@ from collections.abc import Callable
 from torch import Tensor, nn
 
 from kornia_lk.lk import LucasKanade, Template
-from kornia_lk.prewarp import compose_result, mask_levels, resample_reference
+from kornia_lk.prewarp import compose_result, prewarped_levels
 from kornia_lk.result import AlignmentResult
 
 __all__ = ["align_prewarped", "prewarps_by_default"]
@@ -35,5 +35,4 @@ def align_prewarped(
     Shape:
         - frame: ``(1, 3, H, W)``; start: ``(B, 3, 3)`` keyframe -> frame pixels.
     """
-    moved, valid = resample_reference(frame, start, size)
-    return compose_result(lk.align_levels(template, mask_levels(lk.levels(moved), valid)), start)
+    return compose_result(lk.align_levels(template, prewarped_levels(lk.levels, frame, start, size)), start)
