@@ -19,12 +19,26 @@ from torch import Tensor
 __all__ = [
     "apply_matrix",
     "corner_error",
+    "flat_identity",
     "image_corners",
     "input_from_level",
     "normalized_matrix",
     "pixel_from_normalized",
     "pixel_matrix",
 ]
+
+
+_FLAT_IDENTITIES: dict[tuple[torch.dtype, torch.device], Tensor] = {}
+
+
+def flat_identity(like: Tensor) -> Tensor:
+    """The 3x3 identity as ``(9,)`` values in ``like``'s dtype and device, made once per dtype and device (it is
+    never written to): the warps add parameters to it instead of building an identity per call."""
+    key = (like.dtype, like.device)
+    eye = _FLAT_IDENTITIES.get(key)
+    if eye is None:
+        eye = _FLAT_IDENTITIES.setdefault(key, torch.eye(3, dtype=like.dtype, device=like.device).reshape(9))
+    return eye
 
 
 def apply_matrix(matrix: Tensor, points: Tensor, eps: float = 1e-12) -> Tensor:

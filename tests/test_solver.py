@@ -68,6 +68,48 @@ def test_moment_assembly_equals_dense(name):
     torch.testing.assert_close(vector_dense, torch.einsum("bnkp,bkn->bp", jacobian, rhs), rtol=1e-9, atol=1e-9)
 
 
+@pytest.mark.parametrize("name", ["homography", "rotation-batched"])
+def test_sums_give_the_normal_equations_and_plain_sums_of_further_rows(name):
+    """One moment product gives ``H``, ``b`` and the sums of the rows after them, for both assemblers."""
+    warp = _frame_warps()[name]
+    points, xs, ys = _grid(11, 13)
+    generator = torch.Generator().manual_seed(1)
+    images = torch.rand(2, 7, points.shape[0], generator=generator, dtype=torch.float64)
+    for assembler in (make_assembler(warp, points, xs, ys), DenseAssembler(warp.jacobian(points))):
+        hessian, vector, sums = assembler.sums(images, None)
+        expected_hessian, expected_vector = DenseAssembler(warp.jacobian(points))(images[:, :3], images[:, 3:5], None)
+        torch.testing.assert_close(hessian, expected_hessian, rtol=1e-9, atol=1e-9)
+        torch.testing.assert_close(vector, expected_vector, rtol=1e-9, atol=1e-9)
+        torch.testing.assert_close(sums, images[:, 5:].sum(-1), rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("border", [0.0, 1.0, 2.5])
+@pytest.mark.parametrize("size", [(9, 12), (1, 7), (6, 1)])
+def test_border_weight_is_the_ramp_of_the_distance_to_the_nearer_edge(border, size):
+    """The soft border weight against the explicit distance of a point to the nearer edge, in pixels."""
+    height, width = size
+    template = torch.rand(1, 1, 5, 5, dtype=torch.float64)
+    reference = torch.rand(1, 1, height, width, dtype=torch.float64)
+    solver = LevelSolver(Translation(), template, reference, SolverOptions(border=border))
+    points = torch.rand(1, 500, 2, generator=torch.Generator().manual_seed(2), dtype=torch.float64) * 2.6 - 1.3
+    points[0, :4] = torch.tensor([[1.0, 1.0], [-1.0, 0.0], [0.0, 1.0], [1.0, -1.0]], dtype=torch.float64)
+    x = (points[..., 0] + 1.0) * (max(width - 1, 1) / 2.0)
+    y = (points[..., 1] + 1.0) * (max(height - 1, 1) / 2.0)
+    dist_x, dist_y = torch.minimum(x, (width - 1) - x), torch.minimum(y, (height - 1) - y)
+    if border == 0:
+        # Inside up to 1e-4 pixels past the outermost centres; a one-pixel axis has its only centre at 0, where the
+        # level grid puts it (normalized_grid), and half a pixel per normalised unit.
+        inside_x = dist_x >= -1e-4 if width > 1 else points[..., 0].abs() * 0.5 <= 1e-4
+        inside_y = dist_y >= -1e-4 if height > 1 else points[..., 1].abs() * 0.5 <= 1e-4
+        expected = (inside_x & inside_y).to(points.dtype)
+    else:
+        expected = (dist_x / border).clamp(0, 1) * (dist_y / border).clamp(0, 1)
+    weight = solver.cost._border_weight(points)
+    torch.testing.assert_close(weight, expected, rtol=0, atol=1e-12)
+    if border == 0 and height > 1 and width > 1:
+        assert bool(weight[0, :4].eq(1).all()), "the outermost pixel centres are inside"
+
+
 def test_non_polynomial_warp_falls_back_to_dense():
     class Cubic(Homography):
         def jacobian(self, points):

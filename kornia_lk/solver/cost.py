@@ -23,6 +23,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from kornia_lk.robust import L2
 from kornia_lk.solver.gradients import image_gradient
 from kornia_lk.solver.normal_equations import make_assembler, select_samples
 from kornia_lk.solver.options import SolverOptions
@@ -180,11 +181,15 @@ class LevelCost:
         xs, ys = normalized_grid(height, width, state.template)
         grid_y, grid_x = torch.meshgrid(ys, xs, indexing="ij")
         points = torch.stack([grid_x.reshape(-1), grid_y.reshape(-1)], dim=-1)  # (N, 2)
-        self.homogeneous = torch.cat([points.T, torch.ones_like(points[:, :1]).T])  # (3, N)
+        self.homogeneous_rows = torch.cat([points, torch.ones_like(points[:, :1])], dim=1)  # (N, 3)
         self.assembler = make_assembler(warp, points, xs, ys)
 
     def evaluate(self, warp: Warp, params: Tensor, index: Tensor | None = None) -> Evaluation:
         """Cost and normal equations of the warps ``params`` ``(b, P)`` of the samples ``index``.
+
+        One pass maps the template points, one samples the reference and reduces the residual over channels, and
+        one matrix product (:meth:`~kornia_lk.solver.normal_equations.MomentAssembler.sums`) gives the normal
+        equations, the pixel count and the cost sum together; the pixel weights are a handful of elementwise ops.
 
         Args:
             warp: the model for these samples (``warp.select(index)`` of the level's model).
@@ -195,14 +200,12 @@ class LevelCost:
         matrix = warp.matrix(params)
         if self.reference_from_template is not None:
             matrix = self.reference_from_template.to(matrix) @ matrix
-        mapped = matrix @ self.homogeneous  # (b, 3, N)
-        w = mapped[:, 2]
-        w = w.masked_fill(w.abs() < 1e-12, 1e-12)
-        x, y = mapped[:, 0] / w, mapped[:, 1] / w  # (b, N) normalised reference coordinates
-        finite_grid = torch.isfinite(x + y)
-        outside = ~finite_grid
-        x, y = x.masked_fill(outside, -4.0), y.masked_fill(outside, -4.0)
-        grid = torch.stack([x, y], dim=-1).view(b, self.height, self.width, 2)
+        mapped = self.homogeneous_rows @ matrix.transpose(1, 2)  # (b, N, 3)
+        w = mapped[..., 2:]
+        w = torch.where(w.abs() < 1e-12, 1e-12, w)
+        # Points that map to no finite place are sent outside the image, where their border weight is 0.
+        points = torch.nan_to_num_(mapped[..., :2] / w, nan=-4.0, posinf=-4.0, neginf=-4.0)  # (b, N, 2)
+        grid = points.view(b, self.height, self.width, 2)
 
         state = self.state
         squared, vector_px = residual_reductions(
@@ -213,26 +216,29 @@ class LevelCost:
             self.cpu_tiling,
         )  # (b, N), (b, 2, N)
 
-        mask = self._border_weight(x, y)
+        mask = self._border_weight(points)
         if state.valid is not None:
             mask = mask * select_samples(state.valid, index)
         if self.reference_valid is not None:
             # A sample is valid where every reference pixel it interpolates is (the sampled validity is then 1).
             validity = sample(select_samples(self.reference_valid, index), grid).flatten(1)  # (b, N)
             mask = mask * (validity >= 1.0 - 1e-6).to(mask.dtype)
-        finite = torch.isfinite(squared + vector_px[:, 0] + vector_px[:, 1]) & finite_grid
-        invalid = ~finite
-        mask, squared = mask.masked_fill(invalid, 0.0), squared.masked_fill(invalid, 0.0)
-        vector_px = vector_px.masked_fill(invalid[:, None], 0.0)
 
-        rho, weight = self.options.robust(squared, mask)
-        total = mask.sum(1)
-        # The mean over no pixel is undefined: NaN, never a cost of 0 that would look like a perfect fit.
-        cost = torch.where(total > 0, (mask * rho).sum(1) / total.clamp_min(1e-12), torch.nan)
-        omega = mask * weight  # (b, N)
-
-        weights = omega.unsqueeze(1) * select_samples(state.structure, index)  # (b, 3, N)
-        hessian, vector = self.assembler(weights, omega.unsqueeze(1) * vector_px, index)
+        robust = self.options.robust
+        structure = select_samples(state.structure, index).expand(b, -1, -1)
+        ones = mask.new_ones(1, 1, 1).expand(b, 1, mask.shape[1])
+        if isinstance(robust, L2):  # rho(s) = s, weight 1: every row is weighted by the mask
+            images = torch.cat([structure, vector_px, ones, squared.unsqueeze(1)], dim=1).mul_(mask.unsqueeze(1))
+        else:
+            rho, weight = robust(squared, mask)
+            images = torch.cat([structure, vector_px, ones, rho.unsqueeze(1)], dim=1)
+            images[:, :5].mul_((mask * weight).unsqueeze(1))
+            images[:, 5:].mul_(mask.unsqueeze(1))
+        hessian, vector, sums = self.assembler.sums(images, index)  # sums: (b, 2) total weight, weighted cost
+        total, cost_sum = sums[:, 0], sums[:, 1]
+        # The mean over no pixel is undefined: NaN, never a cost of 0 that would look like a perfect fit. A
+        # non-finite residual (features that overflow) makes the cost non-finite, which stops the sample.
+        cost = torch.where(total > 0, cost_sum / total.clamp_min(1e-12), torch.nan)
         if state.mask_area is None:
             overlap = total / (self.height * self.width)
         else:
@@ -249,19 +255,24 @@ class LevelCost:
             return state.template.new_full((state.template.shape[0],), 1.0 if inside else 0.0)
         xs, ys = normalized_grid(self.height, self.width, state.template)
         grid_y, grid_x = torch.meshgrid(ys, xs, indexing="ij")
-        inside = self._border_weight(grid_x.reshape(1, -1), grid_y.reshape(1, -1), self.height, self.width)
+        points = torch.stack([grid_x.reshape(1, -1), grid_y.reshape(1, -1)], dim=-1)  # (1, N, 2)
+        inside = self._border_weight(points, self.height, self.width)
         return (state.valid * inside).mean(dim=1)
 
-    def _border_weight(self, x: Tensor, y: Tensor, height: int | None = None, width: int | None = None) -> Tensor:
-        """Soft validity of samples at normalised ``(b, N)`` coordinates of an image of ``height x width`` pixels
-        (default: the reference): 1 inside, a ramp of ``border`` pixels down to 0 at the outermost pixel centres."""
+    def _border_weight(self, points: Tensor, height: int | None = None, width: int | None = None) -> Tensor:
+        """Soft validity ``(b, N)`` of samples at normalised ``(b, N, 2)`` points ``(x, y)`` of an image of
+        ``height x width`` pixels (default: the reference): 1 inside, a ramp of ``border`` pixels down to 0 at the
+        outermost pixel centres.
+
+        A point's distance to the nearer edge along an axis of ``n`` pixels is ``(n - 1) / 2 - |u| h`` pixels, with
+        ``u`` its normalised coordinate and ``h = max(n - 1, 1) / 2`` pixels per normalised unit.
+        """
         height = self.reference.shape[-2] if height is None else height
         width = self.reference.shape[-1] if width is None else width
-        x = (x + 1.0) * (max(width - 1, 1) / 2.0)
-        y = (y + 1.0) * (max(height - 1, 1) / 2.0)
-        dist_x = torch.minimum(x, (width - 1) - x)
-        dist_y = torch.minimum(y, (height - 1) - y)
+        centre = points.new_tensor([(width - 1) / 2.0, (height - 1) / 2.0])
+        scale = points.new_tensor([max(width - 1, 1) / 2.0, max(height - 1, 1) / 2.0])
         border = self.options.border
-        if border == 0:
-            return ((dist_x >= 0) & (dist_y >= 0)).to(x.dtype)
-        return (dist_x / border).clamp(0.0, 1.0) * (dist_y / border).clamp(0.0, 1.0)
+        if border == 0:  # inside up to a rounding error of the warp (1e-4 pixels) beyond the outermost centres
+            return (points.abs().mul_(scale) <= centre + 1e-4).all(dim=-1).to(points.dtype)
+        ramp = torch.addcmul(centre / border, points.abs(), -scale / border).clamp_(0.0, 1.0)
+        return ramp[..., 0] * ramp[..., 1]

@@ -202,17 +202,18 @@ class LevelSolver:
         failed = (left | bad) & ~done
 
         if lm:
-            accept = (e.cost <= s.cost_accepted) & ~failed
+            accept = (e.cost <= s.cost_accepted) & ~failed & ~done
             damping = torch.where(accept, s.damping * 0.1, s.damping * 10.0).clamp(1e-10, 1e10)
+            hessian = torch.where(accept[:, None, None], e.hessian, s.hessian)
+            vector = torch.where(accept[:, None], e.vector, s.vector)
+            cost_accepted = torch.where(accept, e.cost, s.cost_accepted)
+            damping = torch.where(done, s.damping, damping)
         else:
-            accept = ~failed
-            damping = s.damping
-        accept = accept & ~done
+            # Gauss-Newton steps from the system just evaluated: a failed sample stops with its last accepted
+            # warp (below), whatever its step, and the system of a sample that has stopped is never used again.
+            accept = ~failed & ~done
+            hessian, vector, cost_accepted, damping = e.hessian, e.vector, s.cost_accepted, s.damping
         accepted = torch.where(accept[:, None], s.trial, s.accepted)
-        hessian = torch.where(accept[:, None, None], e.hessian, s.hessian)
-        vector = torch.where(accept[:, None], e.vector, s.vector)
-        cost_accepted = torch.where(accept, e.cost, s.cost_accepted)
-        damping = torch.where(done, s.damping, damping)
 
         delta, degenerate = damped_step(hessian, vector, damping if lm else None, opts.min_eigenvalue)
         trial = warp.compose_inverse(accepted, delta)

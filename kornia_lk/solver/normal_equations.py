@@ -54,6 +54,12 @@ class DenseAssembler:
         vector = (jx.transpose(1, 2) @ rhs[:, 0, :, None] + jy.transpose(1, 2) @ rhs[:, 1, :, None]).squeeze(-1)
         return hessian, vector
 
+    def sums(self, images: Tensor, index: Tensor | None) -> tuple[Tensor, Tensor, Tensor]:
+        """``H``, ``b`` and the plain sums ``(b, K)`` of further rows, from ``images (b, 5 + K, N)``: the weights
+        (xx, xy, yy), the right-hand sides (x, y), then ``K`` rows that are only summed."""
+        hessian, vector = self(images[:, :3], images[:, 3:5], index)
+        return hessian, vector, images[:, 5:].sum(dim=-1)
+
 
 class MomentAssembler:
     """Normal equations from separable image moments, for Jacobians polynomial (degree <= 2) in ``x, y``.
@@ -76,21 +82,43 @@ class MomentAssembler:
         # Moment index of m_i m_j in a flattened 5x5 (row: power of y, column: power of x) table.
         self.pair_index = ((b[:, None] + b[None, :]) * 5 + (a[:, None] + a[None, :])).reshape(-1)
         self.single_index = b * 5 + a
+        # H = C^T M C and b = C^T s with C = [c_u; c_v] (12 x P), M = [[M_xx, M_xy], [M_xy, M_yy]] the weight moments
+        # of m_i m_j and s = [s_x; s_y] the right-hand sides' moments of m_i: both are fixed linear maps of the
+        # gathered moments [vec M; s], so one matrix ``normal_map`` (Bk, P^2 + P, 156) gives them in one product.
+        pair = self.pair_index.view(6, 6)
+        block = torch.cat([torch.cat([pair, pair + 25], 1), torch.cat([pair + 25, pair + 50], 1)], 0)  # (12, 12)
+        single = torch.cat([self.single_index + 75, self.single_index + 100])  # rows 3, 4 of the moments
+        self.gather_index = torch.cat([block.reshape(-1), single])  # (156,) into the flattened (rows, 25) moments
+        stacked = torch.cat([coefficients[:, 0], coefficients[:, 1]], dim=1)  # (Bk, 12, P)
+        num_params = stacked.shape[-1]
+        hessian_map = torch.einsum("kip,kjq->kpqij", stacked, stacked).reshape(stacked.shape[0], num_params**2, 144)
+        vector_map = stacked.transpose(1, 2)  # (Bk, P, 12)
+        zeros = stacked.new_zeros(stacked.shape[0], num_params, 144)
+        self.normal_map = torch.cat(
+            [
+                torch.cat([hessian_map, stacked.new_zeros(stacked.shape[0], num_params**2, 12)], 2),
+                torch.cat([zeros, vector_map], 2),
+            ],
+            1,
+        ).transpose(1, 2)  # (Bk, 156, P^2 + P)
+        self.num_params = num_params
 
     def __call__(self, weights: Tensor, rhs: Tensor, index: Tensor | None) -> tuple[Tensor, Tensor]:
         """``H (b, P, P)`` and ``b (b, P)`` from ``weights (b, 3, N)`` (xx, xy, yy) and ``rhs (b, 2, N)``."""
-        batch = weights.shape[0]
-        images = torch.cat([weights, rhs], dim=1).view(batch, 5, self.height, self.width)
-        moments = (self.y_powers_t @ (images @ self.x_powers)).flatten(2)  # (b, 5, 25): sum w y^row x^col
-        pair = moments[:, :3].index_select(2, self.pair_index).view(batch, 3, 6, 6)
-        single = moments[:, 3:].index_select(2, self.single_index)  # (b, 2, 6)
-        coefficients = select_samples(self.coefficients, index)  # (b|1, 2, 6, P)
-        cu, cv = coefficients[:, 0], coefficients[:, 1]  # (b|1, 6, P)
-        cu_t, cv_t = cu.transpose(1, 2), cv.transpose(1, 2)
-        cross = cu_t @ pair[:, 1] @ cv
-        hessian = cu_t @ pair[:, 0] @ cu + cross + cross.transpose(1, 2) + cv_t @ pair[:, 2] @ cv
-        vector = (cu_t @ single[:, 0, :, None] + cv_t @ single[:, 1, :, None]).squeeze(-1)
-        return hessian, vector
+        return self.sums(torch.cat([weights, rhs], dim=1), index)[:2]
+
+    def sums(self, images: Tensor, index: Tensor | None) -> tuple[Tensor, Tensor, Tensor]:
+        """``H``, ``b`` and the plain sums ``(b, K)`` of further rows, from ``images (b, 5 + K, N)``: the weights
+        (xx, xy, yy), the right-hand sides (x, y), then ``K`` rows that are only summed (their zeroth moments, from
+        the same matrix product)."""
+        batch, rows = images.shape[:2]
+        grid = images.reshape(batch, rows, self.height, self.width)
+        moments = (self.y_powers_t @ (grid @ self.x_powers)).flatten(1)  # (b, rows * 25): sum w y^row x^col
+        gathered = moments.index_select(1, self.gather_index)  # (b, 156)
+        normal = (gathered.unsqueeze(1) @ select_samples(self.normal_map, index)).squeeze(1)  # (b, P^2 + P)
+        p = self.num_params
+        extra = moments.view(batch, rows, 25)[:, 5:, 0]
+        return normal[:, : p * p].view(batch, p, p), normal[:, p * p :], extra
 
 
 def _fit_polynomial(jacobian_fn, like: Tensor) -> Tensor | None:

@@ -30,24 +30,37 @@ def damped_step(
     Returns:
         ``dp (b, P)`` and ``degenerate (b,)`` bool.
     """
-    eye = torch.eye(hessian.shape[-1], device=hessian.device, dtype=hessian.dtype)
+    eye = _identity(hessian)
     finite = torch.isfinite(hessian.sum(dim=(1, 2)) + vector.sum(dim=1))
     hessian = torch.where(finite[:, None, None], hessian, eye)
     vector = vector.masked_fill(~finite[:, None], 0.0)
     diagonal = hessian.diagonal(dim1=-2, dim2=-1)
-    scale = diagonal.clamp_min(torch.finfo(hessian.dtype).tiny).sqrt()
-    scaled = hessian / (scale[:, :, None] * scale[:, None, :])
+    inverse_scale = diagonal.clamp_min(torch.finfo(hessian.dtype).tiny).rsqrt()
+    scaled = hessian * (inverse_scale[:, :, None] * inverse_scale[:, None, :])
     with torch.no_grad():
-        smallest = torch.linalg.eigvalsh(scaled).amin(dim=-1)
+        smallest = torch.linalg.eigvalsh(scaled)[:, 0]  # eigenvalues come in ascending order
         tiny = diagonal.amax(-1).clamp_min(1e-30) * 1e-12
         degenerate = (~finite) | (smallest < min_eigenvalue) | (diagonal.amin(-1) <= tiny)
     scaled = torch.where(degenerate[:, None, None], eye, scaled)
     if damping is not None:
         scaled = scaled + damping[:, None, None] * eye
-    rhs = (vector / scale).masked_fill(degenerate[:, None], 0.0)
+    rhs = (vector * inverse_scale).masked_fill(degenerate[:, None], 0.0)
     chol, _ = torch.linalg.cholesky_ex(scaled)
-    delta = torch.cholesky_solve(rhs.unsqueeze(-1), chol).squeeze(-1) / scale
+    delta = torch.cholesky_solve(rhs.unsqueeze(-1), chol).squeeze(-1) * inverse_scale
     return delta.masked_fill(degenerate[:, None], 0.0), degenerate
+
+
+_IDENTITIES: dict[tuple[int, torch.dtype, torch.device], Tensor] = {}
+
+
+def _identity(like: Tensor) -> Tensor:
+    """The ``(P, P)`` identity of ``(b, P, P)`` matrices ``like``, made once per size, dtype and device (it is never
+    written to)."""
+    key = (like.shape[-1], like.dtype, like.device)
+    eye = _IDENTITIES.get(key)
+    if eye is None:
+        eye = _IDENTITIES.setdefault(key, torch.eye(key[0], dtype=key[1], device=key[2]))
+    return eye
 
 
 def level_corners(like: Tensor) -> Tensor:

@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor
 
+from kornia_lk.geometry import flat_identity
 from kornia_lk.warps.base import Warp
 
 __all__ = ["Affine"]
@@ -27,14 +29,11 @@ class Affine(Warp):
         return 6
 
     def matrix(self, params: Tensor) -> Tensor:
-        top = params.reshape(-1, 2, 3) + torch.eye(2, 3, device=params.device, dtype=params.dtype)
-        bottom = torch.tensor([0.0, 0.0, 1.0], device=params.device, dtype=params.dtype).expand(params.shape[0], 1, 3)
-        return torch.cat([top, bottom], dim=1)
+        return (F.pad(params, (0, 3)) + flat_identity(params)).view(-1, 3, 3)
 
     def from_matrix(self, matrix: Tensor) -> Tensor:
         normalized = matrix / matrix[:, 2:, 2:]
-        eye = torch.eye(2, 3, device=matrix.device, dtype=matrix.dtype)
-        return (normalized[:, :2, :] - eye).reshape(-1, 6)
+        return (normalized.reshape(-1, 9) - flat_identity(matrix))[:, :6]
 
     def jacobian(self, points: Tensor) -> Tensor:
         x, y = points[:, 0], points[:, 1]

@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor
 
+from kornia_lk.geometry import flat_identity
 from kornia_lk.warps.base import Warp
 
 __all__ = ["Homography"]
@@ -29,13 +31,11 @@ class Homography(Warp):
         return 8
 
     def matrix(self, params: Tensor) -> Tensor:
-        flat = torch.cat([params, torch.zeros_like(params[:, :1])], dim=-1)
-        return flat.reshape(-1, 3, 3) + torch.eye(3, device=params.device, dtype=params.dtype)
+        return (F.pad(params, (0, 1)) + flat_identity(params)).view(-1, 3, 3)
 
     def from_matrix(self, matrix: Tensor) -> Tensor:
         normalized = matrix / matrix[:, 2:, 2:]
-        eye = torch.eye(3, device=matrix.device, dtype=matrix.dtype)
-        return (normalized - eye).reshape(-1, 9)[:, :8]
+        return (normalized.reshape(-1, 9) - flat_identity(matrix))[:, :8]
 
     def jacobian(self, points: Tensor) -> Tensor:
         x, y = points[:, 0], points[:, 1]

@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor
 
+from kornia_lk.geometry import flat_identity
 from kornia_lk.warps.base import Warp
 
 __all__ = ["Translation"]
@@ -28,10 +30,8 @@ class Translation(Warp):
         return 2
 
     def matrix(self, params: Tensor) -> Tensor:
-        eye = torch.eye(3, device=params.device, dtype=params.dtype).expand(params.shape[0], 3, 3)
-        offset = torch.zeros_like(eye)
-        offset[:, :2, 2] = params
-        return eye + offset
+        offset = F.pad(params.unsqueeze(-1), (2, 0)).reshape(-1, 6)  # rows (0, 0, tx), (0, 0, ty)
+        return (F.pad(offset, (0, 3)) + flat_identity(params)).view(-1, 3, 3)
 
     def from_matrix(self, matrix: Tensor) -> Tensor:
         # Least-squares projection of a general matrix onto a translation is not unique; take the image of the
