@@ -198,49 +198,48 @@ class LevelSolver:
         done = s.done
         e = self.cost.evaluate(warp, s.trial, index)
         left = e.overlap < opts.min_overlap
-        bad = ~torch.isfinite(e.cost) & ~left
-        failed = (left | bad) & ~done
+        bad = ~torch.isfinite(e.cost)
+        moving = ~(left | bad | done)  # the samples that take a step from this evaluation
 
         if lm:
-            accept = (e.cost <= s.cost_accepted) & ~failed & ~done
+            accept = (e.cost <= s.cost_accepted) & moving
             damping = torch.where(accept, s.damping * 0.1, s.damping * 10.0).clamp(1e-10, 1e10)
             hessian = torch.where(accept[:, None, None], e.hessian, s.hessian)
             vector = torch.where(accept[:, None], e.vector, s.vector)
             cost_accepted = torch.where(accept, e.cost, s.cost_accepted)
-            damping = torch.where(done, s.damping, damping)
+            damping = torch.where(done, s.damping, damping)  # a rejected trial: a larger damping from `accepted`
         else:
             # Gauss-Newton steps from the system just evaluated: a failed sample stops with its last accepted
             # warp (below), whatever its step, and the system of a sample that has stopped is never used again.
-            accept = ~failed & ~done
+            accept = moving
             hessian, vector, cost_accepted, damping = e.hessian, e.vector, s.cost_accepted, s.damping
         accepted = torch.where(accept[:, None], s.trial, s.accepted)
 
         delta, degenerate = damped_step(hessian, vector, damping if lm else None, opts.min_eigenvalue)
         trial = warp.compose_inverse(accepted, delta)
         finite = torch.isfinite(trial).all(dim=1)
-        trial = torch.where(finite[:, None], trial, accepted)
         # Convergence means the undamped problem is at a minimum: a heavily damped step is small anywhere.
         gauss_newton = damped_step(hessian, vector, None, opts.min_eigenvalue)[0] if lm else delta
         step = corner_displacement(warp, gauss_newton, self.half, self.corners)
         converged = (step <= opts.tol) & ~degenerate & finite
 
         # A running sample's status is MAX_ITERATIONS (0); the latest reason to stop wins, failures last.
-        code = torch.zeros_like(s.status).masked_fill_(converged, int(Status.CONVERGED))
-        code = code.masked_fill_(degenerate, int(Status.DEGENERATE)).masked_fill_(~finite | bad, int(Status.NON_FINITE))
-        status = torch.where(done, s.status, code.masked_fill_(left, int(Status.LEFT_IMAGE)))
-        stop = converged | degenerate | ~finite | failed
-
-        keep = done[:, None]
+        code = torch.where(degenerate, int(Status.DEGENERATE), converged.long())
+        code = torch.where(left, int(Status.LEFT_IMAGE), torch.where(~finite | bad, int(Status.NON_FINITE), code))
+        stop = code > 0
+        # The next trial: the step's result; the last accepted warp for a failed sample or a non-finite step; the
+        # same trial for a sample that had stopped.
+        fallback = torch.where(done[:, None], s.trial, accepted)
         return LoopState(
-            trial=torch.where(keep, s.trial, torch.where(failed[:, None], s.accepted, trial)),
-            accepted=torch.where(keep, s.accepted, accepted),
+            trial=torch.where((moving & finite)[:, None], trial, fallback),
+            accepted=accepted,
             cost_accepted=cost_accepted,
             hessian=hessian,
             vector=vector,
             damping=damping,
             cost=torch.where(done, s.cost, e.cost),
             overlap=torch.where(done, s.overlap, e.overlap),
-            status=status,
+            status=torch.where(done, s.status, code),
             done=done | stop,
             iterations=s.iterations + (~done).long(),
             anchor=s.anchor,

@@ -5,7 +5,6 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from kornia_lk.geometry import apply_matrix
 from kornia_lk.warps.base import Warp
 
 __all__ = ["corner_displacement", "damped_step", "level_corners"]
@@ -64,8 +63,10 @@ def _identity(like: Tensor) -> Tensor:
 
 
 def level_corners(like: Tensor) -> Tensor:
-    """``(4, 2)`` normalised corners of a level, dtype/device of ``like``."""
-    return torch.tensor([[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]], device=like.device, dtype=like.dtype)
+    """``(3, 4)`` homogeneous normalised corners of a level (columns ``(x, y, 1)``), dtype/device of ``like``."""
+    return torch.tensor(
+        [[-1.0, 1.0, 1.0, -1.0], [-1.0, -1.0, 1.0, 1.0], [1.0, 1.0, 1.0, 1.0]], device=like.device, dtype=like.dtype
+    )
 
 
 def corner_displacement(
@@ -78,12 +79,19 @@ def corner_displacement(
         warp: the model in the level's normalised frame.
         params: ``(b, P)`` parameters.
         half: ``(2,)`` level pixels per normalised unit, ``((W - 1) / 2, (H - 1) / 2)``.
-        corners: ``(4, 2)`` normalised corners (:func:`level_corners`).
+        corners: ``(3, 4)`` homogeneous normalised corners (:func:`level_corners`).
         start: ``(b, P)`` parameters the displacement is measured from; ``None`` measures from the identity.
 
     Returns:
         ``(b,)``.
     """
-    origin = corners if start is None else apply_matrix(warp.matrix(start), corners)
-    moved = apply_matrix(warp.matrix(params), corners) - origin
-    return (moved * half).norm(dim=-1).amax(dim=-1)
+    origin = corners[:2] if start is None else _mapped(warp.matrix(start) @ corners)
+    moved = (_mapped(warp.matrix(params) @ corners) - origin) * half[:, None]  # (b, 2, 4) level pixels
+    return moved.norm(dim=1).amax(dim=-1)
+
+
+def _mapped(homogeneous: Tensor) -> Tensor:
+    """``(b, 2, n)`` points of ``(b, 3, n)`` homogeneous columns; a homogeneous coordinate below ``1e-12`` in
+    magnitude counts as ``1e-12`` (a point sent to infinity lands far away, not at NaN)."""
+    w = homogeneous[:, 2:]
+    return homogeneous[:, :2] / w.masked_fill(w.abs() < 1e-12, 1e-12)
