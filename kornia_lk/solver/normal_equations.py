@@ -20,7 +20,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-__all__ = ["DenseAssembler", "MomentAssembler", "make_assembler", "select_samples"]
+__all__ = ["DenseAssembler", "MomentAssembler", "make_assembler", "moment_maps", "select_samples"]
 
 #: Monomials ``x^a y^b`` of degree <= 2, in the order of the fitted coefficients.
 _EXPONENTS = ((0, 0), (1, 0), (0, 1), (2, 0), (1, 1), (0, 2))
@@ -71,37 +71,14 @@ class MomentAssembler:
         ys: ``(H,)`` normalised row coordinates.
     """
 
-    def __init__(self, coefficients: Tensor, xs: Tensor, ys: Tensor) -> None:
+    def __init__(self, coefficients: Tensor, xs: Tensor, ys: Tensor, maps: tuple[Tensor, Tensor] | None = None) -> None:
         self.coefficients = coefficients
         powers = torch.arange(5, device=xs.device, dtype=xs.dtype)
         self.x_powers = xs[:, None] ** powers  # (W, 5)
         self.y_powers_t = (ys[:, None] ** powers).T.contiguous()  # (5, H)
         self.height, self.width = ys.shape[0], xs.shape[0]
-        a = torch.tensor([e[0] for e in _EXPONENTS], device=xs.device)
-        b = torch.tensor([e[1] for e in _EXPONENTS], device=xs.device)
-        # Moment index of m_i m_j in a flattened 5x5 (row: power of y, column: power of x) table.
-        self.pair_index = ((b[:, None] + b[None, :]) * 5 + (a[:, None] + a[None, :])).reshape(-1)
-        self.single_index = b * 5 + a
-        # H = C^T M C and b = C^T s with C = [c_u; c_v] (12 x P), M = [[M_xx, M_xy], [M_xy, M_yy]] the weight moments
-        # of m_i m_j and s = [s_x; s_y] the right-hand sides' moments of m_i: both are fixed linear maps of the
-        # gathered moments [vec M; s], so one matrix ``normal_map`` (Bk, P^2 + P, 156) gives them in one product.
-        pair = self.pair_index.view(6, 6)
-        block = torch.cat([torch.cat([pair, pair + 25], 1), torch.cat([pair + 25, pair + 50], 1)], 0)  # (12, 12)
-        single = torch.cat([self.single_index + 75, self.single_index + 100])  # rows 3, 4 of the moments
-        self.gather_index = torch.cat([block.reshape(-1), single])  # (156,) into the flattened (rows, 25) moments
-        stacked = torch.cat([coefficients[:, 0], coefficients[:, 1]], dim=1)  # (Bk, 12, P)
-        num_params = stacked.shape[-1]
-        hessian_map = torch.einsum("kip,kjq->kpqij", stacked, stacked).reshape(stacked.shape[0], num_params**2, 144)
-        vector_map = stacked.transpose(1, 2)  # (Bk, P, 12)
-        zeros = stacked.new_zeros(stacked.shape[0], num_params, 144)
-        self.normal_map = torch.cat(
-            [
-                torch.cat([hessian_map, stacked.new_zeros(stacked.shape[0], num_params**2, 12)], 2),
-                torch.cat([zeros, vector_map], 2),
-            ],
-            1,
-        ).transpose(1, 2)  # (Bk, 156, P^2 + P)
-        self.num_params = num_params
+        self.gather_index, self.normal_map = moment_maps(coefficients) if maps is None else maps
+        self.num_params = coefficients.shape[-1]
 
     def __call__(self, weights: Tensor, rhs: Tensor, index: Tensor | None) -> tuple[Tensor, Tensor]:
         """``H (b, P, P)`` and ``b (b, P)`` from ``weights (b, 3, N)`` (xx, xy, yy) and ``rhs (b, 2, N)``."""
@@ -119,6 +96,40 @@ class MomentAssembler:
         p = self.num_params
         extra = moments.view(batch, rows, 25)[:, 5:, 0]
         return normal[:, : p * p].view(batch, p, p), normal[:, p * p :], extra
+
+
+def moment_maps(coefficients: Tensor) -> tuple[Tensor, Tensor]:
+    """The gather index ``(156,)`` into a flattened ``(rows, 25)`` moment table and the map ``(Bk, 156, P^2 + P)``
+    from the gathered moments to ``[vec H; b]``, for Jacobian coefficients ``(Bk, 2, 6, P)``.
+
+    ``H = C^T M C`` and ``b = C^T s`` with ``C = [c_u; c_v]`` (``12 x P``), ``M = [[M_xx, M_xy], [M_xy, M_yy]]`` the
+    weight moments of ``m_i m_j`` and ``s = [s_x; s_y]`` the right-hand sides' moments of ``m_i``: both are fixed
+    linear maps of the gathered moments ``[vec M; s]``, so one matrix product gives them.
+    """
+    device = coefficients.device
+    a = torch.tensor([e[0] for e in _EXPONENTS], device=device)
+    b = torch.tensor([e[1] for e in _EXPONENTS], device=device)
+    # Moment index of m_i m_j, and of m_i, in a flattened 5x5 (row: power of y, column: power of x) table.
+    pair = (b[:, None] + b[None, :]) * 5 + (a[:, None] + a[None, :])  # (6, 6)
+    single = b * 5 + a
+    block = torch.cat([torch.cat([pair, pair + 25], 1), torch.cat([pair + 25, pair + 50], 1)], 0)  # (12, 12)
+    gather_index = torch.cat([block.reshape(-1), single + 75, single + 100])  # rows 0-2 (pairs), 3-4 (singles)
+    stacked = torch.cat([coefficients[:, 0], coefficients[:, 1]], dim=1)  # (Bk, 12, P)
+    batch, num_params = stacked.shape[0], stacked.shape[-1]
+    hessian_map = torch.einsum("kip,kjq->kpqij", stacked, stacked).reshape(batch, num_params**2, 144)
+    normal_map = torch.cat(
+        [
+            torch.cat([hessian_map, stacked.new_zeros(batch, num_params**2, 12)], 2),
+            torch.cat([stacked.new_zeros(batch, num_params, 144), stacked.transpose(1, 2)], 2),
+        ],
+        1,
+    ).transpose(1, 2)  # (Bk, 156, P^2 + P)
+    return gather_index, normal_map.contiguous()
+
+
+#: Coefficients and moment maps of warp models without state (their Jacobian is their class's), per dtype and
+#: device: ``None`` for a model whose Jacobian is not polynomial.
+_STATELESS: dict[tuple[type, torch.dtype, torch.device], tuple[Tensor, tuple[Tensor, Tensor]] | None] = {}
 
 
 def _fit_polynomial(jacobian_fn, like: Tensor) -> Tensor | None:
@@ -147,7 +158,15 @@ def make_assembler(warp, points: Tensor, xs: Tensor, ys: Tensor) -> DenseAssembl
         xs: ``(W,)`` normalised column coordinates.
         ys: ``(H,)`` normalised row coordinates.
     """
-    coefficients = _fit_polynomial(warp.to(dtype=torch.float64).jacobian, points)
-    if coefficients is None:
+    key = (type(warp), points.dtype, points.device)
+    stateless = not vars(warp)  # no attribute of its own: every level and call has the same Jacobian
+    if stateless and key in _STATELESS:
+        cached = _STATELESS[key]
+    else:
+        coefficients = _fit_polynomial(warp.to(dtype=torch.float64).jacobian, points)
+        cached = None if coefficients is None else (coefficients, moment_maps(coefficients))
+        if stateless:
+            _STATELESS[key] = cached
+    if cached is None:
         return DenseAssembler(warp.jacobian(points))
-    return MomentAssembler(coefficients, xs, ys)
+    return MomentAssembler(cached[0], xs, ys, cached[1])
