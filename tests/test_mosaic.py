@@ -732,7 +732,7 @@ class TestTrackerConfig:
         assert config.motion_model in MOTION_MODELS and config.lk_options == {}
         assert (config.search, config.search_starts, config.search_rank) == (True, 4, "correlation")
         assert (config.refine, config.refine_overlap) == (True, 0.3)
-        assert len(TrackerConfig.field_names()) == 28
+        assert (config.search_ratio, len(TrackerConfig.field_names())) == (0.8, 29)
 
     @pytest.mark.parametrize(
         ("field", "value"),

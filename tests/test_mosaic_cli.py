@@ -82,7 +82,7 @@ def test_mosaic_writes_panorama_and_poses(sequence, tmp_path, capsys):
     assert all(FRAME_KEYS <= set(entry) for entry in frames)
     assert all(entry["tracked"] for entry in frames) and frames[0]["keyframe"]
     assert {entry["found"] for entry in frames} <= {"tracked", "searched", "relocalised"}
-    assert document["search"] == {"starts": 4, "spacing": 2.0, "roll": 0.0}
+    assert document["search"] == {"starts": 4, "spacing": 2.0, "roll": 0.0, "ratio": 0.8}
     refined = document["refinement"]  # on by default: keyframe pairs aligned, edge angles before and after
     assert refined["pairs_accepted"] >= len(document["keyframes"]) - 1 and "refinement:" in stdout
     assert refined["mean_edge_degrees_after"] <= refined["mean_edge_degrees_before"] + 1e-9

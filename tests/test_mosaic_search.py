@@ -1,17 +1,21 @@
 """The rotation tracker's global search: the grid of rotations, its ranking against a known pose, sparse
-sequences with large jumps, relocalisation after a loss, and frames of another scene still reported lost."""
+sequences with large jumps, relocalisation after a loss, frames of another scene still reported lost, and the
+acceptance of a searched frame on distinct evidence."""
 
 from __future__ import annotations
 
 import math
 
+import kornia
 import pytest
 import torch
 from helpers import bundled_image
 
 from kornia_lk.mosaic import RotationTracker, TrackerConfig, pan_tilt_rotation, render_rotation_sequence
+from kornia_lk.mosaic.evidence import SearchEvidence, accept_on_evidence, choose_on_evidence, gradient_distance
 from kornia_lk.mosaic.keyframes import Keyframe, KeyframeMap
 from kornia_lk.mosaic.search import FOUND, RotationSearch, search_offsets
+from kornia_lk.mosaic.tracked import Attempts
 from kornia_lk.warps import intrinsics_from_fov
 
 SIZE = (120, 160)
@@ -82,6 +86,8 @@ def test_offsets_refuse_bad_settings(bad) -> None:
         dict(search_roll=90.0),
         dict(search_rank="ssd"),
         dict(search=1),
+        dict(search_ratio=1.0),
+        dict(search_ratio=0.0),
     ],
 )
 def test_config_refuses_bad_search_settings(bad) -> None:
@@ -153,3 +159,89 @@ def test_lost_camera_is_relocalised_and_another_scene_stays_lost() -> None:
     assert all(frame.quality < TrackerConfig().min_quality for frame in found[2:4])
     without = track(frames, search=False)
     assert not without[4].tracked  # the return is beyond the recovery's reach
+
+
+# -- acceptance on distinct evidence -------------------------------------------------------------------------------
+def two_basins(second: float, shift: float = 3.0) -> tuple[list[SearchEvidence], torch.Tensor]:
+    """Two alignments 50 px apart (focal 100): the first scores 0.9 at the coarse scale, the second ``second``."""
+    ends = pan_tilt_rotation(torch.tensor([0.0, 0.5]))
+    first = SearchEvidence(quality=0.2, correlation=0.9, shift=shift, overlap=0.4, sound=True)
+    return [first, SearchEvidence(0.1, second, 4.0, 0.5, True)], ends
+
+
+def choose(evidence, ends, **settings):
+    return choose_on_evidence(evidence, ends, focal=100.0, apart=10.0, **{**EVIDENCE, **settings})
+
+
+EVIDENCE = {"ratio": 0.8, "min_quality": 0.5, "min_overlap": 0.3}
+
+
+def test_gradient_distance_is_that_of_unit_vectors() -> None:
+    assert gradient_distance(1.0) == 0.0 and gradient_distance(-math.inf) == math.inf
+    assert gradient_distance(0.5) == pytest.approx(1.0)
+
+
+def test_evidence_accepts_a_distinct_result_and_refuses_an_ambiguous_one() -> None:
+    clear = choose(*two_basins(0.4))  # distances 0.45 and 1.10: ratio 0.41
+    assert clear.index == 0 and clear.supported and clear.distance_ratio == pytest.approx(0.447 / 1.095, abs=1e-3)
+    ambiguous = choose(*two_basins(0.85))  # a second basin almost as good (ratio 0.82): a repetitive scene
+    assert ambiguous.index is None and ambiguous.candidate == 0 and ambiguous.distance_ratio > 0.8
+    assert choose(*two_basins(0.4, shift=25.0)).index is None  # LK slid beyond two grid steps from its start
+    low, ends = two_basins(0.1)
+    low[0] = SearchEvidence(0.2, 0.45, 3.0, 0.4, True)  # distinct, but below the quality gate at both scales
+    assert choose(low, ends).index is None
+    assert choose(*two_basins(0.4), min_overlap=0.45).index is None  # too little of the keyframe in view
+    evidence, ends = two_basins(0.4)
+    same_basin = choose(evidence, pan_tilt_rotation(torch.tensor([0.0, 0.05])))  # both ended in one basin
+    assert same_basin.index is None and same_basin.runner_up == -math.inf  # no alternative: no evidence
+    unsound = [SearchEvidence(0.9, 0.9, 0.0, 0.9, False)] * 2
+    assert choose(unsound, ends).candidate is None
+
+
+def test_accept_on_evidence_only_where_nothing_passed_the_checks() -> None:
+    evidence, ends = two_basins(0.4)
+    verdict = choose(evidence, ends)
+    none = torch.tensor([False, False])
+    attempts = Attempts([0, 1], ends, none, none, torch.tensor([0.2, 0.1]), torch.zeros(2), torch.ones(2))
+    accepted = accept_on_evidence(attempts, verdict)
+    assert accepted.accepted.tolist() == [True, False] and not bool(accepted.strong.any())
+    passed = Attempts([0, 1], ends, torch.tensor([False, True]), none, torch.zeros(2), torch.zeros(2), torch.ones(2))
+    assert accept_on_evidence(passed, verdict) is passed
+
+
+def decorrelated_detail(image: torch.Tensor, detail: torch.Tensor, gain: float = 8.0) -> torch.Tensor:
+    """``image`` with its fine detail (above a Gaussian of 1.5 px) replaced by ``gain`` times that of ``detail``: the
+    coarse structure stays, the finest gradients no longer match (as foliage, water or parallax leave a photo)."""
+    blur = kornia.filters.gaussian_blur2d
+    smooth = blur(image, (9, 9), (1.5, 1.5), border_type="replicate")
+    return (smooth + gain * (detail - blur(detail, (9, 9), (1.5, 1.5), border_type="replicate"))).clamp(0, 1)
+
+
+def test_a_searched_frame_of_changed_detail_is_accepted_on_evidence() -> None:
+    """A view 23 degrees away whose finest detail is foreign fails the quality gate at the finest level (0.40); the
+    search's best alignment correlates at 0.92 at its coarse scale and its alternatives at 0.21: accepted, weak."""
+    frames, rotations = views(SCENE, [0.0, 20.0], [0.0, 12.0])
+    other, _ = views(OTHER, [0.0], [0.0])
+    frames = torch.cat([frames[:1], decorrelated_detail(frames[1:2], other)])
+    without = track(frames, quality_level=0, search_ratio=None)[1]
+    assert not without.tracked and without.quality < 0.5
+    tracker = RotationTracker(intrinsics_from_fov(FOV, *SIZE), "gray", quality_level=0)
+    found = [tracker.track(frame) for frame in frames][1]
+    assert found.tracked and found.found == "searched" and not found.strong and found.quality < 0.5
+    assert angle_degrees(found.rotation, rotations[1]) < 0.5  # the foreign detail costs accuracy
+    verdict = tracker._search.verdict
+    assert verdict.index is not None and verdict.score > 0.8 and verdict.distance_ratio < 0.5
+
+
+@pytest.mark.parametrize(
+    ("keyframe", "intruder"),
+    [("graf1.jpg", "leuven1.jpg"), ("leuven1.jpg", OTHER), (OTHER, "graf1.jpg"), ("leuven1.jpg", "graf1.jpg")],
+)
+def test_a_real_photograph_of_another_scene_is_not_accepted_on_evidence(keyframe, intruder) -> None:
+    """Bundled photographs of unrelated scenes: the search aligns its best rotations, and no result is distinct."""
+    first, _ = views(keyframe, [0.0], [0.0])
+    other, _ = views(intruder, [10.0], [5.0])
+    tracker = RotationTracker(intrinsics_from_fov(FOV, *SIZE), "gray")
+    found = [tracker.track(frame) for frame in torch.cat([first, other])][1]
+    assert found.found == "lost" and not found.tracked
+    assert tracker._search.verdict is not None and tracker._search.verdict.index is None

@@ -3,12 +3,12 @@
 The stages are separate, as in a stitching pipeline: :class:`RotationTracker` estimates world-from-camera rotations
 (:mod:`~kornia_lk.mosaic.tracker`; its settings :class:`TrackerConfig` in :mod:`~kornia_lk.mosaic.config`, its parts
 in :mod:`~kornia_lk.mosaic.quality`, :mod:`~kornia_lk.mosaic.prediction`, :mod:`~kornia_lk.mosaic.recovery`, the
-global search :mod:`~kornia_lk.mosaic.search`, :mod:`~kornia_lk.mosaic.tracked` and the map in
-:mod:`~kornia_lk.mosaic.keyframes`; after tracking, :func:`refine_map` aligns every pair of overlapping keyframes
-and refines their rotations jointly, :mod:`~kornia_lk.mosaic.consistency` and :mod:`~kornia_lk.mosaic.graph`),
-:func:`project_to_panorama` warps images onto the sphere
-(:mod:`~kornia_lk.mosaic.projection`, which also states the axes), and :func:`feather_composite` blends them
-(:mod:`~kornia_lk.mosaic.compositing`); :func:`render_panorama` chains the last two.
+global search :mod:`~kornia_lk.mosaic.search` (with :mod:`~kornia_lk.mosaic.evidence`),
+:mod:`~kornia_lk.mosaic.tracked` and the map in :mod:`~kornia_lk.mosaic.keyframes`; after tracking,
+:func:`refine_map` aligns every pair of overlapping keyframes and refines their rotations jointly,
+:mod:`~kornia_lk.mosaic.consistency` and :mod:`~kornia_lk.mosaic.graph`), :func:`project_to_panorama` warps images
+onto the sphere (:mod:`~kornia_lk.mosaic.projection`, which also states the axes), and :func:`feather_composite`
+blends them (:mod:`~kornia_lk.mosaic.compositing`); :func:`render_panorama` chains the last two.
 Frames of different sizes are centred on one canvas (:mod:`~kornia_lk.mosaic.canvas`, :func:`render_frames`);
 :func:`estimate_fov` finds the field of view of an uncalibrated sequence (:mod:`~kornia_lk.mosaic.focal`).
 :func:`render_rotation_sequence` renders test sequences of a camera rotating in front of a real image. Inputs are

@@ -64,6 +64,10 @@ class TrackerConfig:
             correlation, the measure the quality check thresholds, of gray levels at the coarsest level's stride) or
             ``"cost"`` (the LK cost of the coarsest ``search_levels`` levels,
             :meth:`~kornia_lk.lk.LucasKanade.cost_at`, over its median).
+        search_ratio: accept a frame the search found on distinct evidence (:mod:`~kornia_lk.mosaic.evidence`):
+            the best of the search's alignments passes ``min_quality`` at one of two scales and beats the others by
+            Lowe's ratio test at this ratio of gradient distances, in ``(0, 1)``; ``None``: the search's alignments
+            pass the tracker's checks only. Used with ``search_rank="correlation"``.
         refine: after tracking, align every pair of overlapping keyframes and refine the keyframe rotations
             jointly (:func:`~kornia_lk.mosaic.consistency.refine_map`, which ``kornia-lk mosaic`` calls; tracking
             itself is the same either way); ``False`` keeps the poses as tracked.
@@ -111,6 +115,7 @@ class TrackerConfig:
     search_levels: int = 1
     search_roll: float = 0.0
     search_rank: str = "correlation"
+    search_ratio: float | None = 0.8
     refine: bool = True
     refine_overlap: float = 0.3
     min_texture: float = 0.01
@@ -177,6 +182,8 @@ class TrackerConfig:
             raise ValueError(f"search_roll must be in [0, 90) degrees, got {self.search_roll}")
         if self.search_rank not in SEARCH_RANKS:
             raise ValueError(f"search_rank must be one of {SEARCH_RANKS}, got {self.search_rank!r}")
+        if self.search_ratio is not None and not 0.0 < self.search_ratio < 1.0:
+            raise ValueError(f"search_ratio must be in (0, 1) or None, got {self.search_ratio}")
         if not isinstance(self.refine, bool):
             raise ValueError(f"refine must be True or False, got {self.refine!r}")
         if not 0.0 < self.refine_overlap <= 1.0:

@@ -13,7 +13,9 @@ that keyframe, by default by the gradient correlation the tracker's quality chec
 that scoring costs the same for every pyramid (``rank="cost"``: the LK cost of the coarsest feature levels,
 :meth:`~kornia_lk.lk.LucasKanade.cost_at`, over the median of the grid, which on real photographs favoured poses
 where little texture overlaps, see ``docs/mosaic.md``), and at most ``starts`` full alignments run, most promising
-first, no two from within two grid steps of each other: a hard frame costs a bounded time.
+first, no two from within two grid steps of each other: a hard frame costs a bounded time. Where none of those
+alignments passes the tracker's checks, one may still be accepted on distinct evidence
+(:mod:`~kornia_lk.mosaic.evidence`, ``ratio``).
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ from torch import Tensor
 
 from kornia_lk.lk import LucasKanade
 from kornia_lk.mosaic.config import SEARCH_RANKS, TrackerConfig
+from kornia_lk.mosaic.evidence import SearchEvidence, Verdict, accept_on_evidence, choose_on_evidence
 from kornia_lk.mosaic.keyframes import KeyframeMap
 from kornia_lk.mosaic.projection import pan_tilt_rotation
 from kornia_lk.mosaic.recovery import keyframe_order, shift_pixels
@@ -109,7 +112,8 @@ class SearchStart:
     Attributes:
         keyframe: index of the keyframe to align to.
         rotation: ``(3, 3)`` world-from-camera rotation of the frame to start from.
-        score: its cost over the median cost of its centre's grid (lower is more promising).
+        score: its rank score, lower is more promising (minus the gradient correlation, or the cost over the median
+            cost of its centre's grid).
     """
 
     keyframe: int
@@ -132,6 +136,14 @@ class RotationSearch:
             insensitive to exposure and lowest where little texture overlaps; ``"cost"``: the LK cost of the
             ``levels`` coarsest levels
             (:meth:`~kornia_lk.lk.LucasKanade.cost_at`) over the median of the centre's grid.
+        ratio: with ``rank="correlation"``, accept one of the search's alignments on distinct evidence
+            (:mod:`~kornia_lk.mosaic.evidence`) at this ratio of gradient distances; ``None``: never.
+        min_quality: the tracker's quality gate, which the evidence applies too.
+
+    Attributes:
+        evidence: the :class:`~kornia_lk.mosaic.evidence.SearchEvidence` of each alignment of the last
+            :meth:`recover` that judged evidence (empty before).
+        verdict: that recover's :class:`~kornia_lk.mosaic.evidence.Verdict` (``None`` before).
 
     Example:
         >>> search = RotationSearch(starts=2)
@@ -147,6 +159,8 @@ class RotationSearch:
         min_overlap: float = 0.3,
         roll: float = 0.0,
         rank: str = "correlation",
+        ratio: float | None = None,
+        min_quality: float = 0.5,
     ) -> None:
         if starts < 1 or levels < 1 or not spacing > 0:
             raise ValueError(f"starts and levels must be >= 1 and spacing > 0, got {starts}, {levels}, {spacing}")
@@ -154,7 +168,10 @@ class RotationSearch:
             raise ValueError(f"rank must be one of {SEARCH_RANKS}, got {rank!r}")
         self.starts, self.spacing, self.levels = int(starts), float(spacing), int(levels)
         self.min_overlap, self.roll = float(min_overlap), float(roll)
-        self.rank = rank
+        self.rank, self.ratio, self.min_quality = rank, ratio, float(min_quality)
+        self.evidence: list[SearchEvidence] = []
+        self.verdict: Verdict | None = None
+        self._frame_gray: tuple[PyramidLevel, float] | None = None  # the last searched frame's gray level, stride
         self._offsets: tuple[tuple, Tensor] | None = None
         self._grays: dict[int, PyramidLevel] = {}  # keyframe index -> its gray level at the coarse stride
 
@@ -163,7 +180,8 @@ class RotationSearch:
         """The search of a tracker's settings (``search_*`` and ``min_view_overlap``)."""
         roll = math.radians(config.search_roll)
         settings = (config.search_starts, config.search_spacing, config.search_levels, config.min_view_overlap, roll)
-        return cls(*settings, rank=config.search_rank)
+        evidence = {"ratio": config.search_ratio, "min_quality": config.min_quality}
+        return cls(*settings, rank=config.search_rank, **evidence)
 
     def recover(
         self,
@@ -189,7 +207,35 @@ class RotationSearch:
         starts = self.search(lk, keyframes, frame, levels, last)
         if not starts:
             return attempts
-        return attempts + align([start.keyframe for start in starts], [start.rotation for start in starts])
+        found = align([start.keyframe for start in starts], [start.rotation for start in starts])
+        if self.ratio is not None and self.rank == "correlation":
+            self.evidence = self._evidence(keyframes, starts, found)
+            focal = float(keyframes.K[0, 0] + keyframes.K[1, 1]) / 2.0
+            assert self._frame_gray is not None
+            apart = 2.0 * self.spacing * self._frame_gray[1]
+            settings = (self.ratio, self.min_quality, self.min_overlap)
+            self.verdict = choose_on_evidence(self.evidence, found.rotations, focal, apart, *settings)
+            found = accept_on_evidence(found, self.verdict)
+        return attempts + found
+
+    def _evidence(self, keyframes: KeyframeMap, starts: list[SearchStart], found: Attempts) -> list[SearchEvidence]:
+        """The :class:`~kornia_lk.mosaic.evidence.SearchEvidence` of each of the search's alignments ``found``."""
+        assert self._frame_gray is not None and found.overlap is not None and found.sound is not None
+        image, stride = self._frame_gray
+        warp = Rotation(keyframes.K)
+        focal = float(keyframes.K[0, 0] + keyframes.K[1, 1]) / 2.0
+        evidence = []
+        for i, start in enumerate(starts):
+            end, sound = found.rotations[i], bool(found.sound[i])
+            correlation = -math.inf
+            if sound:
+                params = warp.from_rotation_matrix((end.transpose(-1, -2) @ keyframes[start.keyframe].rotation)[None])
+                template = self._gray(keyframes[start.keyframe].image, stride, start.keyframe)
+                correlation = float(-self._correlation(warp, template, image, params)[0])
+            shift = float(shift_pixels(start.rotation, end[None], focal)[0])
+            quality, overlap = float(found.quality[i]), float(found.overlap[i])
+            evidence.append(SearchEvidence(quality, correlation, shift, overlap, sound))
+        return evidence
 
     def offsets(self, K: Tensor, size: tuple[int, int], stride: float) -> Tensor:
         """The grid's ``(G, 3, 3)`` offsets for a coarsest level of ``stride`` input pixels per level pixel
@@ -269,6 +315,7 @@ class RotationSearch:
         offsets = self.offsets(keyframes.K, keyframes.size, stride)
         warp = Rotation(keyframes.K)
         image = self._gray(frame, stride) if self.rank == "correlation" else None
+        self._frame_gray = None if image is None else (image, stride)
         centres = [(j, keyframes[j].rotation) for j in range(len(keyframes))]
         if last is not None:
             centres.insert(0, (keyframe_order(keyframes.overlaps(last))[0], last))

@@ -75,6 +75,9 @@ class Attempts:
         quality: ``(B,)`` :func:`~kornia_lk.mosaic.warped_gradient_ncc` scores (NaN as 0).
         cost: ``(B,)`` final costs.
         status: ``(B,)`` final statuses (``final_status`` of :class:`~kornia_lk.result.AlignmentResult`).
+        overlap: ``(B,)`` fraction of the keyframe inside the frame at the end (NaN where not measured).
+        sound: ``(B,)`` bool, the checks besides overlap and quality passed: finite parameters and cost, the finest
+            level ran and ended converged (or at the iteration cap, without ``require_convergence``).
     """
 
     indices: list[int]
@@ -84,6 +87,14 @@ class Attempts:
     quality: Tensor
     cost: Tensor
     status: Tensor
+    overlap: Tensor | None = None
+    sound: Tensor | None = None
+
+    def __post_init__(self) -> None:
+        if self.overlap is None:
+            self.overlap = torch.full_like(self.quality, float("nan"))
+        if self.sound is None:
+            self.sound = self.accepted.clone()
 
     @classmethod
     def judge(
@@ -109,10 +120,11 @@ class Attempts:
         status_ok = converged if config.require_convergence else converged | (status == Status.MAX_ITERATIONS)
         ran = result.iterations[:, 0] > 0  # the finest level ran
         finite = torch.isfinite(result.params).all(-1) & torch.isfinite(result.cost)
-        accepted = status_ok & ran & finite & (result.overlap >= config.min_view_overlap)
-        accepted = accepted & (quality >= config.min_quality)
+        sound = status_ok & ran & finite
+        accepted = sound & (result.overlap >= config.min_view_overlap) & (quality >= config.min_quality)
         strong = accepted & converged & (quality >= config.keyframe_quality)
-        return cls(list(indices), rotations, accepted, strong, torch.nan_to_num(quality, nan=0.0), result.cost, status)
+        quality = torch.nan_to_num(quality, nan=0.0)
+        return cls(list(indices), rotations, accepted, strong, quality, result.cost, status, result.overlap, sound)
 
     def __add__(self, other: Attempts) -> Attempts:
         return Attempts(
@@ -121,7 +133,8 @@ class Attempts:
         )
 
     def _tensors(self) -> tuple[Tensor, ...]:
-        return self.rotations, self.accepted, self.strong, self.quality, self.cost, self.status
+        tensors = self.rotations, self.accepted, self.strong, self.quality, self.cost, self.status
+        return (*tensors, self.overlap, self.sound)
 
     def best(self) -> int:
         """The accepted alignment of highest quality, else (the frame is lost) the best-scoring one."""
