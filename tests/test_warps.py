@@ -272,6 +272,13 @@ class TestScaleIntrinsics:
         )
 
 
+def so3_matrix(params: torch.Tensor) -> torch.Tensor:
+    """``So3.exp(params).matrix()``, the reference rotation matrices."""
+    from kornia.geometry.liegroup import So3
+
+    return So3.exp(params).matrix()
+
+
 class TestCheckedOnce:
     """``Rotation(K)`` checks ``K``; the models the solver derives from it (``to``, ``select``, ``in_frame``) do not
     check again (each check is a GPU sync)."""
@@ -302,6 +309,28 @@ class TestCheckedOnce:
 
     def test_no_check_params(self):
         assert not hasattr(Homography(), "check_params")
+
+    def test_the_inverse_of_k_follows_k(self):
+        """``matrix`` inverts ``K`` once and reuses it, but not once ``K`` is edited in place or replaced, and not
+        for a ``K`` that is learnt (requires grad) or an inference tensor."""
+        warp = Rotation(intrinsics_from_fov(60.0, 32, 32).double())
+        params = torch.tensor([[0.1, 0.2, -0.3]], dtype=torch.float64)
+
+        def expected(k):
+            return k @ so3_matrix(params) @ torch.linalg.inv(k)
+
+        torch.testing.assert_close(warp.matrix(params), expected(warp.K[None]))
+        warp.K[0, 0] = 40.0  # in place
+        torch.testing.assert_close(warp.matrix(params), expected(warp.K[None]))
+        warp.K = intrinsics_from_fov(30.0, 32, 32).double()  # replaced
+        torch.testing.assert_close(warp.matrix(params), expected(warp.K[None]))
+        learnt = Rotation(warp.K.clone().requires_grad_())
+        learnt.matrix(params).sum().backward()
+        learnt.matrix(params).sum().backward()  # a second graph of its own, not the first one's inverse
+        assert learnt.K.grad is not None and torch.isfinite(learnt.K.grad).all()
+        with torch.inference_mode():  # an inference tensor has no version counter to key the cache on
+            frozen = Rotation(intrinsics_from_fov(45.0, 32, 32).double())
+            torch.testing.assert_close(frozen.matrix(params), expected(frozen.K[None]))
 
 
 class TestClosedFormSO3:

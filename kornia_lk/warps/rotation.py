@@ -191,8 +191,22 @@ class Rotation(Warp):
         return so3.rotation_matrix(params)
 
     def matrix(self, params: Tensor) -> Tensor:
-        k = self._k(params)
-        return k @ self.rotation_matrix(params) @ torch.linalg.inv(k)
+        k, k_inverse = self._k_and_inverse(params)
+        return k @ self.rotation_matrix(params) @ k_inverse
+
+    def _k_and_inverse(self, like: Tensor) -> tuple[Tensor, Tensor]:
+        """``K`` and ``K^-1`` ``(Bk, 3, 3)`` in ``like``'s dtype and device, inverted once while ``K`` stays the same
+        tensor with the same contents (the solver calls :meth:`matrix` a few times per iteration)."""
+        # A learnt K is part of each call's graph, and an inference tensor has no version counter: not cached.
+        if (self.K.requires_grad and torch.is_grad_enabled()) or self.K.is_inference():
+            k = self._k(like)
+            return k, torch.linalg.inv(k)
+        key = (like.dtype, like.device, id(self.K), self.K._version)  # a K assigned or edited in place: new key
+        cached = self.__dict__.get("_inverse_cache")
+        if cached is None or cached[0] != key:
+            k = self._k(like)
+            cached = self.__dict__["_inverse_cache"] = (key, k, torch.linalg.inv(k))
+        return cached[1], cached[2]
 
     def from_rotation_matrix(self, rotation: Tensor) -> Tensor:
         """Axis-angle ``(B, 3)`` of rotation matrices ``(B, 3, 3)`` (projected onto SO(3) first)."""

@@ -63,18 +63,37 @@ def compose_inverse(params: Tensor, delta: Tensor) -> Tensor:
         >>> compose_inverse(w, w).abs().max() < 1e-6
         tensor(True)
     """
-    inverse = exp_quaternion(delta) * delta.new_tensor([1.0, -1.0, -1.0, -1.0])
-    return log_quaternion(_product(exp_quaternion(params), inverse))
+    both = exp_quaternion(torch.cat([params, delta], dim=0))  # one pass for the two exponentials
+    current, step = both[: params.shape[0]], both[params.shape[0] :]
+    return log_quaternion(_product(current, step * _constants(params)[0]))
+
+
+#: ``hat(v) = v @ _HAT_BASIS`` viewed as ``(3, 3)``: the cross-product matrix ``[v]_x``.
+_HAT_BASIS = (
+    (0.0, 0.0, 0.0, 0.0, 0.0, -1.0, 0.0, 1.0, 0.0),
+    (0.0, 0.0, 1.0, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0),
+    (0.0, -1.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0),
+)
+
+
+_CONSTANTS: dict[tuple[torch.dtype, torch.device], tuple[Tensor, Tensor, Tensor]] = {}
+
+
+def _constants(like: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """The quaternion conjugation signs ``(4,)``, :data:`_HAT_BASIS` ``(3, 9)`` and the identity ``(3, 3)`` in
+    ``like``'s dtype and device, made once per dtype and device (never written to: no copy to the device per call)."""
+    key = (like.dtype, like.device)
+    if key not in _CONSTANTS:
+        options = dict(dtype=like.dtype, device=like.device)
+        signs = torch.tensor([1.0, -1.0, -1.0, -1.0], **options)
+        _CONSTANTS[key] = (signs, torch.tensor(_HAT_BASIS, **options), torch.eye(3, **options))
+    return _CONSTANTS[key]
 
 
 def rotation_matrix(w: Tensor) -> Tensor:
-    """Rotation matrices ``(..., 3, 3)`` of axis-angle vectors ``(..., 3)``."""
+    """Rotation matrices ``(..., 3, 3)`` of axis-angle vectors ``(..., 3)``: ``I + 2 s [v]_x + 2 [v]_x^2`` of the
+    unit quaternion ``(s, v)``."""
+    _, basis, eye = _constants(w)
     q = exp_quaternion(w)
-    s, x, y, z = q.unbind(-1)
-    xx, yy, zz, xy, xz, yz, sx, sy, sz = x * x, y * y, z * z, x * y, x * z, y * z, s * x, s * y, s * z
-    rows = [
-        torch.stack([1 - 2 * (yy + zz), 2 * (xy - sz), 2 * (xz + sy)], dim=-1),
-        torch.stack([2 * (xy + sz), 1 - 2 * (xx + zz), 2 * (yz - sx)], dim=-1),
-        torch.stack([2 * (xz - sy), 2 * (yz + sx), 1 - 2 * (xx + yy)], dim=-1),
-    ]
-    return torch.stack(rows, dim=-2)
+    hat = (q[..., 1:] @ basis).unflatten(-1, (3, 3))
+    return 2.0 * (q[..., :1, None] * hat + hat @ hat) + eye
