@@ -1,7 +1,7 @@
 """Closed-form SO(3) exponential, logarithm and composition through unit quaternions, for the solver's inner loop.
 
 They compute what :class:`kornia.geometry.liegroup.So3` computes (``exp``, ``log``, ``*``, ``inverse``,
-``matrix``; tested equal to it to 1e-12 in float64), in about 15 tensor operations per call instead of the 300-400
+``matrix``; tested equal to it to 1e-12 in float64), in 15-30 tensor operations per call instead of the 300-400
 of ``So3``'s general path: with the rotation warp those calls were half of each LK iteration's fixed cost on the
 CPU. The small-angle branches use Taylor series, so values and gradients are finite at the identity.
 """
