@@ -6,7 +6,7 @@ Usage::
     .venv/bin/python benchmarks/bench_align.py [--sizes 224x224,480x640] [--repeats N] [--device cpu|cuda]
                                                [--json FILE] [--markdown FILE] [--threads T]
                                                [--pairs graf,boat,leuven,bikes] [--only pairs|iteration]
-                                               [--registrator-identity]
+                                               [--registrator-identity] [--compile | --only compile]
 
 Part 1 aligns real Oxford pairs (image 1 -> image 2, ground truth ``H1to2p``) resized to each size (``HxW``); every
 method starts from the same initial homography (the ground truth with its corners moved by a fixed, seeded random
@@ -17,7 +17,8 @@ splits one ``align`` call per level into the solver's setup (template side inclu
 Part 2 times one inverse-compositional iteration on a 64-channel 224x224 level (``LucasKanade(iterations=1)
 .align_levels`` on a prepared one-level template), compares it with the time needed just to stream the data it must
 read (template, sampled reference and two gradient channels per feature channel) at the measured copy bandwidth, and
-lists its most expensive operators (torch.profiler).
+lists its most expensive operators (torch.profiler). Part 3 (``--compile`` or ``--only compile``; minutes of
+compilation) compares ``torch.compile(LucasKanade.align_levels)`` with eager on one-level pyramids.
 
 ``--json`` writes every measured row, ``--markdown`` the printed tables and notes as Markdown (for a results page).
 
@@ -64,6 +65,12 @@ PERTURBATION = 0.04
 FAST_TOL = 0.03
 FAST_LABEL = f"kornia_lk tuned (tol={FAST_TOL})"
 NORMALISED_LABEL = "kornia_lk rgb-normalised"
+#: Like for like with ECC, which aligns gray images: the gray pyramid, with the defaults and tuned.
+GRAY = {"pyramid": "gray"}
+GRAY_LABEL = "kornia_lk gray"
+GRAY_FAST_LABEL = f"kornia_lk gray tuned (tol={FAST_TOL})"
+#: Part 2's target: one 64-channel 224x224 iteration within this many times the copy-bandwidth bound.
+ITERATION_TARGET = 3.0
 #: The ranges the LK layer marks for torch.profiler: a level's solver setup (template side included) and iterations.
 PREPARE, ITERATE = "kornia_lk.prepare", "kornia_lk.iterate"
 
@@ -277,6 +284,13 @@ def bench_pairs(
                     args.repeats,
                     warm,
                 ),
+                (GRAY_LABEL, lambda p=pair: lk_align(p.template, p.reference, p.init, GRAY), args.repeats, warm),
+                (
+                    GRAY_FAST_LABEL,
+                    lambda p=pair, o=tuned: lk_align(p.template, p.reference, p.init, {**o, **GRAY}),
+                    args.repeats,
+                    warm,
+                ),
                 (
                     f"OpenCV ECC ({levels} levels)",
                     lambda p=pair, n=levels: (ecc_align(p.gray_template, p.gray_reference, p.init, n), "ok"),
@@ -446,6 +460,8 @@ def print_pairs(
         "finest first).",
         "kornia_lk rgb-normalised: same as default with pyramid=ImagePyramid(normalize='std'): every level "
         "standardised per channel,\ninvariant to a global gain and bias of each channel (leuven's exposure change).",
+        "kornia_lk gray / gray tuned: default / tuned with pyramid='gray' (one luminance channel, as ECC aligns): "
+        "the like-for-like rows for t/t_ECC.",
         f"OpenCV ECC: cv2.findTransformECC(gray1, gray2, W, MOTION_HOMOGRAPHY, COUNT|EPS {ECC_ITERATIONS} it / "
         f"eps {ECC_EPS:g}, gaussFiltSize {ECC_GAUSS}) per level of a cv2.pyrDown pyramid (coarsest side >= "
         f"{ECC_MIN_SIDE}), CPU.",
@@ -642,7 +658,9 @@ def print_iteration(result: dict, report: Report) -> None:
             bandwidth,
             lv["bound_ms"],
             f"{lv['ratio']:.1f}x",
-            ("<= 4 target: " + ("met" if lv["ratio"] <= 4 else "MISSED")) if lv["main"] else "(for reference)",
+            (f"<= {ITERATION_TARGET:g} target: " + ("met" if lv["ratio"] <= ITERATION_TARGET else "MISSED"))
+            if lv["main"]
+            else "(for reference)",
         ]
         for lv in result["levels"]
     ]
@@ -689,6 +707,74 @@ def print_iteration(result: dict, report: Report) -> None:
 
 
 # ---------------------------------------------------------------------------------------------------------------------
+# part 3: torch.compile of the layer
+# ---------------------------------------------------------------------------------------------------------------------
+#: Part 3's levels ``(channels, side)``: a coarse gray level, a fine gray level, a fine VGG-like level.
+COMPILE_LEVELS = ((1, 28), (1, 224), (64, 224))
+
+
+def bench_compile(device: torch.device, iterations: int = 10, runs: int = 7) -> list[dict]:
+    """Part 3: ``torch.compile(lk.align_levels)`` against eager on one-level pyramids: the first call (compilation),
+    the second, and the time of a call of ``iterations`` iterations after both, with the largest parameter
+    difference from eager."""
+    rows = []
+    for channels, side in COMPILE_LEVELS:
+        torch._dynamo.reset()  # each level compiles from nothing, as in a fresh process
+        template, reference = make_level(channels, side, side, device)
+        lk = kornia_lk.LucasKanade("homography", pyramid=None, iterations=iterations, detach=True, tol=0.0)
+        prepared = lk.prepare([template])
+        compiled = torch.compile(lk.align_levels)
+        calls = []
+        for _ in range(2):
+            begin = time.perf_counter()
+            result = compiled(prepared, [reference])
+            synchronize(device)
+            calls.append(time.perf_counter() - begin)
+        eager = lk.align_levels(prepared, [reference])
+        eager_ms, _ = time_call(lambda p=prepared, r=reference, m=lk: m.align_levels(p, [r]), runs, device, warmup=1)
+        compiled_ms, _ = time_call(lambda p=prepared, r=reference, c=compiled: c(p, [r]), runs, device, warmup=1)
+        rows.append(
+            {
+                "features": f"{channels}x{side}x{side}",
+                "first_call_s": calls[0],
+                "second_call_s": calls[1],
+                "eager_ms": eager_ms / int(eager.iterations.sum()),
+                "compiled_ms": compiled_ms / int(result.iterations.sum()),
+                "iterations": [int(eager.iterations.sum()), int(result.iterations.sum())],
+                "max_param_difference": float((result.params - eager.params).abs().max()),
+            }
+        )
+        print(f"  compile {rows[-1]}", file=sys.stderr)
+    return rows
+
+
+def print_compile(rows: list[dict], report: Report) -> None:
+    """The table of part 3."""
+    report.table(
+        "Part 3: torch.compile(LucasKanade.align_levels) against eager, one-level pyramid (homography, L2, tol 0: "
+        "every iteration runs); ms per iteration after the two compiling calls, best of 7",
+        ["features", "first call s", "second call s", "eager ms/it", "compiled ms/it", "compiled/eager", "max |dp|"],
+        [
+            [
+                r["features"],
+                r["first_call_s"],
+                r["second_call_s"],
+                r["eager_ms"],
+                r["compiled_ms"],
+                f"{r['compiled_ms'] / r['eager_ms']:.2f}x",
+                f"{r['max_param_difference']:.1e}",
+            ]
+            for r in rows
+        ],
+    )
+    report.note(
+        "The layer is compiled with its graph breaks (the host checks between iterations); the iteration between them "
+        "compiles whole. Where the second call is slow it compiled again (shapes the first call had taken as "
+        "static).",
+    )
+
+
+# ---------------------------------------------------------------------------------------------------------------------
 # main
 # ---------------------------------------------------------------------------------------------------------------------
 def main(argv: list[str] | None = None) -> int:
@@ -707,7 +793,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--registrator-iterations", type=int, default=100, help="ImageRegistrator iterations/level")
     parser.add_argument("--registrator-identity", action="store_true", help="also run ImageRegistrator from identity")
     parser.add_argument("--iteration-runs", type=int, default=20, help="timed runs of the part-2 iteration")
-    parser.add_argument("--only", choices=("pairs", "iteration"), default=None, help="run one part only")
+    parser.add_argument(
+        "--only", choices=("pairs", "iteration", "compile"), default=None, help="run one part only (compile: part 3)"
+    )
+    parser.add_argument("--compile", action="store_true", help="also run part 3 (torch.compile; minutes)")
     args = parser.parse_args(argv)
 
     if args.device == "cuda" and not torch.cuda.is_available():
@@ -741,6 +830,10 @@ def main(argv: list[str] | None = None) -> int:
         with torch.no_grad():
             output["iteration"] = bench_iteration(args, device)
         print_iteration(output["iteration"], report)
+    if args.only == "compile" or (args.compile and args.only is None):
+        with torch.no_grad():
+            output["compile"] = bench_compile(device)
+        print_compile(output["compile"], report)
     meta["total_seconds"] = time.perf_counter() - started
     meta["load_average_at_end"] = load_average()
     report.line(f"total {meta['total_seconds']:.0f} s; load average at end {meta['load_average_at_end'][0]:.2f}")

@@ -92,7 +92,7 @@ def _reduce_channels(
     squared = vector = None
     for start in range(0, reference.shape[1], block):
         part = slice(start, start + block)
-        residual = sample(reference[:, part], grid, cpu_tiling) - template[:, part]
+        residual = sample(reference[:, part], grid, cpu_tiling).sub_(template[:, part])  # in the fresh samples
         squared_part = (residual * residual).sum(1)
         vector_part = (gradient[:, :, part] * residual.unsqueeze(1)).sum(2)
         squared = squared_part if squared is None else squared + squared_part
