@@ -9,8 +9,9 @@ the one of highest *score* ``max(quality, correlation)`` (its gradient correlati
 tracker's quality, and at the search's coarse scale, where a few pixels of parallax are below a pixel) is accepted
 on evidence when
 
-1. it is sound (finite, the finest level ran and did not fail: :attr:`~kornia_lk.mosaic.tracked.Attempts.sound`)
-   and at least ``min_overlap`` (the tracker's ``min_view_overlap``) of the keyframe lies inside the frame;
+1. it is sound (finite, the finest level ran and did not fail: ``Attempts.sound`` of
+   :class:`~kornia_lk.mosaic.tracked.Attempts`) and at least ``min_overlap`` (the tracker's ``min_view_overlap``) of
+   the keyframe lies inside the frame;
 2. its score passes the tracker's own gate ``min_quality``;
 3. the search supports it: LK ended within two grid steps of its start, in the basin that start stands for (or
    another alignment that did so ended within :data:`~kornia_lk.mosaic.recovery.AGREE_PIXELS` of it: several
