@@ -13,12 +13,16 @@ Conventions used throughout kornia-lk:
 
 from __future__ import annotations
 
+from collections.abc import Callable, Hashable
+from typing import TypeVar
+
 import torch
 from torch import Tensor
 
 __all__ = [
     "apply_matrix",
     "corner_error",
+    "device_constant",
     "flat_identity",
     "image_corners",
     "input_from_level",
@@ -28,17 +32,31 @@ __all__ = [
 ]
 
 
-_FLAT_IDENTITIES: dict[tuple[torch.dtype, torch.device], Tensor] = {}
+_CONSTANTS: dict[tuple, object] = {}
+_T = TypeVar("_T")
+
+
+def device_constant(name: Hashable, like: Tensor, make: Callable[..., _T]) -> _T:
+    """The constant ``make(dtype=..., device=...)`` (a tensor, or a tuple of them) in ``like``'s dtype and device,
+    made once per ``name``, dtype and device and shared (never write to it): a hot path uses it instead of building,
+    or copying to the device, the same small tensor per call.
+
+    Example:
+        >>> a = device_constant("eye3", torch.zeros(1), lambda **options: torch.eye(3, **options))
+        >>> a is device_constant("eye3", torch.ones(2), lambda **options: torch.eye(3, **options))
+        True
+    """
+    key = (name, like.dtype, like.device)
+    value = _CONSTANTS.get(key)
+    if value is None:
+        value = _CONSTANTS.setdefault(key, make(dtype=like.dtype, device=like.device))
+    return value
 
 
 def flat_identity(like: Tensor) -> Tensor:
-    """The 3x3 identity as ``(9,)`` values in ``like``'s dtype and device, made once per dtype and device (it is
-    never written to): the warps add parameters to it instead of building an identity per call."""
-    key = (like.dtype, like.device)
-    eye = _FLAT_IDENTITIES.get(key)
-    if eye is None:
-        eye = _FLAT_IDENTITIES.setdefault(key, torch.eye(3, dtype=like.dtype, device=like.device).reshape(9))
-    return eye
+    """The 3x3 identity as ``(9,)`` values in ``like``'s dtype and device (:func:`device_constant`): the warps add
+    parameters to it instead of building an identity per call."""
+    return device_constant("flat identity", like, lambda **options: torch.eye(3, **options).reshape(9))
 
 
 def apply_matrix(matrix: Tensor, points: Tensor, eps: float = 1e-12) -> Tensor:

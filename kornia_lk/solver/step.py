@@ -5,6 +5,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from kornia_lk.geometry import device_constant
 from kornia_lk.warps.base import Warp
 
 __all__ = ["corner_displacement", "damped_step", "level_corners"]
@@ -49,17 +50,10 @@ def damped_step(
     return delta.masked_fill(degenerate[:, None], 0.0), degenerate
 
 
-_IDENTITIES: dict[tuple[int, torch.dtype, torch.device], Tensor] = {}
-
-
 def _identity(like: Tensor) -> Tensor:
-    """The ``(P, P)`` identity of ``(b, P, P)`` matrices ``like``, made once per size, dtype and device (it is never
-    written to)."""
-    key = (like.shape[-1], like.dtype, like.device)
-    eye = _IDENTITIES.get(key)
-    if eye is None:
-        eye = _IDENTITIES.setdefault(key, torch.eye(key[0], dtype=key[1], device=key[2]))
-    return eye
+    """The ``(P, P)`` identity of ``(b, P, P)`` matrices ``like`` (:func:`~kornia_lk.geometry.device_constant`)."""
+    size = like.shape[-1]
+    return device_constant(("identity", size), like, lambda **options: torch.eye(size, **options))
 
 
 def level_corners(like: Tensor) -> Tensor:

@@ -11,6 +11,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from kornia_lk.geometry import device_constant
+
 __all__ = ["compose_inverse", "exp_quaternion", "log_quaternion", "rotation_matrix"]
 
 
@@ -76,18 +78,15 @@ _HAT_BASIS = (
 )
 
 
-_CONSTANTS: dict[tuple[torch.dtype, torch.device], tuple[Tensor, Tensor, Tensor]] = {}
-
-
 def _constants(like: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     """The quaternion conjugation signs ``(4,)``, :data:`_HAT_BASIS` ``(3, 9)`` and the identity ``(3, 3)`` in
-    ``like``'s dtype and device, made once per dtype and device (never written to: no copy to the device per call)."""
-    key = (like.dtype, like.device)
-    if key not in _CONSTANTS:
-        options = dict(dtype=like.dtype, device=like.device)
-        signs = torch.tensor([1.0, -1.0, -1.0, -1.0], **options)
-        _CONSTANTS[key] = (signs, torch.tensor(_HAT_BASIS, **options), torch.eye(3, **options))
-    return _CONSTANTS[key]
+    ``like``'s dtype and device (:func:`~kornia_lk.geometry.device_constant`: no copy to the device per call)."""
+    return device_constant("so3 constants", like, _make_constants)
+
+
+def _make_constants(**options) -> tuple[Tensor, Tensor, Tensor]:
+    signs = torch.tensor([1.0, -1.0, -1.0, -1.0], **options)
+    return signs, torch.tensor(_HAT_BASIS, **options), torch.eye(3, **options)
 
 
 def rotation_matrix(w: Tensor) -> Tensor:
