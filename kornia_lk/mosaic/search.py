@@ -53,6 +53,11 @@ CHUNK = 256
 MIN_GRID_POINTS = 5
 
 
+def _mean_focal(K: Tensor) -> float:
+    """The mean of the focal lengths ``(fx + fy) / 2`` of ``(3, 3)`` intrinsics, in pixels."""
+    return float(K[0, 0] + K[1, 1]) / 2.0
+
+
 def search_offsets(
     K: Tensor, size: tuple[int, int], spacing: float, min_overlap: float = 0.3, roll: float = 0.0
 ) -> Tensor:
@@ -209,8 +214,8 @@ class RotationSearch:
             return attempts
         found = align([start.keyframe for start in starts], [start.rotation for start in starts])
         if self.ratio is not None and self.rank == "correlation":
-            self.evidence = self._evidence(keyframes, starts, found)
-            focal = float(keyframes.K[0, 0] + keyframes.K[1, 1]) / 2.0
+            focal = _mean_focal(keyframes.K)
+            self.evidence = self._evidence(keyframes, starts, found, focal)
             assert self._frame_gray is not None
             apart = 2.0 * self.spacing * self._frame_gray[1]
             settings = (self.ratio, self.min_quality, self.min_overlap)
@@ -218,12 +223,14 @@ class RotationSearch:
             found = accept_on_evidence(found, self.verdict)
         return attempts + found
 
-    def _evidence(self, keyframes: KeyframeMap, starts: list[SearchStart], found: Attempts) -> list[SearchEvidence]:
-        """The :class:`~kornia_lk.mosaic.evidence.SearchEvidence` of each of the search's alignments ``found``."""
+    def _evidence(
+        self, keyframes: KeyframeMap, starts: list[SearchStart], found: Attempts, focal: float
+    ) -> list[SearchEvidence]:
+        """The :class:`~kornia_lk.mosaic.evidence.SearchEvidence` of each of the search's alignments ``found``
+        (``focal``: the map's mean focal length, pixels)."""
         assert self._frame_gray is not None and found.overlap is not None and found.sound is not None
         image, stride = self._frame_gray
         warp = Rotation(keyframes.K)
-        focal = float(keyframes.K[0, 0] + keyframes.K[1, 1]) / 2.0
         evidence = []
         for i, start in enumerate(starts):
             end, sound = found.rotations[i], bool(found.sound[i])
@@ -242,7 +249,7 @@ class RotationSearch:
         (kept from one frame to the next)."""
         key = (tuple(K.flatten().tolist()), tuple(size), float(stride), K.device, K.dtype)
         if self._offsets is None or self._offsets[0] != key:
-            focal = float(K[0, 0] + K[1, 1]) / 2.0
+            focal = _mean_focal(K)
             offsets = search_offsets(K, size, self.spacing * stride / focal, self.min_overlap, self.roll)
             self._offsets = (key, offsets)
         return self._offsets[1]
@@ -336,7 +343,7 @@ class RotationSearch:
         if not scores:
             return []
         score, owner, pose = torch.cat(scores), torch.cat(owners), torch.cat(poses)
-        focal = float(keyframes.K[0, 0] + keyframes.K[1, 1]) / 2.0
+        focal = _mean_focal(keyframes.K)
         apart = 2.0 * self.spacing * stride  # input pixels: two grid steps
         chosen: list[SearchStart] = []
         for k in torch.argsort(score, stable=True).tolist():
