@@ -2,8 +2,13 @@
 search off and on) against OpenCV's ``cv2.Stitcher`` on the same frames.
 
 The sets are under ``../shared/data/panoramas`` (the benchmark is skipped, with a message, when that folder is
-absent): ``adobe_lowres`` halfdome (14 frames) and goldengate (6), ``openstitching`` weir_1..3 and the ``vlfeat``
-river and roofs pairs; frames larger than ``--max-size`` are downscaled (antialiased) first, for both methods.
+absent): ``adobe_lowres`` halfdome (14 frames) and goldengate (6), ``openstitching`` weir_1..3, the ``vlfeat``
+river and roofs pairs, and two sets of frames of different sizes, ``openstitching`` budapest1..6 (1142x806,
+1140x808, 1143x806) and exposure_error_1, _2 (a landscape and a portrait photograph, exposed differently); frames
+larger than ``--max-size`` are downscaled (antialiased) first, for both methods, a set of different sizes by one
+factor (``_panorama_sets``). The tracker takes frames of different sizes on one canvas
+(``RotationTracker(..., canvas=canvas_size(...))``, as ``kornia-lk mosaic`` does; the field of view spans the
+canvas' width) and their panoramas are rendered with :func:`~kornia_lk.mosaic.render_frames`.
 
 kornia-lk runs :class:`~kornia_lk.mosaic.RotationTracker` with the defaults of ``kornia-lk mosaic`` (the global
 search on; ``search=False`` gives the tracker as it was before the search); the sets have no calibration, so, as in
@@ -17,18 +22,21 @@ panorama (``Stitcher.component()``; none when ``stitch`` fails), in ``PANORAMA``
 Panoramas of both go to ``--out`` (kornia-lk's of the search-on runs; the weir set carries no licence, so keep them
 out of the repository).
 
-``goldengate`` is held back: the search's defaults were not tuned on it, and it is reported in a table of its own.
+``goldengate`` is held back: the search's defaults were not tuned on it, and it is reported in a table of its own;
+so are ``budapest`` and ``exposure_error``, added after the tracker's settings were fixed.
 
 ``--refinement`` measures instead the joint refinement of the keyframe rotations
 (:func:`~kornia_lk.mosaic.consistency.refine_map`) on each set: ``cv2.Stitcher`` runs first and gives its cameras
 (``Stitcher.cameras()``: rotation and focal length of every frame it kept, after its bundle adjustment); the tracker
-runs once (global search on) at the field of view of OpenCV's median focal length, so that the two sets of rotations
+runs once (global search on) at the field of view of OpenCV's median focal length (across the canvas' width for
+frames of different sizes), so that the two sets of rotations
 are comparable, and its poses before and after the refinement are compared with OpenCV's: the mean and largest
 angle of ``(R_i^T R_j)^T C_i^T C_j`` over every pair of frames both registered (``R`` ours, ``C`` OpenCV's;
 independent of either world frame). Both panoramas go to ``--out`` (``<set>_<pyramid>_tracked.png`` and
 ``_refined.png``).
 
-Run: ``python benchmarks/bench_panoramas.py [--sets halfdome,goldengate,weir,river,roofs] [--pyramids rgb,vgg16]
+Run: ``python benchmarks/bench_panoramas.py [--sets halfdome,goldengate,weir,river,roofs,budapest,exposure_error]
+[--pyramids rgb,vgg16]
 [--fovs 30,40,50,60] [--fov-of F] [--max-size 480] [--no-opencv] [--refinement] [--out out/panoramas] [--threads 1]
 [--markdown F] [--json F]``.
 """
@@ -43,44 +51,22 @@ from typing import Any
 
 import numpy as np
 import torch
-from _common import DATA_ROOT, Report, environment, load_average, shared_data_absent, write_outputs
+from _common import Report, environment, load_average, shared_data_absent, write_outputs
+from _panorama_sets import GROUPS, SETS, frame_canvas, group, load_set, pairwise_degrees, render, set_size, to_bgr
 from torch import Tensor
 from tqdm import tqdm
 
-from kornia_lk.io import load_image, save_image
-from kornia_lk.mosaic import RotationTracker, TrackerConfig, render_panorama
+from kornia_lk.io import save_image
+from kornia_lk.mosaic import RotationTracker, TrackerConfig
 from kornia_lk.mosaic.consistency import refine_map
-from kornia_lk.pyramids import fit_size, resize_images
-
-#: ``name: (folder under panoramas, file pattern)``, in the order of the report.
-SETS = {
-    "halfdome": ("adobe_lowres/halfdome", "halfdome-*.png"),
-    "goldengate": ("adobe_lowres/goldengate", "goldengate-*.png"),
-    "weir": ("openstitching", "weir_*.jpg"),
-    "river": ("vlfeat", "river*.jpg"),
-    "roofs": ("vlfeat", "roofs*.jpg"),
-}
-
-#: The set the search was not tuned on.
-HELD_OUT = "goldengate"
 
 
-def load_set(name: str, max_size: int) -> tuple[list[Path], Tensor]:
-    """The files of a set and its frames ``(N, 3, H, W)`` in ``[0, 1]``, the longer side at most ``max_size``."""
-    folder, pattern = SETS[name]
-    paths = sorted((DATA_ROOT / "panoramas" / folder).glob(pattern))
-    frames = torch.cat([load_image(path) for path in paths])
-    size = fit_size(*frames.shape[-2:], max_size)
-    if size != tuple(frames.shape[-2:]):
-        frames = resize_images(frames, size).clamp(0, 1)
-    return paths, frames
-
-
-def track(frames: Tensor, pyramid: Any, fov: float, search: bool) -> dict[str, Any]:
-    """One run of the tracker over the frames at one field of view."""
-    tracker = RotationTracker(pyramid=pyramid, config=TrackerConfig(fov=fov, search=search))
+def track(frames: list[Tensor], pyramid: Any, fov: float, search: bool) -> dict[str, Any]:
+    """One run of the tracker over the frames at one field of view (across the canvas for different sizes)."""
+    config = TrackerConfig(fov=fov, search=search)
+    tracker = RotationTracker(pyramid=pyramid, config=config, canvas=frame_canvas(frames))
     start = time.perf_counter()
-    results = [tracker.track(frame[None]) for frame in frames]
+    results = [tracker.track(frame) for frame in frames]
     seconds = time.perf_counter() - start
     score = sum(r.quality if i else 1.0 for i, r in enumerate(results) if r.tracked)
     return {"fov": fov, "results": results, "tracker": tracker, "seconds": seconds, "score": score}
@@ -95,7 +81,7 @@ def chosen_fovs(path: Path | None) -> dict[tuple[str, bool], float]:
             (("rgb", False), ("rgb_search", True)) if key in run}  # fmt: skip
 
 
-def run_kornia(frames: Tensor, pyramid: Any, fovs: list[float], search: bool, label: str) -> dict[str, Any]:
+def run_kornia(frames: list[Tensor], pyramid: Any, fovs: list[float], search: bool, label: str) -> dict[str, Any]:
     """Every field of view of ``fovs``; the best-scoring run with its counts."""
     trials = [track(frames, pyramid, fov, search) for fov in tqdm(fovs, desc=label, unit="fov", leave=False)]
     best = max(trials, key=lambda trial: trial["score"])
@@ -114,16 +100,13 @@ def run_kornia(frames: Tensor, pyramid: Any, fovs: list[float], search: bool, la
     }
 
 
-def run_opencv(frames: Tensor, threads: int | None) -> dict[str, Any]:
+def run_opencv(frames: list[Tensor], threads: int | None) -> dict[str, Any]:
     """``cv2.Stitcher`` (``PANORAMA``) on the same frames: status, frames kept, seconds, the panorama (BGR)."""
     import cv2
 
     if threads is not None:
         cv2.setNumThreads(threads)
-    images = [
-        np.ascontiguousarray((frame.permute(1, 2, 0).numpy()[..., ::-1] * 255.0).round().astype(np.uint8))
-        for frame in frames
-    ]
+    images = to_bgr(frames)
     stitcher = cv2.Stitcher.create(cv2.Stitcher_PANORAMA)
     start = time.perf_counter()
     status, panorama = stitcher.stitch(images)
@@ -134,14 +117,11 @@ def run_opencv(frames: Tensor, threads: int | None) -> dict[str, Any]:
     return {"status": names.get(status, str(status)), "registered": registered, "seconds": seconds, "image": panorama}
 
 
-def opencv_cameras(frames: Tensor) -> tuple[dict[int, np.ndarray], float | None]:
+def opencv_cameras(frames: list[Tensor]) -> tuple[dict[int, np.ndarray], float | None]:
     """``cv2.Stitcher``'s rotation of every frame it kept (``{index: (3, 3)}``) and its median focal length."""
     import cv2
 
-    images = [
-        np.ascontiguousarray((frame.permute(1, 2, 0).numpy()[..., ::-1] * 255.0).round().astype(np.uint8))
-        for frame in frames
-    ]
+    images = to_bgr(frames)
     stitcher = cv2.Stitcher.create(cv2.Stitcher_PANORAMA)
     if stitcher.stitch(images)[0] != cv2.Stitcher_OK:
         return {}, None
@@ -151,25 +131,16 @@ def opencv_cameras(frames: Tensor) -> tuple[dict[int, np.ndarray], float | None]
     return rotations, float(np.median([camera.focal for camera in cameras]))
 
 
-def pairwise_degrees(ours: dict[int, np.ndarray], theirs: dict[int, np.ndarray]) -> tuple[float, float]:
-    """Mean and largest angle (degrees) between the relative rotations of every pair of frames in both."""
-    common = sorted(set(ours) & set(theirs))
-    angles = []
-    for a, i in enumerate(common):
-        for j in common[a + 1 :]:
-            error = (ours[i].T @ ours[j]).T @ (theirs[i].T @ theirs[j])
-            angles.append(np.degrees(np.arccos(np.clip((np.trace(error) - 1.0) / 2.0, -1.0, 1.0))))
-    return (float(np.mean(angles)), float(np.max(angles))) if angles else (float("nan"), float("nan"))
-
-
-def run_refinement(name: str, frames: Tensor, pyramid: str, out: Path) -> tuple[list[object], dict[str, Any]]:
-    """The tracker at OpenCV's focal length, before and after the refinement, against OpenCV's cameras."""
+def run_refinement(name: str, frames: list[Tensor], pyramid: str, out: Path) -> tuple[list[object], dict[str, Any]]:
+    """The tracker at OpenCV's focal length (across the canvas for frames of different sizes), before and after the
+    refinement, against OpenCV's cameras."""
     cameras, focal = opencv_cameras(frames)
-    width = frames.shape[-1]
+    canvas = frame_canvas(frames)
+    width = frames[0].shape[-1] if canvas is None else canvas[1]
     fov = float(np.degrees(2.0 * np.arctan(width / 2.0 / focal))) if focal else 40.0
-    tracker = RotationTracker(pyramid=pyramid, config=TrackerConfig(fov=fov))
+    tracker = RotationTracker(pyramid=pyramid, config=TrackerConfig(fov=fov), canvas=canvas)
     start = time.perf_counter()
-    results = [tracker.track(frame[None]) for frame in frames]
+    results = [tracker.track(frame) for frame in frames]
     seconds = time.perf_counter() - start
 
     def poses() -> dict[int, np.ndarray]:
@@ -177,9 +148,8 @@ def run_refinement(name: str, frames: Tensor, pyramid: str, out: Path) -> tuple[
 
     def picture(suffix: str) -> None:
         chosen = [r.index for r in tracker.history if r.tracked]
-        rotations = torch.stack([tracker.history[i].rotation for i in chosen]).to(frames)
-        with torch.no_grad():
-            panorama = render_panorama(frames[chosen], rotations, tracker.K.to(frames))
+        rotations = torch.stack([tracker.history[i].rotation for i in chosen])
+        panorama = render([frames[i] for i in chosen], rotations, tracker.K, canvas)
         save_image(out / f"{name}_{pyramid}_{suffix}.png", panorama.image)
 
     before = pairwise_degrees(poses(), cameras)
@@ -208,14 +178,14 @@ def run_refinement(name: str, frames: Tensor, pyramid: str, out: Path) -> tuple[
     ]
     extra = {"opencv_mean_before": before[0], "opencv_mean_after": after[0], "opencv_max_before": before[1]}
     extra |= {"opencv_max_after": after[1], "seconds": seconds, "refine_seconds": refine_seconds}
+    extra |= {"frames_tracked": sorted(poses()), "opencv_frames": sorted(cameras)}
     return row, {"fov": fov, "registered": registered, "opencv_registered": len(cameras), **record, **extra}
 
 
-def _panorama(run: dict[str, Any], frames: Tensor, path: Path) -> str:
+def _panorama(run: dict[str, Any], frames: list[Tensor], path: Path) -> str:
     chosen = [i for i, r in enumerate(run["results"]) if r.tracked]
-    rotations = torch.stack([run["results"][i].rotation for i in chosen]).to(frames)
-    with torch.no_grad():
-        panorama = render_panorama(frames[chosen], rotations, run["tracker"].K.to(frames))
+    rotations = torch.stack([run["results"][i].rotation for i in chosen])
+    panorama = render([frames[i] for i in chosen], rotations, run["tracker"].K, frame_canvas(frames))
     save_image(path, panorama.image)
     return f"{panorama.size[1]}x{panorama.size[0]}"
 
@@ -270,11 +240,11 @@ def main(argv: list[str] | None = None) -> int:
     report.heading("Panoramas of real photo sets: frames registered and time per frame")
     fovs = f"those RGB chose in {args.fov_of}" if fov_of else str(args.fovs)
     report.line(f"load average at the start: {load_average()[0]:.2f}; fovs tried: {fovs}")
-    rows: dict[bool, list[list[object]]] = {False: [], True: []}
+    rows: dict[str, list[list[object]]] = {key: [] for key in GROUPS}
     output: dict[str, Any] = {"environment": environment(), "fovs": args.fovs, "sets": {}}
     for name in tqdm(args.sets, desc="sets", unit="set"):
         paths, frames = load_set(name, args.max_size)
-        size = f"{frames.shape[-1]}x{frames.shape[-2]}"
+        size = set_size(frames)
         record: dict[str, Any] = {"frames": len(paths), "size": size}
         for pyramid in args.pyramids:
             for search in (False, True):
@@ -288,7 +258,7 @@ def main(argv: list[str] | None = None) -> int:
                 record[key] = {k: v for k, v in run.items() if k not in ("results", "tracker")}
                 record[key]["found"] = [r.found for r in run["results"]]
                 record[key]["quality"] = [r.quality for r in run["results"]]
-                rows[name == HELD_OUT].append(
+                rows[group(name)].append(
                     [
                         name,
                         size,
@@ -311,7 +281,7 @@ def main(argv: list[str] | None = None) -> int:
                 save_image(args.out / f"{name}_opencv.png", image)
                 picture = f"{image.shape[-1]}x{image.shape[-2]}"
             record["opencv"] = {k: v for k, v in cv.items() if k != "image"}
-            rows[name == HELD_OUT].append(
+            rows[group(name)].append(
                 [
                     name,
                     size,
@@ -340,10 +310,9 @@ def main(argv: list[str] | None = None) -> int:
         "all fovs s",
         "panorama",
     ]
-    if rows[False]:
-        report.table("Sets the search was tuned on", headers, rows[False])
-    if rows[True]:
-        report.table(f"Held back: {HELD_OUT}", headers, rows[True])
+    for key, title in GROUPS.items():
+        if rows[key]:
+            report.table(title, headers, rows[key])
     report.line(f"load average at the end: {load_average()[0]:.2f}")
     write_outputs(output, report, args.json, args.markdown)
     return 0

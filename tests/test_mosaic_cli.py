@@ -165,7 +165,6 @@ def bad_inputs(sequence) -> dict:
         (["{frame}", "{folder}/small.png", "--fov", "auto", "--fov-frames", "1"], "--fov-frames"),
         (["{frame}", "{folder}/small.png", "--fov", "auto", "--fov-candidates", "30,200"], "--fov-candidates"),
         (["{frame}", "--fov", "auto"], "two frames"),
-        (["{frame}", "{folder}/small.png", "--fov", "40", "--blend", "multiband"], "--blend"),
         (["{frame}", "--K", "{folder}/K_2x2.txt"], "3x3"),
         (["{frame}", "--K", "{folder}/K_row.txt"], "last row"),
         (["{frame}", "--K", "missing_K.txt"], "--K"),
@@ -237,7 +236,8 @@ def _crop(frame: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
 
 
 def test_frames_of_different_sizes_are_accepted(tmp_path, capsys):
-    """Landscape 128x96 and portrait 96x128 crops of 128x128 frames at 40 degrees: tracked within 0.2 degree."""
+    """Landscape 128x96 and portrait 96x128 crops of 128x128 frames at 40 degrees: tracked within 0.2 degree, and
+    composited with exposure gains (the default) and multi-band blending."""
     source = bundled_image("graf1.jpg")
     K_source = intrinsics_from_fov(100.0, *source.shape[-2:])
     canvas = (128, 128)
@@ -247,9 +247,12 @@ def test_frames_of_different_sizes_are_accepted(tmp_path, capsys):
     sizes = [(128, 128), (96, 128), (128, 96)]
     paths = [_save(tmp_path / f"f{t}.png", _crop(frame, sizes[t % 3])) for t, frame in enumerate(frames)]
     pano, poses = tmp_path / "pano.png", tmp_path / "poses.json"
-    argv = ["mosaic", *paths, "--fov", str(FOV), "--out", str(pano), "--poses", str(poses)]
+    argv = ["mosaic", *paths, "--fov", str(FOV), "--out", str(pano), "--poses", str(poses), "--blend", "multiband"]
     assert main(argv) == 0
     document = json.loads(poses.read_text())
+    assert document["panorama"]["blend"] == "multiband" and document["panorama"]["exposure"] == "gain"
+    assert len(document["panorama"]["gains"]) == len(paths)  # the frames were rendered unchanged: gains near 1
+    assert max(abs(gain - 1.0) for gain in document["panorama"]["gains"]) < 0.05
     assert document["frame_sizes"] == [list(sizes[t % 3]) for t in range(len(paths))]
     assert document["size"] == list(canvas) and document["fov_search"] is None
     assert torch.allclose(torch.tensor(document["K"]).double(), intrinsics_from_fov(FOV, *canvas).double())

@@ -128,6 +128,48 @@ def test_render_frames_matches_one_call_for_one_size_and_blends_mixed(rendered):
     assert float(pano.weight.sum()) < float(one.weight.sum())  # less of the sphere is covered by the crops
 
 
+def test_render_frames_recovers_known_gains_of_mixed_sizes(rendered):
+    """Frames of three sizes, each multiplied by a known exposure factor: the gains fitted over all of them at
+    once undo the factors within 1%, in the order of the frames, and the corrected panorama matches the unexposed
+    one far better than the uncorrected one."""
+    frames, rotations, K = rendered["frames"][:6], rendered["rotations"][:6], rendered["K"]
+    cropped = mixed(frames, [(128, 128), (96, 128), (128, 96)])
+    factors = torch.tensor([1.0, 1.3, 0.8, 1.15, 0.9, 1.2])
+    exposed = [frame * factor for frame, factor in zip(cropped, factors, strict=True)]
+    truth = render_frames(cropped, rotations, K, CANVAS)
+    plain = render_frames(exposed, rotations, K, CANVAS, truth.size, truth.extent)
+    fixed = render_frames(exposed, rotations, K, CANVAS, truth.size, truth.extent, exposure="gain")
+    assert plain.gains is None and fixed.gains.shape == (6, 3)
+    corrected = fixed.gains[:, 0] * factors  # the same for every frame when the factors are undone
+    assert float((corrected / corrected.mean() - 1).abs().max()) < 0.01, corrected
+    covered = truth.weight[0] > 0.05
+    scale = float(corrected.mean())
+    error_fixed = (fixed.image / scale - truth.image)[:, covered].abs().mean()
+    error_plain = (plain.image - truth.image)[:, covered].abs().mean()
+    assert error_fixed < 0.2 * error_plain, (error_fixed, error_plain)
+    # The gains do not depend on how the frames are grouped by size: one size gives what render_panorama gives.
+    one = render_frames(list(frames * factors[:, None, None, None]), rotations, K, CANVAS, exposure="gain")
+    reference = render_panorama(frames * factors[:, None, None, None], rotations, K, exposure="gain")
+    assert torch.allclose(one.gains, reference.gains) and torch.allclose(one.image, reference.image)
+
+
+def test_render_frames_multiband_of_mixed_sizes(rendered):
+    """Multi-band blending of frames of different sizes: the same scene through the same camera, so the blended
+    colours agree with the feathered one-size panorama where both cover; seams from every size group."""
+    frames, rotations, K = rendered["frames"][:6], rendered["rotations"][:6], rendered["K"]
+    cropped = mixed(frames, [(128, 128), (96, 128), (128, 96)])
+    reference = render_panorama(frames, rotations, K)
+    pano = render_frames(cropped, rotations, K, CANVAS, reference.size, reference.extent, blend="multiband")
+    assert pano.blend == "multiband" and pano.image.shape == reference.image.shape
+    covered = (pano.weight[0] > 0.05) & (reference.weight[0] > 0.05)
+    assert float((pano.image - reference.image).abs().amax(0)[covered].median()) < 0.02
+    # Multiband and feathering of the same frames differ little on average (no dark ring at the frames' borders).
+    feather = render_frames(cropped, rotations, K, CANVAS, reference.size, reference.extent)
+    assert float((pano.image - feather.image).abs()[:, covered].mean()) < 0.02
+    with pytest.raises(ValueError, match="blend"):
+        render_frames(cropped, rotations, K, CANVAS, blend="laplacian")
+
+
 @pytest.mark.parametrize("candidates", [(30.0, 40.0, 50.0, 60.0, 70.0, 80.0, 90.0), (35.0, 45.0, 60.0, 75.0)])
 def test_estimate_fov_within_five_degrees(rendered, candidates):
     size = (96, 96)

@@ -309,7 +309,8 @@ def _panorama(
         rotation = torch.stack([r.to(device=device, dtype=images[0].dtype) for r in rotations])
         size = None if args.pano_width is None else _panorama_size(args.pano_width, rotation, K.to(rotation), canvas)
         with torch.no_grad():
-            return render_frames([image.to(device) for image in images], rotation, K.to(rotation), canvas, size)
+            frames, K_frames = [image.to(device) for image in images], K.to(rotation)
+            return render_frames(frames, rotation, K_frames, canvas, size, exposure=args.exposure, blend=args.blend)
     stack = torch.cat([image.to(device) for image in images])
     rotation = torch.stack([r.to(device=device, dtype=stack.dtype) for r in rotations])
     size = None
@@ -340,8 +341,6 @@ def run(args: argparse.Namespace) -> int:
     check_writable(args.poses, "--poses")
     check_device(args.device)
     frames = mosaic_frames(args.frames, args.max_size)
-    if frames.canvas is not None and args.blend != "feather":
-        raise CliError(f"--blend {args.blend}: frames of different sizes are feather-blended (without exposure gains)")
     size_in, size = frames.size_in, frames.size
     estimate = None
     if args.fov == AUTO:

@@ -26,8 +26,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from kornia_lk.mosaic.checks import check_extent, check_intrinsics, check_rotations, check_size
-from kornia_lk.mosaic.compositing import Panorama, render_panorama
+from kornia_lk.mosaic.checks import check_extent, check_image_batch, check_intrinsics, check_rotations, check_size
+from kornia_lk.mosaic.compositing import ImageGroup, Panorama, composite_groups
 from kornia_lk.mosaic.projection import Extent, footprint_extent, panorama_size
 from kornia_lk.pyramids import PyramidLevel
 
@@ -175,12 +175,18 @@ def render_frames(
     *,
     max_size: int = 4096,
     margin: float = math.radians(2.0),
+    exposure: str = "none",
+    per_channel: bool = False,
+    blend: str = "feather",
+    levels: int | None = None,
 ) -> Panorama:
     """:func:`~kornia_lk.mosaic.render_panorama` of frames of different sizes, each in its own pixels.
 
     Frames of one size are projected together with their own intrinsics (:func:`frame_intrinsics`) and feathered
-    from their own edges; the groups are blended into one panorama as one call over all frames would (a weighted
-    mean of the colours, the feathering weights summed).
+    from their own edges, and all frames are composited as one :func:`~kornia_lk.mosaic.render_panorama` call over
+    frames of one size would be (:func:`~kornia_lk.mosaic.compositing.composite_groups`): the exposure gains are
+    fitted over the overlaps of every frame at once, and a multi-band seam goes to the frame of highest feather
+    weight, whatever its size.
 
     Args:
         frames: ``N`` frames ``(1, C, H_i, W_i)`` (or ``(C, H_i, W_i)``), each at most ``canvas``.
@@ -192,17 +198,21 @@ def render_frames(
             ``margin`` (the frames' footprints lie inside them).
         max_size: cap on the longer side when ``size`` is ``None``.
         margin: radians around the footprints when ``extent`` is ``None``.
+        exposure: ``"none"`` or ``"gain"`` (one gain per frame, or per frame and channel with ``per_channel``).
+        per_channel: with ``exposure="gain"``, one gain per frame and colour channel.
+        blend: ``"feather"`` or ``"multiband"``.
+        levels: multiband pyramid levels below the finest (``None``: the default for the panorama's size).
 
     Returns:
-        :class:`~kornia_lk.mosaic.compositing.Panorama`.
+        :class:`~kornia_lk.mosaic.compositing.Panorama`; its ``gains`` ``(N, C)`` in the order of ``frames``.
 
     Example:
         >>> K = torch.tensor([[40.0, 0.0, 23.5], [0.0, 40.0, 23.5], [0.0, 0.0, 1.0]])
         >>> from kornia_lk.mosaic import pan_tilt_rotation
         >>> frames = [torch.rand(1, 3, 48, 32), torch.rand(1, 3, 32, 48)]
-        >>> pano = render_frames(frames, pan_tilt_rotation(torch.tensor([0.0, 0.4])), K, (48, 48))
-        >>> pano.image.shape
-        torch.Size([3, 46, 62])
+        >>> pano = render_frames(frames, pan_tilt_rotation(torch.tensor([0.0, 0.4])), K, (48, 48), exposure="gain")
+        >>> pano.image.shape, pano.gains.shape
+        (torch.Size([3, 46, 62]), torch.Size([2, 3]))
     """
     frames = [frame if frame.ndim == 4 else frame[None] for frame in frames]
     rotations = check_rotations(rotations, "rotations", batch=len(frames))
@@ -210,19 +220,20 @@ def render_frames(
     canvas = check_size(canvas, "canvas")
     extent = footprint_extent(rotations, K.to(rotations), canvas, margin) if extent is None else check_extent(extent)
     size = panorama_size(extent, K, max_size) if size is None else check_size(size)
-    groups: dict[tuple[int, int], list[int]] = {}
+    by_size: dict[tuple[int, int], list[int]] = {}
     for index, frame in enumerate(frames):
-        groups.setdefault((int(frame.shape[-2]), int(frame.shape[-1])), []).append(index)
-    total, weight = None, None
-    for frame_size, indices in groups.items():
-        K_frame = frame_intrinsics(K, region_on_canvas(frame_size, canvas), canvas)
-        stack = torch.cat([frames[i] for i in indices])
-        part = render_panorama(stack, rotations[indices], K_frame.to(stack), size, extent)
-        if len(groups) == 1:
-            return part
-        total = part.image * part.weight if total is None else total + part.image * part.weight
-        weight = part.weight if weight is None else weight + part.weight
-    assert total is not None and weight is not None
-    tiny = torch.finfo(weight.dtype).tiny
-    image = torch.where(weight > tiny, total / weight.clamp_min(tiny), torch.zeros_like(total))
-    return Panorama(image, weight, extent)
+        by_size.setdefault((int(frame.shape[-2]), int(frame.shape[-1])), []).append(index)
+    groups, order = [], []
+    for frame_size, indices in by_size.items():
+        stack = check_image_batch(torch.cat([frames[i] for i in indices]), "frames")
+        K_frame = frame_intrinsics(K, region_on_canvas(frame_size, canvas), canvas).to(stack)
+        groups.append(ImageGroup(stack, rotations[indices].to(stack), K_frame[None]))
+        order += indices
+    panorama = composite_groups(
+        groups, extent, size, exposure=exposure, per_channel=per_channel, blend=blend, levels=levels
+    )
+    if panorama.gains is not None:
+        gains = torch.empty_like(panorama.gains)
+        gains[order] = panorama.gains
+        panorama.gains = gains
+    return panorama

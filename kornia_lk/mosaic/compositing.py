@@ -7,7 +7,9 @@ blends with a Laplacian pyramid instead of feathering (:mod:`kornia_lk.mosaic.bl
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import torch
 from torch import Tensor
@@ -30,7 +32,7 @@ from kornia_lk.mosaic.projection import (
     sample_panorama,
 )
 
-__all__ = ["Panorama", "feather_composite", "feather_weights", "render_panorama"]
+__all__ = ["ImageGroup", "Panorama", "composite_groups", "feather_composite", "feather_weights", "render_panorama"]
 
 #: Values (images x channels x panorama pixels) projected at once by :func:`render_panorama`.
 CHUNK_ELEMENTS = 1 << 25
@@ -111,6 +113,20 @@ def feather_composite(values: Tensor, weights: Tensor) -> Tensor:
     """
     _check_composite(values, weights)
     return _normalise(*_accumulate(values, weights))
+
+
+class ImageGroup(NamedTuple):
+    """Images of one size for :func:`composite_groups`.
+
+    Attributes:
+        images: ``(n, C, H, W)``.
+        rotations: ``(n, 3, 3)`` world-from-camera rotations.
+        K: ``(1, 3, 3)`` or ``(n, 3, 3)`` intrinsics in pixels of ``images``.
+    """
+
+    images: Tensor
+    rotations: Tensor
+    K: Tensor
 
 
 @dataclass
@@ -201,46 +217,100 @@ def render_panorama(
         >>> pano.image.shape, pano.weight.shape
         (torch.Size([3, 46, 62]), torch.Size([1, 46, 62]))
     """
-    if exposure not in EXPOSURE_MODES:
-        raise ValueError(f"exposure must be one of {EXPOSURE_MODES}, got {exposure!r}")
-    if blend not in BLEND_MODES:
-        raise ValueError(f"blend must be one of {BLEND_MODES}, got {blend!r}")
     images = check_image_batch(images, "images")
-    count, channels, height, width = images.shape
+    count, _, height, width = images.shape
     rotations = check_rotations(rotations, "rotations", batch=count)
     K = check_intrinsics(K, batch=count)
     extent = footprint_extent(rotations, K, (height, width), margin) if extent is None else check_extent(extent)
     size = panorama_size(extent, K, max_size) if size is None else check_size(size)
+    group = ImageGroup(images, rotations, K)
+    return composite_groups(
+        [group], extent, size, exposure=exposure, per_channel=per_channel, blend=blend, levels=levels
+    )
+
+
+def composite_groups(
+    groups: Sequence[ImageGroup],
+    extent: Extent,
+    size: tuple[int, int],
+    *,
+    exposure: str = "none",
+    per_channel: bool = False,
+    blend: str = "feather",
+    levels: int | None = None,
+) -> Panorama:
+    """The compositing stage of :func:`render_panorama` over groups of images, each group of one size: the gains
+    are fitted over every image of every group at once, the feather weights of an image are its own size's, and
+    multi-band seams go to the image of highest feather weight among all groups.
+
+    Args:
+        groups: checked :class:`ImageGroup` s (:func:`render_panorama`'s boundary checks are not repeated here).
+        extent: ``(lon_min, lon_max, lat_min, lat_max)`` radians.
+        size: ``(Hp, Wp)``.
+        exposure: ``"none"`` or ``"gain"``, as :func:`render_panorama`'s.
+        per_channel: with ``exposure="gain"``, one gain per image and colour channel.
+        blend: ``"feather"`` or ``"multiband"``, as :func:`render_panorama`'s.
+        levels: multiband pyramid levels below the finest (``None``: the default for the panorama's size).
+
+    Returns:
+        :class:`Panorama`; its ``gains`` ``(N, C)`` in the order of the groups' images, one group after the other.
+
+    Example:
+        >>> from kornia_lk.mosaic import pan_tilt_rotation
+        >>> K = torch.tensor([[40.0, 0.0, 23.5], [0.0, 40.0, 23.5], [0.0, 0.0, 1.0]])
+        >>> K_wide = torch.tensor([[40.0, 0.0, 23.5], [0.0, 40.0, 15.5], [0.0, 0.0, 1.0]])  # a 32x48 frame
+        >>> groups = [ImageGroup(torch.rand(1, 3, 48, 48), pan_tilt_rotation(torch.tensor([0.0])), K[None]),
+        ...           ImageGroup(torch.rand(1, 3, 32, 48), pan_tilt_rotation(torch.tensor([0.4])), K_wide[None])]
+        >>> pano = composite_groups(groups, (-0.7, 1.1, -0.65, 0.65), (46, 62), exposure="gain", blend="multiband")
+        >>> pano.image.shape, pano.gains.shape
+        (torch.Size([3, 46, 62]), torch.Size([2, 3]))
+    """
+    if exposure not in EXPOSURE_MODES:
+        raise ValueError(f"exposure must be one of {EXPOSURE_MODES}, got {exposure!r}")
+    if blend not in BLEND_MODES:
+        raise ValueError(f"blend must be one of {BLEND_MODES}, got {blend!r}")
+    like = groups[0].images
+    channels = like.shape[1]
     gains = None
     if exposure == "gain":
-        gains = estimate_gains(images, rotations, K, extent, size, per_channel=per_channel)
-        images = images * gains[:, :, None, None]
-    rays = equirectangular_rays(extent, size, device=images.device, dtype=images.dtype)
-    feather = feather_weights(height, width, device=images.device, dtype=images.dtype)
+        gains = estimate_gains(
+            [g.images for g in groups], [g.rotations for g in groups], [g.K for g in groups], extent, size,
+            per_channel=per_channel,
+        )  # fmt: skip
+        start, scaled = 0, []
+        for g in groups:
+            part = gains[start : start + g.images.shape[0]]
+            scaled.append(ImageGroup(g.images * part[:, :, None, None], g.rotations, g.K))
+            start += g.images.shape[0]
+        groups = scaled
+    rays = equirectangular_rays(extent, size, device=like.device, dtype=like.dtype)
     chunk = max(1, CHUNK_ELEMENTS // ((channels + 1) * size[0] * size[1]))
-    total = images.new_zeros(channels, *size)
-    weight = images.new_zeros(1, *size)
-    strongest = images.new_zeros(1, *size)
+    total = like.new_zeros(channels, *size)
+    weight = like.new_zeros(1, *size)
+    strongest = like.new_zeros(1, *size)
 
-    def project(part: slice) -> tuple[Tensor, Tensor, Tensor]:
-        block = images[part]
+    def project(g: ImageGroup, part: slice) -> tuple[Tensor, Tensor, Tensor]:
+        block = g.images[part]
+        feather = feather_weights(*block.shape[-2:], device=block.device, dtype=block.dtype)
         stacked = torch.cat([block, feather.expand(block.shape[0], -1, -1, -1)], dim=1)
-        k_part = K if K.shape[0] == 1 else K[part]
-        values, valid = project_to_panorama(stacked, rotations[part], k_part, rays)
+        k_part = g.K if g.K.shape[0] == 1 else g.K[part]
+        values, valid = project_to_panorama(stacked, g.rotations[part], k_part, rays)
         return values[:, :channels], values[:, channels:] * valid.to(values.dtype), valid
 
-    for start in range(0, count, chunk):
-        values, weights, _ = project(slice(start, start + chunk))
-        part_total, part_weight = _accumulate(values, weights)
-        total, weight = total + part_total, weight + part_weight
-        strongest = torch.maximum(strongest, torch.nan_to_num(weights, nan=0.0).amax(0))
+    for g in groups:
+        for start in range(0, g.images.shape[0], chunk):
+            values, weights, _ = project(g, slice(start, start + chunk))
+            part_total, part_weight = _accumulate(values, weights)
+            total, weight = total + part_total, weight + part_weight
+            strongest = torch.maximum(strongest, torch.nan_to_num(weights, nan=0.0).amax(0))
     if blend == "feather":
         return Panorama(_normalise(total, weight), weight, extent, gains, blend)
-    accumulator = MultibandAccumulator(channels, size, levels, images.device, images.dtype)
-    for index in range(count):
-        values, weights, valid = project(slice(index, index + 1))
-        seam = ((weights >= strongest) & (weights > 0)).to(values.dtype)
-        accumulator.add(values, seam, valid)
+    accumulator = MultibandAccumulator(channels, size, levels, like.device, like.dtype)
+    for g in groups:
+        for index in range(g.images.shape[0]):
+            values, weights, valid = project(g, slice(index, index + 1))
+            seam = ((weights >= strongest) & (weights > 0)).to(values.dtype)
+            accumulator.add(values, seam, valid)
     image, _ = accumulator.result()
     image = torch.where(weight > 0, image, torch.zeros_like(image))
     return Panorama(image, weight, extent, gains, blend)

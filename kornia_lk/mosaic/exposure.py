@@ -12,6 +12,7 @@ common scale the first term leaves free). The minimum solves one ``N x N`` linea
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import torch
 from torch import Tensor
@@ -138,9 +139,9 @@ def _describe(value: object) -> str:
 
 
 def estimate_gains(
-    images: Tensor,
-    rotations: Tensor,
-    K: Tensor,
+    images: Tensor | Sequence[Tensor],
+    rotations: Tensor | Sequence[Tensor],
+    K: Tensor | Sequence[Tensor],
     extent: Extent,
     size: tuple[int, int],
     *,
@@ -151,19 +152,21 @@ def estimate_gains(
 ) -> Tensor:
     """Exposure gains of images on a panorama from their overlaps (:func:`overlap_statistics`, :func:`solve_gains`).
 
-    The overlaps are measured on a coarser copy of the canvas, at most ``max_pixels`` pixels (same extent).
+    The overlaps are measured on a coarser copy of the canvas, at most ``max_pixels`` pixels (same extent). Images
+    of different sizes come as groups of one size each: ``images``, ``rotations`` and ``K`` are then sequences of
+    the groups' tensors, and the gains of all groups are fitted together.
 
     Args:
-        images: ``(N, C, H, W)`` images.
-        rotations: ``(N, 3, 3)`` world-from-camera rotations.
-        K: ``(3, 3)`` or ``(N, 3, 3)`` intrinsics.
+        images: ``(N, C, H, W)`` images, or a sequence of groups ``(n_g, C, H_g, W_g)``.
+        rotations: ``(N, 3, 3)`` world-from-camera rotations, or a sequence ``(n_g, 3, 3)``, one per group.
+        K: ``(3, 3)`` or ``(N, 3, 3)`` intrinsics, or a sequence of ``(3, 3)`` or ``(n_g, 3, 3)``, one per group.
         extent: the panorama's ``(lon_min, lon_max, lat_min, lat_max)``.
         size: the panorama's ``(Hp, Wp)``.
         per_channel: one gain per image and channel instead of one per image (from the channels' mean).
         max_pixels: pixels of the canvas the overlaps are measured on.
 
     Returns:
-        ``(N, C)`` gains (the same across channels unless ``per_channel``).
+        ``(N, C)`` gains (the same across channels unless ``per_channel``), the groups' images one after the other.
 
     Example:
         >>> from kornia_lk.mosaic import pan_tilt_rotation
@@ -175,23 +178,37 @@ def estimate_gains(
     """
     if isinstance(max_pixels, bool) or not isinstance(max_pixels, int) or max_pixels < 1:
         raise ValueError(f"max_pixels must be a positive int, got {max_pixels!r}")
-    images = check_image_batch(images, "images")
-    count, channels = images.shape[:2]
-    rotations = check_rotations(rotations, "rotations", batch=count)
-    K = check_intrinsics(K, batch=count)
+    grouped = not isinstance(images, Tensor)
+    groups = list(zip(images, rotations, K, strict=True)) if grouped else [(images, rotations, K)]
+    if not groups:
+        raise ValueError("images must hold at least one group")
+    checked = []
+    for index, (group, group_rotations, group_K) in enumerate(groups):
+        name = f"images[{index}]" if grouped else "images"
+        group = check_image_batch(group, name)
+        group_rotations = check_rotations(group_rotations, name.replace("images", "rotations"), batch=group.shape[0])
+        checked.append((group, group_rotations, check_intrinsics(group_K, batch=group.shape[0])))
+    channels = checked[0][0].shape[1]
+    if any(group.shape[1] != channels for group, _, _ in checked):
+        found = [group.shape[1] for group, _, _ in checked]
+        raise ValueError(f"images: every group must have {channels} channels, got {found}")
     extent = check_extent(extent)
     height, width = check_size(size)
     scale = min(1.0, math.sqrt(max_pixels / (height * width)))
     coarse = (max(1, int(height * scale)), max(1, int(width * scale)))
-    rays = equirectangular_rays(extent, coarse, device=images.device, dtype=images.dtype)
+    like = checked[0][0]
+    rays = equirectangular_rays(extent, coarse, device=like.device, dtype=like.dtype)
     chunk = max(1, (1 << 25) // (channels * coarse[0] * coarse[1]))
     values, valid = [], []
-    for start in range(0, count, chunk):
-        part = slice(start, start + chunk)
-        v, m = project_to_panorama(images[part], rotations[part], K if K.shape[0] == 1 else K[part], rays)
-        values.append(v.flatten(2))
-        valid.append(m.flatten(2))
+    for group, group_rotations, group_K in checked:
+        for start in range(0, group.shape[0], chunk):
+            part = slice(start, start + chunk)
+            k_part = group_K if group_K.shape[0] == 1 else group_K[part]
+            v, m = project_to_panorama(group[part], group_rotations[part], k_part, rays)
+            values.append(v.flatten(2))
+            valid.append(m.flatten(2))
     values, valid = torch.cat(values), torch.cat(valid)
+    count = values.shape[0]
     if not per_channel:
         values = values.mean(1, keepdim=True)
     counts, means = overlap_statistics(values, valid)
