@@ -12,15 +12,18 @@ so that every frame keeps the same focal length in pixels (each side rounded to 
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
 from _common import DATA_ROOT
 from torch import Tensor
 
-from kornia_lk.io import load_image
+from kornia_lk.io import load_image, save_image
 from kornia_lk.mosaic import Panorama, canvas_size, render_frames, render_panorama
+from kornia_lk.mosaic.checks import Extent
 from kornia_lk.pyramids import fit_size, resize_images
 from kornia_lk.sizes import scaled_size
 
@@ -34,6 +37,7 @@ __all__ = [
     "load_set",
     "pairwise_degrees",
     "render",
+    "seam_figures",
     "set_size",
     "to_bgr",
 ]
@@ -106,14 +110,54 @@ def to_bgr(frames: list[Tensor]) -> list[np.ndarray]:
     ]
 
 
-def render(frames: list[Tensor], rotations: Tensor, K: Tensor, canvas: tuple[int, int] | None) -> Panorama:
+def render(
+    frames: list[Tensor],
+    rotations: Tensor,
+    K: Tensor,
+    canvas: tuple[int, int] | None,
+    size: tuple[int, int] | None = None,
+    extent: Extent | None = None,
+    **options: Any,
+) -> Panorama:
     """The panorama of ``frames`` (one list entry per frame) at ``rotations`` ``(N, 3, 3)``: ``render_panorama`` for
-    frames of one size (``canvas`` ``None``), :func:`~kornia_lk.mosaic.render_frames` on ``canvas`` otherwise."""
+    frames of one size (``canvas`` ``None``), :func:`~kornia_lk.mosaic.render_frames` on ``canvas`` otherwise;
+    ``options`` are their ``exposure``, ``blend`` and so on."""
     rotations = rotations.to(frames[0])
     with torch.no_grad():
         if canvas is None:
-            return render_panorama(torch.cat(frames), rotations, K.to(frames[0]))
-        return render_frames(frames, rotations, K.to(frames[0]), canvas)
+            return render_panorama(torch.cat(frames), rotations, K.to(frames[0]), size, extent, **options)
+        return render_frames(frames, rotations, K.to(frames[0]), canvas, size, extent, **options)
+
+
+def seam_figures(
+    frames: list[Tensor], rotations: Tensor, K: Tensor, canvas: tuple[int, int] | None, out: Path, stem: str
+) -> dict[str, Any]:
+    """Exposure gains and overlaps of tracked ``frames`` (``--seams``): the gains, and for every pair of frames
+    overlapping by at least 100 panorama pixels the mean absolute difference of the two (channels averaged) over
+    that overlap without and with the gains. Writes ``<stem>_gain_multiband.png`` and, per pair of consecutive
+    frames, ``<stem>_overlay_<i>_<j>.png`` (the first frame red, the second cyan, over their overlap only)."""
+    base = render(frames, rotations, K, canvas)
+    start = time.perf_counter()
+    blended = render(frames, rotations, K, canvas, base.size, base.extent, exposure="gain", blend="multiband")
+    seconds = time.perf_counter() - start
+    save_image(out / f"{stem}_gain_multiband.png", blended.image)
+    assert blended.gains is not None
+    gains = blended.gains[:, 0]
+    alone = [render([f], rotations[k : k + 1], K, canvas, base.size, base.extent) for k, f in enumerate(frames)]
+    pairs = []
+    for a, first in enumerate(alone):
+        for b in range(a + 1, len(alone)):
+            both = (first.weight[0] > 0) & (alone[b].weight[0] > 0)
+            if int(both.sum()) < 100:
+                continue
+            one, two = first.image.mean(0), alone[b].image.mean(0)
+            plain = float((one - two)[both].abs().mean())
+            fixed = float((one * gains[a] - two * gains[b])[both].abs().mean())
+            pairs.append({"pair": [a, b], "pixels": int(both.sum()), "none": plain, "gain": fixed})
+            if b == a + 1:
+                overlay = torch.stack([one, two, two]) * both
+                save_image(out / f"{stem}_overlay_{a}_{b}.png", overlay.clamp(0, 1))
+    return {"gains": gains.tolist(), "pairs": pairs, "gain_multiband_seconds": seconds}
 
 
 def pairwise_degrees(ours: dict[int, np.ndarray], theirs: dict[int, np.ndarray]) -> tuple[float, float]:

@@ -22,6 +22,12 @@ panorama (``Stitcher.component()``; none when ``stitch`` fails), in ``PANORAMA``
 Panoramas of both go to ``--out`` (kornia-lk's of the search-on runs; the weir set carries no licence, so keep them
 out of the repository).
 
+``--seams`` also fits exposure gains to each search-on panorama (:func:`~kornia_lk.mosaic.render_frames` or
+``render_panorama`` with ``exposure="gain"``), writes it with gains and multi-band blending
+(``<set>_<pyramid>_gain_multiband.png``) and a red/cyan overlay of each pair of consecutive tracked frames over their
+overlap (``_overlay_<i>_<j>.png``), and reports each overlapping pair's mean absolute difference without and with the
+gains.
+
 ``goldengate`` is held back: the search's defaults were not tuned on it, and it is reported in a table of its own;
 so are ``budapest`` and ``exposure_error``, added after the tracker's settings were fixed.
 
@@ -37,7 +43,8 @@ independent of either world frame). Both panoramas go to ``--out`` (``<set>_<pyr
 
 Run: ``python benchmarks/bench_panoramas.py [--sets halfdome,goldengate,weir,river,roofs,budapest,exposure_error]
 [--pyramids rgb,vgg16]
-[--fovs 30,40,50,60] [--fov-of F] [--max-size 480] [--no-opencv] [--refinement] [--out out/panoramas] [--threads 1]
+[--fovs 30,40,50,60] [--fov-of F] [--max-size 480] [--no-opencv] [--seams] [--refinement] [--out out/panoramas]
+[--threads 1]
 [--markdown F] [--json F]``.
 """
 
@@ -52,7 +59,18 @@ from typing import Any
 import numpy as np
 import torch
 from _common import Report, environment, load_average, shared_data_absent, write_outputs
-from _panorama_sets import GROUPS, SETS, frame_canvas, group, load_set, pairwise_degrees, render, set_size, to_bgr
+from _panorama_sets import (
+    GROUPS,
+    SETS,
+    frame_canvas,
+    group,
+    load_set,
+    pairwise_degrees,
+    render,
+    seam_figures,
+    set_size,
+    to_bgr,
+)
 from torch import Tensor
 from tqdm import tqdm
 
@@ -182,12 +200,28 @@ def run_refinement(name: str, frames: list[Tensor], pyramid: str, out: Path) -> 
     return row, {"fov": fov, "registered": registered, "opencv_registered": len(cameras), **record, **extra}
 
 
-def _panorama(run: dict[str, Any], frames: list[Tensor], path: Path) -> str:
+def _panorama(run: dict[str, Any], frames: list[Tensor], out: Path, stem: str, seams: bool) -> str:
+    """Write the run's panorama (``--seams``: also its gains and overlaps, into ``run["seams"]``); its ``WxH``."""
     chosen = [i for i, r in enumerate(run["results"]) if r.tracked]
     rotations = torch.stack([run["results"][i].rotation for i in chosen])
-    panorama = render([frames[i] for i in chosen], rotations, run["tracker"].K, frame_canvas(frames))
-    save_image(path, panorama.image)
+    tracked, K, canvas = [frames[i] for i in chosen], run["tracker"].K, frame_canvas(frames)
+    panorama = render(tracked, rotations, K, canvas)
+    save_image(out / f"{stem}.png", panorama.image)
+    if seams:
+        run["seams"] = seam_figures(tracked, rotations, K, canvas, out, stem)
+        for pair in run["seams"]["pairs"]:
+            pair["pair"] = [chosen[k] for k in pair["pair"]]
     return f"{panorama.size[1]}x{panorama.size[0]}"
+
+
+def _seam_lines(name: str, key: str, seams: dict[str, Any]) -> list[str]:
+    gains = ", ".join(f"{gain:.3f}" for gain in seams["gains"])
+    pairs = "; ".join(
+        f"{a}-{b} ({pair['pixels']} px): {pair['none']:.3f} -> {pair['gain']:.3f}"
+        for pair in seams["pairs"]
+        for a, b in [pair["pair"]]
+    )
+    return [f"{name} {key}: gains {gains}; overlap |difference| without -> with gains: {pairs or 'no overlap'}"]
 
 
 def _names(text: str, allowed: tuple[str, ...]) -> list[str]:
@@ -223,6 +257,12 @@ def main(argv: list[str] | None = None) -> int:
         action="store_true",
         help="measure the joint refinement of the keyframe rotations against cv2.Stitcher's cameras instead",
     )
+    parser.add_argument(
+        "--seams",
+        action="store_true",
+        help="also fit exposure gains to each search-on panorama, write it with gains and multi-band blending and "
+        "report each pair of frames' overlap difference without and with the gains",
+    )
     parser.add_argument("--out", type=Path, default=Path("out/panoramas"), help="panoramas (default: out/panoramas)")
     parser.add_argument("--threads", type=int, default=None, help="torch and OpenCV threads (default: theirs)")
     parser.add_argument("--json", type=Path, default=None, help="write every measured number to this JSON file")
@@ -241,6 +281,7 @@ def main(argv: list[str] | None = None) -> int:
     fovs = f"those RGB chose in {args.fov_of}" if fov_of else str(args.fovs)
     report.line(f"load average at the start: {load_average()[0]:.2f}; fovs tried: {fovs}")
     rows: dict[str, list[list[object]]] = {key: [] for key in GROUPS}
+    seam_notes: list[str] = []
     output: dict[str, Any] = {"environment": environment(), "fovs": args.fovs, "sets": {}}
     for name in tqdm(args.sets, desc="sets", unit="set"):
         paths, frames = load_set(name, args.max_size)
@@ -253,7 +294,9 @@ def main(argv: list[str] | None = None) -> int:
                 run = run_kornia(frames, pyramid, fovs, search, label)
                 picture = ""
                 if search:
-                    picture = _panorama(run, frames, args.out / f"{name}_{pyramid}.png")
+                    picture = _panorama(run, frames, args.out, f"{name}_{pyramid}", args.seams)
+                    if args.seams:
+                        seam_notes += _seam_lines(name, pyramid, run["seams"])
                 key = f"{pyramid}_search" if search else pyramid
                 record[key] = {k: v for k, v in run.items() if k not in ("results", "tracker")}
                 record[key]["found"] = [r.found for r in run["results"]]
@@ -313,6 +356,9 @@ def main(argv: list[str] | None = None) -> int:
     for key, title in GROUPS.items():
         if rows[key]:
             report.table(title, headers, rows[key])
+    if seam_notes:
+        report.line("Exposure gains of the search-on panoramas and the frames' overlaps (--seams):")
+        report.note(*seam_notes)
     report.line(f"load average at the end: {load_average()[0]:.2f}")
     write_outputs(output, report, args.json, args.markdown)
     return 0
