@@ -16,6 +16,7 @@ if TYPE_CHECKING:
     from kornia_lk.warps import Warp
 
 __all__ = [
+    "all_finite",
     "channel_subsets",
     "check_count",
     "check_images",
@@ -165,6 +166,17 @@ def check_images(
         raise ValueError(f"{name} must have {expected} channels, got shape {tuple(images.shape)}")
 
 
+def all_finite(values: Tensor) -> bool:
+    """Whether every entry of ``values`` is finite: one reduction (the sum of values with a NaN or an infinity is
+    not finite), and an elementwise test only where that sum is not finite (a NaN, or finite values that overflow).
+
+    Example:
+        >>> all_finite(torch.ones(3)), all_finite(torch.tensor([1.0, float("nan")]))
+        (True, False)
+    """
+    return bool(torch.isfinite(values.sum())) or bool(torch.isfinite(values).all())
+
+
 def check_pair(template: Tensor, reference: Tensor) -> None:
     """Boundary check of an image pair: both pass :func:`check_images` and :func:`check_unit_range`, with the same
     channels (their sizes may differ), and a template batch of 1 or that of the reference."""
@@ -233,9 +245,11 @@ def check_mask(mask: object, size: tuple[int, int] | None, batch: int, like: Ten
 
 def check_unit_range(images: Tensor, name: str) -> None:
     """Finite values of float images lie in ``[0, 1]`` (a small tolerance); errors name ``name``."""
-    finite = torch.isfinite(images)
-    low = torch.where(finite, images, torch.ones_like(images)).amin()
-    high = torch.where(finite, images, torch.zeros_like(images)).amax()
+    low, high = torch.aminmax(images)  # one pass; a NaN or an infinity makes it inconclusive
+    if not (bool(low >= -1e-3) and bool(high <= 1.0 + 1e-3)):
+        finite = torch.isfinite(images)
+        low = torch.where(finite, images, torch.ones_like(images)).amin()
+        high = torch.where(finite, images, torch.zeros_like(images)).amax()
     if low < -1e-3 or high > 1.0 + 1e-3:
         raise ValueError(
             f"{name} values must lie in [0, 1] (float images), got range [{float(low):.3g}, {float(high):.3g}]"

@@ -18,9 +18,10 @@ import dataclasses
 from collections.abc import Callable
 
 import torch
-from kornia.geometry.transform import warp_perspective
+import torch.nn.functional as F
 from torch import Tensor
 
+from kornia_lk.checks import all_finite
 from kornia_lk.pyramids.base import PyramidLevel
 from kornia_lk.result import AlignmentResult
 from kornia_lk.warps import Translation, Warp
@@ -59,12 +60,29 @@ def resample_reference(reference: Tensor, matrix: Tensor, size: tuple[int, int])
     """
     batch = matrix.shape[0]
     source = reference.expand(batch, -1, -1, -1) if reference.shape[0] == 1 else reference
-    inverse = torch.linalg.inv(matrix.to(source.dtype))  # warp_perspective samples dst(x) = src(M^-1 x)
-    finite = torch.isfinite(source).all(dim=1, keepdim=True)
-    filled = torch.where(finite, source, torch.zeros_like(source))
-    values = warp_perspective(filled, inverse, size, align_corners=True, padding_mode="border")
-    support = warp_perspective(finite.to(source.dtype), inverse, size, align_corners=True)
-    return values, support > 1.0 - 1e-4  # every bilinear neighbour inside the image and finite
+    height, width = size
+    rows, cols = source.shape[-2:]
+    like = dict(device=source.device, dtype=source.dtype)
+    ys, xs = torch.meshgrid(torch.arange(height, **like), torch.arange(width, **like), indexing="ij")
+    points = torch.stack([xs.reshape(-1), ys.reshape(-1), torch.ones(height * width, **like)])  # (3, N)
+    mapped = matrix.to(source.dtype) @ points  # (B, 3, N): template pixels -> reference pixels
+    w = mapped[:, 2]
+    ahead = w > 1e-12
+    x, y = mapped[:, 0] / torch.where(ahead, w, 1.0), mapped[:, 1] / torch.where(ahead, w, 1.0)
+    # Every bilinear neighbour lies inside the image, up to a rounding of the map (1e-4 pixels).
+    inside = ahead & (x > -1e-4) & (x < cols - 1 + 1e-4) & (y > -1e-4) & (y < rows - 1 + 1e-4)
+    grid = torch.stack([x * (2.0 / max(cols - 1, 1)) - 1.0, y * (2.0 / max(rows - 1, 1)) - 1.0], dim=-1)
+    grid = torch.nan_to_num_(grid, nan=0.0, posinf=2.0, neginf=-2.0).view(batch, height, width, 2)
+    complete = all_finite(reference)
+    if not complete:  # the validity is sampled with the values: a pixel next to a NaN is not seen
+        finite = torch.isfinite(source).all(dim=1, keepdim=True)
+        source = torch.cat([torch.where(finite, source, torch.zeros_like(source)), finite.to(source.dtype)], dim=1)
+    values = F.grid_sample(source, grid, mode="bilinear", padding_mode="border", align_corners=True)
+    valid = inside.view(batch, 1, height, width)
+    if not complete:
+        values, support = values[:, :-1], values[:, -1:]
+        valid = valid & (support > 1.0 - 1e-4)
+    return values, valid
 
 
 def mask_levels(levels: list[PyramidLevel], valid: Tensor) -> list[PyramidLevel]:

@@ -20,12 +20,13 @@ import dataclasses
 import torch
 import torch.nn.functional as F
 from kornia.color import rgb_to_grayscale
-from kornia.filters import spatial_gradient
 from torch import Tensor
 
+from kornia_lk.checks import all_finite
 from kornia_lk.pyramids.base import PyramidLevel
 from kornia_lk.pyramids.resize import fit_size, resize_geometry, resize_images
 from kornia_lk.result import AlignmentResult
+from kornia_lk.solver.gradients import image_gradient
 
 __all__ = [
     "GOOD_QUALITY",
@@ -55,8 +56,9 @@ def warped_gradient_ncc(
     gradients.
 
     The reference level is sampled (bilinearly) at the template level's pixels mapped by ``matrix``; both are
-    differentiated (normalised Sobel), and over the template pixels whose 3x3 neighbourhood lands inside the
-    reference (between its outermost pixel centres) every gradient channel of both is made zero-mean; the score is
+    differentiated (normalised Sobel, :func:`~kornia_lk.solver.gradients.image_gradient`), and over the template
+    pixels whose 3x3 neighbourhood lands inside the reference (between its outermost pixel centres) every gradient
+    channel of both is made zero-mean; the score is
     ``sum a b / sqrt(sum a^2 sum b^2)`` over pixels, channels and the two directions. It ignores a bias per image
     and channel, and a gain common to the channels (an exposure change). Unlike a correlation of the features
     themselves it falls quickly with misregistration, so a warp that converged a few pixels off scores low too
@@ -107,12 +109,12 @@ def warped_gradient_ncc(
     finite = torch.isfinite(sampled).all(1) & torch.isfinite(tpl).all(1)  # (B, h, w)
     valid = (inside.view(batch, 1, h, w) & finite[:, None]).to(ref.dtype)
     # Erode by the 3x3 gradient support where samples are missing (the template border is replicated for both).
-    valid = -F.max_pool2d(-valid, 3, stride=1, padding=1)
+    valid = _eroded(valid)
     if mask is not None:
         weights = _check_mask(mask, batch, (h, w)).to(valid)
         valid = valid * weights
-    a = spatial_gradient(torch.nan_to_num(tpl)).flatten(1, 2).expand(batch, -1, -1, -1).flatten(2)  # (B, 2C, N)
-    b = spatial_gradient(torch.nan_to_num(sampled)).flatten(1, 2).flatten(2)
+    a = image_gradient(torch.nan_to_num(tpl)).flatten(1, 2).expand(batch, -1, -1, -1).flatten(2)  # (B, 2C, N)
+    b = image_gradient(torch.nan_to_num(sampled)).flatten(1, 2).flatten(2)
     mask_flat = valid.flatten(2)  # (B, 1, N)
     count = mask_flat.sum(-1, keepdim=True).clamp_min(1.0)
     a = (a - (a * mask_flat).sum(-1, keepdim=True) / count) * mask_flat
@@ -129,6 +131,14 @@ def warped_gradient_ncc(
     denominator = (energy_a * energy_b).sqrt().clamp_min(torch.finfo(ref.dtype).tiny)
     scores = torch.where(flat | (used < min_valid), torch.zeros_like(numerator), numerator / denominator)
     return scores.to(matrix.dtype), used.to(matrix.dtype)
+
+
+def _eroded(valid: Tensor) -> Tensor:
+    """The minimum of ``(B, 1, h, w)`` weights over each pixel's 3x3 neighbourhood inside the image (a 3x3
+    erosion), by shifted slices."""
+    padded = F.pad(valid, (1, 1, 1, 1), value=1.0)
+    rows = torch.minimum(torch.minimum(padded[..., :-2], padded[..., 1:-1]), padded[..., 2:])
+    return torch.minimum(torch.minimum(rows[..., :-2, :], rows[..., 1:-1, :]), rows[..., 2:, :])
 
 
 def _check_mask(mask: Tensor, batch: int, size: tuple[int, int]) -> Tensor:
@@ -174,11 +184,11 @@ def quality_level(images: Tensor, max_size: int | None = QUALITY_MAX_SIZE) -> Py
         raise ValueError(f"images must be a floating-point (B, C, H, W) tensor, got {shape}")
     size_in = (int(images.shape[-2]), int(images.shape[-1]))
     size = fit_size(*size_in, max_size)
-    finite = torch.isfinite(images).all(1, keepdim=True)
-    complete = bool(finite.all())
+    complete = all_finite(images)
+    finite = None if complete else torch.isfinite(images).all(1, keepdim=True)
     gray = _gray(images if complete else torch.where(finite, images, torch.zeros_like(images)))
     gray = resize_images(gray, size)
-    if not complete:
+    if finite is not None:
         support = resize_images(finite.to(gray.dtype), size)
         gray = torch.where(support > 1.0 - 1e-4, gray, torch.full_like(gray, float("nan")))
     return PyramidLevel(gray, *resize_geometry(size_in, size), name="quality")

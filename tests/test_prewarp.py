@@ -119,3 +119,21 @@ def test_vgg16_zoom_out_and_rotation_needs_the_pre_warp() -> None:
     default = kl.align(template, reference, pyramid="vgg16", init=init)
     assert corner_error(without.matrix, truth, height, width).item() > 5.0
     assert corner_error(default.matrix, truth, height, width).item() < 0.5
+
+
+def test_resample_reference_matches_kornia_warp_perspective() -> None:
+    """The values equal kornia's ``warp_perspective`` (border padding) of the inverse matrix, and a pixel is valid
+    exactly where kornia's zero-padded resampling of ones keeps its full weight."""
+    from kornia.geometry.transform import warp_perspective
+
+    from kornia_lk.pyramids import resize_images
+
+    reference = resize_images(bundled_image("graf1.jpg"), (60, 80)).double()
+    matrix = torch.tensor([[[0.95, 0.04, 6.0], [-0.03, 1.05, -4.0], [2e-4, -1e-4, 1.0]]], dtype=torch.float64)
+    image, valid = resample_reference(reference, matrix, (50, 70))
+    inverse = torch.linalg.inv(matrix)
+    expected = warp_perspective(reference, inverse, (50, 70), align_corners=True, padding_mode="border")
+    support = warp_perspective(torch.ones_like(reference[:, :1]), inverse, (50, 70), align_corners=True)
+    torch.testing.assert_close(image, expected, rtol=0, atol=1e-9)
+    assert torch.equal(valid, support > 1.0 - 1e-4)
+    assert 0 < int(valid.sum()) < valid.numel()

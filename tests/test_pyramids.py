@@ -341,3 +341,38 @@ def test_dtype_and_device_follow_the_input(name: str, dtype: torch.dtype, device
         )
         matrix = level.input_from_level()
         assert matrix.dtype == dtype and matrix.device.type == device
+
+
+# -- the pyramid's step down by slices ------------------------------------------------------------------------------
+class TestPyramidDown:
+    @pytest.mark.parametrize("shape", [(1, 1, 224, 224), (2, 3, 57, 64), (1, 2, 3, 9), (1, 1, 17, 4), (1, 3, 2, 8)])
+    @pytest.mark.parametrize("dtype", DTYPES, ids=["float32", "float64"])
+    def test_equals_kornia_pyrdown(self, shape: tuple[int, ...], dtype: torch.dtype) -> None:
+        from kornia.geometry.transform import pyrdown
+
+        from kornia_lk.pyramids.binomial import pyramid_down
+
+        images = _images(*shape, dtype=dtype)
+        tolerance = {torch.float32: 1e-6, torch.float64: 1e-14}[dtype]
+        torch.testing.assert_close(pyramid_down(images), pyrdown(images), rtol=0, atol=tolerance)
+
+    def test_blur_is_the_binomial_convolution_and_differentiable(self) -> None:
+        from kornia_lk.pyramids.binomial import binomial_blur
+
+        images = _images(1, 2, 7, 9, dtype=torch.float64)
+        taps = torch.tensor([1.0, 4.0, 6.0, 4.0, 1.0], dtype=torch.float64)
+        kernel = (taps[:, None] * taps[None, :] / 256.0).expand(2, 1, 5, 5)
+        expected = F.conv2d(F.pad(images, (2, 2, 2, 2), mode="reflect"), kernel, groups=2)
+        torch.testing.assert_close(binomial_blur(images), expected, rtol=0, atol=1e-14)
+        assert torch.autograd.gradcheck(binomial_blur, (images.clone().requires_grad_(),))
+
+    def test_all_finite(self) -> None:
+        from kornia_lk.checks import all_finite
+
+        values = torch.rand(3, 4)
+        assert all_finite(values)
+        for bad in (float("nan"), float("inf"), -float("inf")):
+            spoiled = values.clone()
+            spoiled[1, 2] = bad
+            assert not all_finite(spoiled)
+        assert all_finite(torch.full((4,), 3e38))  # a sum that overflows: every entry is still finite

@@ -9,7 +9,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from kornia_lk.checks import check_count
+from kornia_lk.checks import all_finite, check_count
 from kornia_lk.geometry import input_from_level
 
 __all__ = ["PyramidLevel", "as_levels", "compose_geometry", "level_label", "level_names", "pyramid_levels"]
@@ -151,9 +151,9 @@ def pyramid_levels(pyramid: Callable[[Tensor], Sequence[Tensor | PyramidLevel]],
         ([[0, 0]], (1, 3, 4, 4))
     """
     height, width = images.shape[-2:]
-    finite = torch.isfinite(images)
-    if bool(finite.all()):
+    if all_finite(images):
         return as_levels(pyramid(images), height, width)
+    finite = torch.isfinite(images)
     with torch.no_grad():
         probe = as_levels(pyramid(images), height, width)
     levels = as_levels(pyramid(torch.where(finite, images, torch.zeros_like(images))), height, width)

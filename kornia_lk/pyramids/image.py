@@ -1,13 +1,13 @@
-"""Gaussian image pyramid (gray or RGB) on kornia's ``pyrdown``."""
+"""Gaussian image pyramid (gray or RGB): kornia's ``pyrdown`` step, by slices (:mod:`~kornia_lk.pyramids.binomial`)."""
 
 from __future__ import annotations
 
 from kornia.color import rgb_to_grayscale
-from kornia.geometry.transform import pyrdown
 from torch import Tensor, nn
 
 from kornia_lk.checks import check_count, check_images
 from kornia_lk.pyramids.base import PyramidLevel, compose_geometry
+from kornia_lk.pyramids.binomial import pyramid_down
 
 __all__ = ["ImagePyramid"]
 
@@ -72,7 +72,7 @@ class ImagePyramid(nn.Module):
             height, width = x.shape[-2:]
             if min(height // 2, width // 2) < self.min_size:
                 break
-            x = pyrdown(x)
+            x = pyramid_down(x)
             sx, sy = width / x.shape[-1], height / x.shape[-2]
             geometry = compose_geometry(geometry, ((sx, sy), ((sx - 1) / 2, (sy - 1) / 2)))
             levels.append(PyramidLevel(x, *geometry, name=f"level{index}"))
