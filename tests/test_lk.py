@@ -6,6 +6,7 @@ import math
 
 import pytest
 import torch
+import torch.nn.functional as F
 from helpers import bundled_image, perturbed_corners, render
 from torch import nn
 
@@ -603,22 +604,33 @@ class TestDtypeDevice:
         whole = kl.align(small.to(dtype), render(small, truth).to(dtype), warp="homography")
         assert whole.converged.all() and corner_error(whole.matrix, truth, height, width).item() < 0.2
 
-    def test_generic_path_equals_cpu_path(self, image, monkeypatch):
-        """With the CPU tiling switched off (the code an accelerator runs), alignments equal the CPU path's."""
+    @pytest.mark.parametrize("channels", [3, 40])
+    def test_generic_path_equals_cpu_path(self, image, monkeypatch, channels):
+        """With the CPU tiling switched off (the code an accelerator runs), alignments equal the CPU path's: with
+        few channels (sampled planes) and with many (gathered channels-last rows, from ``GATHER_MIN_CHANNELS``)."""
         import kornia_lk.solver.cost as cost_module
 
         height, width = image.shape[-2:]
         truth = perturbed_corners(torch.eye(3)[None].expand(3, 3, 3), height, width, pixels=6.0, seed=14).double()
         template, references = image.double(), render(image.double(), truth)
-        cpu = kl.align(template, references, warp="homography", pyramid="rgb")
+        mixing = torch.randn(channels, 3, 1, 1, generator=torch.Generator().manual_seed(3), dtype=torch.float64)
+        rgb = ImagePyramid(mode="rgb")
+
+        def pyramid(images):
+            return [level.with_features(F.conv2d(level.features, mixing)) for level in rgb(images)]
+
+        cpu = kl.align(template, references, warp="homography", pyramid=pyramid)
         original = cost_module.LevelCost.__init__
+        made = []
 
         def generic(self, *args, **kwargs):
             original(self, *args, **kwargs)
-            self.cpu_tiling = False
+            made.append(self.gathered is not None)
+            self.cpu_tiling, self.gathered = False, None
 
         monkeypatch.setattr(cost_module.LevelCost, "__init__", generic)
-        accelerator = kl.align(template, references, warp="homography", pyramid="rgb")
+        accelerator = kl.align(template, references, warp="homography", pyramid=pyramid)
+        assert made and all(made) == (channels >= 32)
         torch.testing.assert_close(accelerator.params, cpu.params, rtol=1e-9, atol=1e-9)
         assert torch.equal(accelerator.iterations, cpu.iterations)
 

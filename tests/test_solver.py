@@ -8,6 +8,7 @@ import kornia
 import pytest
 import torch
 
+import kornia_lk.solver.gathered as gathered_module
 import kornia_lk.solver.sampling as sampling_module
 from kornia_lk.geometry import pixel_from_normalized
 from kornia_lk.solver import SolverOptions, Status
@@ -210,6 +211,31 @@ def test_generic_and_cpu_tiled_residual_passes_agree(samples, reference_batch, m
     )
     torch.testing.assert_close(generic[0], (residual**2).sum(1).flatten(1))
     torch.testing.assert_close(generic[1], (gradient * residual[:, None]).sum(2).flatten(2))
+
+
+@pytest.mark.parametrize("samples,reference_batch,rows", [(1, 1, None), (4, 1, None), (3, 3, None), (2, 5, [4, 1])])
+@pytest.mark.parametrize("block", [1 << 17, 300])
+def test_gathered_rows_equal_sampled_planes(samples, reference_batch, rows, block, monkeypatch):
+    """The CPU's gathered pass (channels-last rows, two pair gathers per point) gives the reductions of
+    ``grid_sample``'s planes, for points inside, on the outermost pixel centres and outside, for one shared
+    reference or one per sample (``rows``: the samples left after a compaction), in blocks of samples or points."""
+    monkeypatch.setattr(gathered_module, "GATHER_BLOCK_ELEMENTS", block)
+    generator = torch.Generator().manual_seed(8)
+    channels = 36
+    reference = torch.rand(reference_batch, channels, 15, 17, generator=generator, dtype=torch.float64)
+    template = torch.rand(samples, channels, 12, 14, generator=generator, dtype=torch.float64)
+    gradient = torch.randn(samples, 2, channels, 12, 14, generator=generator, dtype=torch.float64)
+    grid = torch.rand(samples, 12, 14, 2, generator=generator, dtype=torch.float64) * 2.4 - 1.2
+    grid[:, 0, :4] = torch.tensor([[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]], dtype=torch.float64)
+    index = None if rows is None else torch.tensor(rows)
+    sampled = reference if index is None else reference[index]
+    expected = residual_reductions(sampled, template, gradient, grid, cpu_tiling=False)
+    gathered = gathered_module.GatheredReference(reference)
+    template_rows = gathered_module.channels_last_rows(template)
+    gradient_rows = gradient.flatten(3).transpose(2, 3).contiguous()
+    found = gathered.reductions(grid, index, template_rows, gradient_rows)
+    for a, b in zip(expected, found, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
 
 
 def test_a_tracked_pass_samples_whole_volumes_with_the_same_gradients(monkeypatch):

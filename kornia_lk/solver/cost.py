@@ -19,11 +19,13 @@ and so the inverse-compositional Hessian, does not depend on it.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import torch
 from torch import Tensor
 
 from kornia_lk.robust import L2
+from kornia_lk.solver.gathered import GATHER_MIN_CHANNELS, GatheredReference, channels_last_rows
 from kornia_lk.solver.gradients import image_gradient
 from kornia_lk.solver.normal_equations import make_assembler, select_samples
 from kornia_lk.solver.options import SolverOptions
@@ -79,6 +81,12 @@ class TemplateState:
             [(g[:, 0] * g[:, 0]).sum(1), (g[:, 0] * g[:, 1]).sum(1), (g[:, 1] * g[:, 1]).sum(1)], dim=1
         )
         return cls(template, valid, gradient, structure, options.gradient, mask_area)
+
+    @cached_property
+    def channel_rows(self) -> tuple[Tensor, Tensor]:
+        """The template ``(B, N, C)`` and its gradient ``(B, 2, N, C)`` channels last, for the CPU's gathered pass
+        (:mod:`~kornia_lk.solver.gathered`), made once per state."""
+        return channels_last_rows(self.template), channels_last_rows(self.gradient)
 
     @classmethod
     def cat(cls, states: list[TemplateState]) -> TemplateState:
@@ -176,6 +184,8 @@ class LevelCost:
         # (a slice's backward), so a pass that builds a graph samples the whole volume at once.
         tracked = torch.is_grad_enabled() and (reference.requires_grad or state.template.requires_grad)
         self.cpu_tiling = reference.device.type == "cpu" and not tracked
+        many = reference.shape[1] >= GATHER_MIN_CHANNELS
+        self.gathered = GatheredReference(reference) if self.cpu_tiling and many else None
         height, width = state.template.shape[-2:]
         self.height, self.width = height, width
         xs, ys = normalized_grid(height, width, state.template)
@@ -208,13 +218,22 @@ class LevelCost:
         grid = points.view(b, self.height, self.width, 2)
 
         state = self.state
-        squared, vector_px = residual_reductions(
-            select_samples(self.reference, index),
-            select_samples(state.template, index),
-            select_samples(state.gradient, index),
-            grid,
-            self.cpu_tiling,
-        )  # (b, N), (b, 2, N)
+        if self.gathered is not None:
+            template_rows, gradient_rows = state.channel_rows
+            squared, vector_px = self.gathered.reductions(
+                grid,
+                index if self.reference.shape[0] > 1 else None,
+                select_samples(template_rows, index),
+                select_samples(gradient_rows, index),
+            )
+        else:
+            squared, vector_px = residual_reductions(
+                select_samples(self.reference, index),
+                select_samples(state.template, index),
+                select_samples(state.gradient, index),
+                grid,
+                self.cpu_tiling,
+            )  # (b, N), (b, 2, N)
 
         mask = self._border_weight(points)
         if state.valid is not None:

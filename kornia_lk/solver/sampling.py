@@ -8,7 +8,9 @@ one device-dependent choice of the solver, made by one switch (``cpu_tiling``):
 - CPU tiling: chunks of samples, or channel blocks of one sample, so that every temporary holds about
   :data:`CPU_BLOCK_ELEMENTS` values and stays in cache (whole volumes would allocate and page-fault tens of
   megabytes per iteration); a single sample's channels are sampled as a batch of planes, which keeps the CPU
-  sampler in cache (2-3x faster for many channels).
+  sampler in cache (2-3x faster for many channels). From
+  :data:`~kornia_lk.solver.gathered.GATHER_MIN_CHANNELS` channels the level's cost gathers channels-last rows
+  instead (:mod:`~kornia_lk.solver.gathered`, another 2-4x).
 
 Both give the same values up to float rounding.
 """
