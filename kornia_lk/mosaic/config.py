@@ -82,7 +82,9 @@ class TrackerConfig:
             ``>= 0``; ``None``: :data:`~kornia_lk.mosaic.CNN_BORDER_CROP` for the convolutional backbones, else 0.
         cache_templates: keep each keyframe's prepared template
             (:meth:`~kornia_lk.lk.LucasKanade.prepare`: gradients and their products, about twice the memory of its
-            levels) so that alignments to it do not recompute them.
+            levels; on the CPU, levels of 32 channels or more also keep a channels-last copy of the template and its
+            gradients for the gathered residual pass, about four times) so that alignments to it do not recompute
+            them.
         lk_options: further :class:`~kornia_lk.LucasKanade` arguments (``robust``, ``damping``, ``border``,
             ``min_overlap``, ...), checked when the tracker builds its layer.
 
