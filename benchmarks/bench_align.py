@@ -71,6 +71,8 @@ GRAY_LABEL = "kornia_lk gray"
 GRAY_FAST_LABEL = f"kornia_lk gray tuned (tol={FAST_TOL})"
 #: Part 2's target: one 64-channel 224x224 iteration within this many times the copy-bandwidth bound.
 ITERATION_TARGET = 3.0
+#: Iterations timed beyond the first for part 2's steady per-iteration cost.
+STEADY_ITERATIONS = 10
 #: The ranges the LK layer marks for torch.profiler: a level's solver setup (template side included) and iterations.
 PREPARE, ITERATE = "kornia_lk.prepare", "kornia_lk.iterate"
 
@@ -602,6 +604,11 @@ def bench_iteration(args: argparse.Namespace, device: torch.device) -> dict:
     out: dict = {"copy_bandwidth_gbs": bandwidth, "levels": []}
     configs = [(64, 224, 224, True), (3, 480, 640, False)]
     lk = kornia_lk.LucasKanade("homography", pyramid=None, iterations=1, detach=True)
+    # The same level run for up to 1 + STEADY_ITERATIONS iterations (tol 0): the difference to one iteration over
+    # the further iterations run is one iteration's cost without the level's setup.
+    lk_steady = kornia_lk.LucasKanade(
+        "homography", pyramid=None, iterations=1 + STEADY_ITERATIONS, tol=0.0, detach=True
+    )
     for channels, height, width, main in configs:
         template, reference = make_level(channels, height, width, device)
         prepared = lk.prepare([template])
@@ -616,6 +623,11 @@ def bench_iteration(args: argparse.Namespace, device: torch.device) -> dict:
             lambda p=prepared, r=reference, i=identity: lk.cost_at(p, [r], i), runs, device, warmup=2
         )
         iteration_ms, _ = time_call(iteration, runs, device, warmup=2)
+        longer_ms, longer = time_call(
+            lambda p=prepared, r=reference: lk_steady.align_levels(p, [r]), max(3, runs // 2), device, warmup=1
+        )
+        ran = int(longer.iterations.max())  # fewer where the step reaches exactly 0 (converged at tol 0)
+        steady_ms = (longer_ms - iteration_ms) / (ran - 1) if ran > 1 else math.nan
         ranges = [profiled_ranges(iteration, device)[1] for _ in range(max(3, runs // 4))]
         iterate_ms = statistics.median(sum(ms for name, ms in found if name == ITERATE) for found in ranges)
         nbytes = 4 * channels * height * width * 4
@@ -634,9 +646,10 @@ def bench_iteration(args: argparse.Namespace, device: torch.device) -> dict:
             "cost_at_ms": cost_ms,
             "iteration_ms": iteration_ms,
             "iterate_range_ms": iterate_ms,
+            "steady_ms": steady_ms,
             "bytes": nbytes,
             "bound_ms": bound_ms,
-            "ratio": iteration_ms / bound_ms,
+            "ratio": steady_ms / bound_ms,
             "main": main,
             "profile": profile_iteration(iteration, device, max(5, runs // 2)),
         }
@@ -651,6 +664,7 @@ def print_iteration(result: dict, report: Report) -> None:
         [
             lv["features"],
             lv["iteration_ms"],
+            lv["steady_ms"],
             lv["iterate_range_ms"],
             lv["cost_at_ms"],
             lv["prepare_ms"],
@@ -671,6 +685,7 @@ def print_iteration(result: dict, report: Report) -> None:
         [
             "features",
             "iter ms",
+            "steady ms",
             f"{ITERATE} ms",
             "cost_at ms",
             "prepare ms",
@@ -684,16 +699,18 @@ def print_iteration(result: dict, report: Report) -> None:
     )
     report.note(
         *(
-            f"{lv['features']} with torch.set_num_threads({threads}): {ms:.1f} ms per iteration "
+            f"{lv['features']} with torch.set_num_threads({threads}): iter ms {ms:.1f} "
             f"({ms / lv['bound_ms']:.1f}x the bound)"
             for lv in result["levels"]
             for threads, ms in lv["iteration_ms_by_threads"].items()
         ),
+        f"steady ms: one iteration without the level's setup, (t(n) - iter ms) / (n - 1) for a run of n iterations "
+        f"(at most {1 + STEADY_ITERATIONS}, tol 0), the figure the target is read on.",
         f"{ITERATE} ms: the iteration alone (the layer's profiler range, median of profiled calls); cost_at ms: "
         "LucasKanade.cost_at(prepared, [reference], identity), the setup and one evaluation; prepare ms: "
         "LucasKanade.prepare([template]), the template side.",
         "bytes = 4 x C x H x W x 4 (template, sampled reference, 2 gradient channels, float32); bound = bytes / "
-        "copy bandwidth (dst.copy_(src), 256 MB float32, read + write counted); ratio = iter ms / bound.",
+        "copy bandwidth (dst.copy_(src), 256 MB float32, read + write counted); ratio = steady ms / bound.",
     )
     for lv in result["levels"]:
         report.table(
