@@ -149,7 +149,9 @@ class TestCostLandscape:
         chunked = cost_landscape(
             template_levels, reference_levels, Homography(), axes=(2, 5), values=values, chunk_size=1
         )
-        assert torch.equal(whole.costs, chunked.costs) and torch.equal(whole.overlap, chunked.overlap)
+        # Chunks change the batch of the products, and with it their rounding (by a few float32 ulps).
+        torch.testing.assert_close(chunked.costs, whole.costs, rtol=1e-5, atol=1e-7)
+        torch.testing.assert_close(chunked.overlap, whole.overlap, rtol=1e-6, atol=1e-7)
         matrix = torch.eye(3, dtype=torch.float64)
         matrix[0, 2], matrix[1, 2] = 0.5, 3.0
         cost, overlap = l2_cost(template_levels[1], reference_levels[1], matrix)
