@@ -26,17 +26,20 @@ GATHER_BLOCK_ELEMENTS = 1 << 17
 
 
 def channels_last_rows(features: Tensor) -> Tensor:
-    """``(..., C, H, W)`` features as ``(..., H * W, C)`` rows, one per pixel (a copy).
-
-    One two-dimensional ``(C, H W) -> (H W, C)`` transpose per image: the copy's two-dimensional transpose runs
-    about twice as fast as one over the leading dimensions (made once per level and template, not per iteration).
-    """
+    """``(..., C, H, W)`` features as ``(..., H * W, C)`` rows, one per pixel (a copy, :func:`_transpose_into`)."""
     *lead, channels, height, width = features.shape
     planes = features.reshape(-1, channels, height * width)
     rows = features.new_empty(planes.shape[0], height * width, channels)
+    _transpose_into(rows, planes)
+    return rows.view(*lead, height * width, channels)
+
+
+def _transpose_into(rows: Tensor, planes: Tensor) -> None:
+    """Copy ``(M, C, N)`` planes into ``(M, N, C)`` rows, one two-dimensional transpose per image: the copy's
+    two-dimensional transpose runs about twice as fast as one over the leading dimension (this is done once per
+    level and template or reference, not per iteration)."""
     for image in range(planes.shape[0]):
         rows[image].copy_(planes[image].t())
-    return rows.view(*lead, height * width, channels)
 
 
 class GatheredReference:
@@ -61,11 +64,7 @@ class GatheredReference:
         if channels_last.is_contiguous():  # channels-last features: one contiguous copy
             table[:, 1:-1].copy_(channels_last.reshape(batch, height * width, channels))
         else:
-            # A (C, H W) -> (H W, C) transpose per image: the copy's two-dimensional transpose is twice as fast as
-            # one over the batch (once per level and reference, not per iteration).
-            planes = reference.reshape(batch, channels, height * width)
-            for image in range(batch):
-                table[image, 1:-1].copy_(planes[image].t())
+            _transpose_into(table[:, 1:-1], reference.reshape(batch, channels, height * width))
         self.table = table.view(batch * self.stride, channels)
         self.pairs = self.table.as_strided((self.table.shape[0] - 1, 2 * channels), (channels, 1))
 
