@@ -26,7 +26,8 @@ GATHER_BLOCK_ELEMENTS = 1 << 17
 
 
 def channels_last_rows(features: Tensor) -> Tensor:
-    """``(..., C, H, W)`` features as ``(..., H * W, C)`` rows, one per pixel (a copy, :func:`_transpose_into`)."""
+    """``(..., C, H, W)`` features as ``(..., H * W, C)`` rows, one per pixel (a copy: one two-dimensional
+    transpose per image)."""
     *lead, channels, height, width = features.shape
     planes = features.reshape(-1, channels, height * width)
     rows = features.new_empty(planes.shape[0], height * width, channels)
