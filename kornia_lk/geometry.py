@@ -26,6 +26,7 @@ __all__ = [
     "flat_identity",
     "image_corners",
     "input_from_level",
+    "map_pixel_grid",
     "normalized_matrix",
     "pixel_from_normalized",
     "pixel_matrix",
@@ -81,6 +82,35 @@ def apply_matrix(matrix: Tensor, points: Tensor, eps: float = 1e-12) -> Tensor:
     w = mapped[..., 2:]
     w = torch.where(w.abs() < eps, torch.full_like(w, eps) * torch.where(w < 0, -1.0, 1.0), w)
     return mapped[..., :2] / w
+
+
+def map_pixel_grid(matrix: Tensor, height: int, width: int, min_depth: float) -> tuple[Tensor, Tensor, Tensor]:
+    """The pixel centres of a ``height x width`` image mapped by projective matrices, row by row.
+
+    Args:
+        matrix: ``(B, 3, 3)`` pixel matrices; the points are made in its dtype and on its device.
+        height: rows of the image.
+        width: columns of the image.
+        min_depth: a point is *ahead* where its homogeneous coordinate exceeds this.
+
+    Returns:
+        ``x``, ``y`` ``(B, H * W)`` mapped coordinates (divided by the homogeneous coordinate where ahead, by 1
+        elsewhere) and ``ahead`` ``(B, H * W)`` bool.
+
+    Example:
+        >>> shift = torch.tensor([[[1.0, 0.0, 2.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]])
+        >>> x, y, ahead = map_pixel_grid(shift, 1, 2, 1e-12)
+        >>> x.tolist(), y.tolist(), ahead.tolist()
+        ([[2.0, 3.0]], [[0.0, 0.0]], [[True, True]])
+    """
+    like = dict(device=matrix.device, dtype=matrix.dtype)
+    ys, xs = torch.meshgrid(torch.arange(height, **like), torch.arange(width, **like), indexing="ij")
+    points = torch.stack([xs.reshape(-1), ys.reshape(-1), torch.ones(height * width, **like)])  # (3, N)
+    mapped = matrix @ points  # (B, 3, N)
+    depth = mapped[:, 2]
+    ahead = depth > min_depth
+    safe = torch.where(ahead, depth, torch.ones_like(depth))
+    return mapped[:, 0] / safe, mapped[:, 1] / safe, ahead
 
 
 def image_corners(

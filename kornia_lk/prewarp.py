@@ -22,6 +22,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from kornia_lk.checks import all_finite
+from kornia_lk.geometry import map_pixel_grid
 from kornia_lk.pyramids.base import PyramidLevel
 from kornia_lk.result import AlignmentResult
 from kornia_lk.warps import Translation, Warp
@@ -62,13 +63,8 @@ def resample_reference(reference: Tensor, matrix: Tensor, size: tuple[int, int])
     source = reference.expand(batch, -1, -1, -1) if reference.shape[0] == 1 else reference
     height, width = size
     rows, cols = source.shape[-2:]
-    like = dict(device=source.device, dtype=source.dtype)
-    ys, xs = torch.meshgrid(torch.arange(height, **like), torch.arange(width, **like), indexing="ij")
-    points = torch.stack([xs.reshape(-1), ys.reshape(-1), torch.ones(height * width, **like)])  # (3, N)
-    mapped = matrix.to(source.dtype) @ points  # (B, 3, N): template pixels -> reference pixels
-    w = mapped[:, 2]
-    ahead = w > 1e-12
-    x, y = mapped[:, 0] / torch.where(ahead, w, 1.0), mapped[:, 1] / torch.where(ahead, w, 1.0)
+    # Template pixels -> reference pixels.
+    x, y, ahead = map_pixel_grid(matrix.to(device=source.device, dtype=source.dtype), height, width, min_depth=1e-12)
     # Every bilinear neighbour lies inside the image, up to a rounding of the map (1e-4 pixels).
     inside = ahead & (x > -1e-4) & (x < cols - 1 + 1e-4) & (y > -1e-4) & (y < rows - 1 + 1e-4)
     grid = torch.stack([x * (2.0 / max(cols - 1, 1)) - 1.0, y * (2.0 / max(rows - 1, 1)) - 1.0], dim=-1)

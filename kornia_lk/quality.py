@@ -23,10 +23,11 @@ from kornia.color import rgb_to_grayscale
 from torch import Tensor
 
 from kornia_lk.checks import all_finite
+from kornia_lk.geometry import map_pixel_grid
 from kornia_lk.pyramids.base import PyramidLevel
 from kornia_lk.pyramids.resize import fit_size, resize_geometry, resize_images
 from kornia_lk.result import AlignmentResult
-from kornia_lk.solver.gradients import image_gradient
+from kornia_lk.solver.gradients import image_gradient, sobel_support
 
 __all__ = [
     "GOOD_QUALITY",
@@ -90,17 +91,11 @@ def warped_gradient_ncc(
     tpl, ref = template.features, reference.features
     batch = matrix.shape[0]
     h, w = tpl.shape[-2:]
-    like = dict(device=tpl.device, dtype=matrix.dtype)
     level_matrix = (
         torch.linalg.inv(reference.input_from_level().to(matrix)) @ matrix @ template.input_from_level().to(matrix)
     )
-    ys, xs = torch.meshgrid(torch.arange(h, **like), torch.arange(w, **like), indexing="ij")
-    points = torch.stack([xs.reshape(-1), ys.reshape(-1), torch.ones(h * w, **like)])
-    mapped = level_matrix @ points  # (B, 3, N): template level pixels -> reference level pixels
-    z = mapped[:, 2]
-    ahead = z > 1e-9
-    safe = torch.where(ahead, z, torch.ones_like(z))
-    x, y = mapped[:, 0] / safe, mapped[:, 1] / safe
+    # Template level pixels -> reference level pixels.
+    x, y, ahead = map_pixel_grid(level_matrix.to(tpl.device), h, w, min_depth=1e-9)
     rh, rw = ref.shape[-2:]
     inside = ahead & (x >= 0) & (x <= rw - 1) & (y >= 0) & (y <= rh - 1) & torch.isfinite(x + y)
     grid = torch.stack([x * (2.0 / max(rw - 1, 1)) - 1.0, y * (2.0 / max(rh - 1, 1)) - 1.0], dim=-1)
@@ -109,7 +104,7 @@ def warped_gradient_ncc(
     finite = torch.isfinite(sampled).all(1) & torch.isfinite(tpl).all(1)  # (B, h, w)
     valid = (inside.view(batch, 1, h, w) & finite[:, None]).to(ref.dtype)
     # Erode by the 3x3 gradient support where samples are missing (the template border is replicated for both).
-    valid = _eroded(valid)
+    valid = sobel_support(valid)
     if mask is not None:
         weights = _check_mask(mask, batch, (h, w)).to(valid)
         valid = valid * weights
@@ -131,14 +126,6 @@ def warped_gradient_ncc(
     denominator = (energy_a * energy_b).sqrt().clamp_min(torch.finfo(ref.dtype).tiny)
     scores = torch.where(flat | (used < min_valid), torch.zeros_like(numerator), numerator / denominator)
     return scores.to(matrix.dtype), used.to(matrix.dtype)
-
-
-def _eroded(valid: Tensor) -> Tensor:
-    """The minimum of ``(B, 1, h, w)`` weights over each pixel's 3x3 neighbourhood inside the image (a 3x3
-    erosion), by shifted slices."""
-    padded = F.pad(valid, (1, 1, 1, 1), value=1.0)
-    rows = torch.minimum(torch.minimum(padded[..., :-2], padded[..., 1:-1]), padded[..., 2:])
-    return torch.minimum(torch.minimum(rows[..., :-2, :], rows[..., 1:-1, :]), rows[..., 2:, :])
 
 
 def _check_mask(mask: Tensor, batch: int, size: tuple[int, int]) -> Tensor:

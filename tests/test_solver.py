@@ -257,3 +257,17 @@ def test_a_tracked_pass_samples_whole_volumes_with_the_same_gradients(monkeypatc
     torch.testing.assert_close(gradients[0], gradients[1])
     with torch.no_grad():
         assert LevelSolver(Homography(), template, template, SolverOptions()).cost.cpu_tiling
+
+
+def test_sobel_support_is_the_3x3_erosion_inside_the_image():
+    """The gradient's 3x3 support equals max-pooling's erosion (the outside ignored) on random 0/1 and fractional
+    weights, for any leading dimensions."""
+    from kornia_lk.solver.gradients import sobel_support
+
+    generator = torch.Generator().manual_seed(2)
+    for valid in (
+        (torch.rand(2, 3, 7, 9, generator=generator) > 0.3).float(),
+        torch.rand(1, 1, 5, 4, generator=generator),
+    ):
+        expected = -torch.nn.functional.max_pool2d(-valid, 3, stride=1, padding=1)
+        assert torch.equal(sobel_support(valid), expected)

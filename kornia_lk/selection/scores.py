@@ -9,7 +9,7 @@ from kornia.geometry.transform import warp_perspective
 from torch import Tensor
 
 from kornia_lk.pyramids import PyramidLevel, pyramid_levels
-from kornia_lk.solver.gradients import image_gradient
+from kornia_lk.solver.gradients import image_gradient, sobel_support
 
 __all__ = ["channel_energy", "instability", "level_instability", "texturedness"]
 
@@ -58,7 +58,7 @@ def texturedness(levels: Sequence[PyramidLevel] | Sequence[Tensor], gradient: st
         valid = torch.isfinite(features)
         grad = image_gradient(torch.where(valid, features, torch.zeros_like(features)), gradient)
         # A pixel's gradient is valid where it and its 3x3 neighbours are (the Sobel support).
-        around = -torch.nn.functional.max_pool2d(-valid.to(features.dtype), 3, stride=1, padding=1) > 0.5
+        around = sobel_support(valid.to(features.dtype)) > 0.5
         gx, gy = grad[:, 0], grad[:, 1]
         a, b, c = _finite_mean(gx * gx, around), _finite_mean(gx * gy, around), _finite_mean(gy * gy, around)
         half_trace, half_gap = (a + c) / 2, (a - c) / 2

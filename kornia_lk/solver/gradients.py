@@ -6,7 +6,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-__all__ = ["image_gradient"]
+__all__ = ["image_gradient", "sobel_support"]
 
 
 def image_gradient(images: Tensor, mode: str = "sobel", scale: tuple[float, float] = (1.0, 1.0)) -> Tensor:
@@ -42,3 +42,22 @@ def image_gradient(images: Tensor, mode: str = "sobel", scale: tuple[float, floa
         gradient, weight = torch.stack([gx, gy], dim=1), 0.125
     factors = torch.tensor([weight * scale[0], weight * scale[1]], device=images.device, dtype=images.dtype)
     return gradient * factors.view(1, 2, 1, 1, 1)
+
+
+def sobel_support(valid: Tensor) -> Tensor:
+    """Where the 3x3 support of :func:`image_gradient` is valid: the minimum of ``(..., H, W)`` weights over each
+    pixel's 3x3 neighbourhood inside the image (a 3x3 erosion; the border counts as valid, since the gradient
+    replicates it), by shifted slices.
+
+    Example:
+        >>> valid = torch.ones(1, 1, 4, 5)
+        >>> valid[..., 1, 1] = 0.0
+        >>> sobel_support(valid)[0, 0]
+        tensor([[0., 0., 0., 1., 1.],
+                [0., 0., 0., 1., 1.],
+                [0., 0., 0., 1., 1.],
+                [1., 1., 1., 1., 1.]])
+    """
+    padded = F.pad(valid, (1, 1, 1, 1), value=1.0)
+    rows = torch.minimum(torch.minimum(padded[..., :-2], padded[..., 1:-1]), padded[..., 2:])
+    return torch.minimum(torch.minimum(rows[..., :-2, :], rows[..., 1:-1, :]), rows[..., 2:, :])
