@@ -30,6 +30,7 @@ __all__ = [
     "normalized_matrix",
     "pixel_from_normalized",
     "pixel_matrix",
+    "project_grid",
 ]
 
 
@@ -104,13 +105,33 @@ def map_pixel_grid(matrix: Tensor, height: int, width: int, min_depth: float) ->
         ([[2.0, 3.0]], [[0.0, 0.0]], [[True, True]])
     """
     like = dict(device=matrix.device, dtype=matrix.dtype)
-    ys, xs = torch.meshgrid(torch.arange(height, **like), torch.arange(width, **like), indexing="ij")
-    points = torch.stack([xs.reshape(-1), ys.reshape(-1), torch.ones(height * width, **like)])  # (3, N)
-    mapped = matrix @ points  # (B, 3, N)
-    depth = mapped[:, 2]
+    mapped = project_grid(matrix, torch.arange(width, **like), torch.arange(height, **like)).flatten(1, 2)
+    depth = mapped[..., 2]  # (B, N)
     ahead = depth > min_depth
     safe = torch.where(ahead, depth, torch.ones_like(depth))
-    return mapped[:, 0] / safe, mapped[:, 1] / safe, ahead
+    return mapped[..., 0] / safe, mapped[..., 1] / safe, ahead
+
+
+def project_grid(matrix: Tensor, xs: Tensor, ys: Tensor) -> Tensor:
+    """Homogeneous images ``M (x_j, y_i, 1)`` of the points of a grid, ``(B, H, W, 3)``.
+
+    The image of a grid point is a column term plus a row term, ``(M[:, 0] x_j + M[:, 2]) + M[:, 1] y_i``, so the
+    whole grid is one broadcast sum of ``(B, 1, W, 3)`` and ``(B, H, 1, 3)`` (a matrix product with an inner size
+    of 3 is several times slower on the CPU).
+
+    Args:
+        matrix: ``(B, 3, 3)`` projective matrices.
+        xs: ``(W,)`` column coordinates.
+        ys: ``(H,)`` row coordinates.
+
+    Example:
+        >>> shift = torch.tensor([[[1.0, 0.0, 2.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]])
+        >>> project_grid(shift, torch.tensor([0.0, 1.0]), torch.tensor([5.0]))[0].tolist()
+        [[[2.0, 5.0, 1.0], [3.0, 5.0, 1.0]]]
+    """
+    by_term = matrix.transpose(1, 2).unsqueeze(2).unsqueeze(2)  # (B, 3, 1, 1, 3): the x, y and constant terms
+    columns = torch.addcmul(by_term[:, 2], by_term[:, 0], xs.view(1, 1, -1, 1))  # (B, 1, W, 3)
+    return torch.addcmul(columns, by_term[:, 1], ys.view(1, -1, 1, 1))
 
 
 def image_corners(

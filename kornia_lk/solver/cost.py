@@ -24,6 +24,7 @@ from functools import cached_property
 import torch
 from torch import Tensor
 
+from kornia_lk.geometry import project_grid
 from kornia_lk.robust import L2
 from kornia_lk.solver.gathered import GATHER_MIN_CHANNELS, GatheredReference, channels_last_rows
 from kornia_lk.solver.gradients import image_gradient
@@ -188,11 +189,10 @@ class LevelCost:
         self.gathered = GatheredReference(reference) if self.cpu_tiling and many else None
         height, width = state.template.shape[-2:]
         self.height, self.width = height, width
-        xs, ys = normalized_grid(height, width, state.template)
-        grid_y, grid_x = torch.meshgrid(ys, xs, indexing="ij")
+        self.xs, self.ys = normalized_grid(height, width, state.template)
+        grid_y, grid_x = torch.meshgrid(self.ys, self.xs, indexing="ij")
         points = torch.stack([grid_x.reshape(-1), grid_y.reshape(-1)], dim=-1)  # (N, 2)
-        self.homogeneous_rows = torch.cat([points, torch.ones_like(points[:, :1])], dim=1)  # (N, 3)
-        self.assembler = make_assembler(warp, points, xs, ys)
+        self.assembler = make_assembler(warp, points, self.xs, self.ys)
 
     def evaluate(self, warp: Warp, params: Tensor, index: Tensor | None = None) -> Evaluation:
         """Cost and normal equations of the warps ``params`` ``(b, P)`` of the samples ``index``.
@@ -210,12 +210,12 @@ class LevelCost:
         matrix = warp.matrix(params)
         if self.reference_from_template is not None:
             matrix = self.reference_from_template.to(matrix) @ matrix
-        mapped = self.homogeneous_rows @ matrix.transpose(1, 2)  # (b, N, 3)
+        mapped = project_grid(matrix, self.xs, self.ys)  # (b, H, W, 3)
         w = mapped[..., 2:]
         w = torch.where(w.abs() < 1e-12, 1e-12, w)
         # Points that map to no finite place are sent outside the image, where their border weight is 0.
-        points = torch.nan_to_num_(mapped[..., :2] / w, nan=-4.0, posinf=-4.0, neginf=-4.0)  # (b, N, 2)
-        grid = points.view(b, self.height, self.width, 2)
+        grid = torch.nan_to_num_(mapped[..., :2] / w, nan=-4.0, posinf=-4.0, neginf=-4.0)  # (b, H, W, 2)
+        points = grid.view(b, -1, 2)
 
         state = self.state
         if self.gathered is not None:

@@ -74,8 +74,8 @@ class MomentAssembler:
     def __init__(self, coefficients: Tensor, xs: Tensor, ys: Tensor, maps: tuple[Tensor, Tensor] | None = None) -> None:
         self.coefficients = coefficients
         powers = torch.arange(5, device=xs.device, dtype=xs.dtype)
-        self.x_powers = xs[:, None] ** powers  # (W, 5)
-        self.y_powers_t = (ys[:, None] ** powers).T.contiguous()  # (5, H)
+        self.x_powers_t = (xs[:, None] ** powers).T.contiguous()  # (5, W)
+        self.y_powers = ys[:, None] ** powers  # (H, 5)
         self.height, self.width = ys.shape[0], xs.shape[0]
         self.gather_index, self.normal_map = moment_maps(coefficients) if maps is None else maps
         self.num_params = coefficients.shape[-1]
@@ -89,8 +89,11 @@ class MomentAssembler:
         (xx, xy, yy), the right-hand sides (x, y), then ``K`` rows that are only summed (their zeroth moments, from
         the same matrix product)."""
         batch, rows = images.shape[:2]
-        grid = images.reshape(batch, rows, self.height, self.width)
-        moments = (self.y_powers_t @ (grid @ self.x_powers)).flatten(1)  # (b, rows * 25): sum w y^row x^col
+        # Sums over x first, as (5, W) @ (W, b rows H): a product with 5 output columns is several times slower
+        # on the CPU than this one with 5 output rows. Then over y: (5 b rows, H) @ (H, 5).
+        over_x = self.x_powers_t @ images.reshape(batch * rows * self.height, self.width).t()  # (5, b rows H)
+        over_y = over_x.view(-1, self.height) @ self.y_powers  # (5 b rows, 5): [x power, sample-row, y power]
+        moments = over_y.view(5, batch * rows, 5).permute(1, 2, 0).reshape(batch, rows * 25)  # sum w y^i x^j
         gathered = moments.index_select(1, self.gather_index)  # (b, 156)
         normal = (gathered.unsqueeze(1) @ select_samples(self.normal_map, index)).squeeze(1)  # (b, P^2 + P)
         p = self.num_params
