@@ -10,7 +10,7 @@ import torch
 
 import kornia_lk.solver.gathered as gathered_module
 import kornia_lk.solver.sampling as sampling_module
-from kornia_lk.geometry import pixel_from_normalized
+from kornia_lk.geometry import map_pixel_grid, pixel_from_normalized, project_grid
 from kornia_lk.solver import SolverOptions, Status
 from kornia_lk.solver.gradients import image_gradient
 from kornia_lk.solver.loop import LevelSolver
@@ -45,6 +45,26 @@ def _frame_warps():
         "rotation": Rotation(K).in_frame(frame),
         "rotation-batched": Rotation(batched).in_frame(frame),
     }
+
+
+def test_projected_grid_is_the_matrix_times_every_homogeneous_grid_point():
+    """The separable grid projection against the explicit product ``M (x, y, 1)^T`` per point, and the pixel-grid
+    mapping built on it."""
+    generator = torch.Generator().manual_seed(3)
+    matrix = torch.randn(3, 3, 3, generator=generator, dtype=torch.float64)
+    xs = torch.randn(7, generator=generator, dtype=torch.float64)
+    ys = torch.randn(5, generator=generator, dtype=torch.float64)
+    grid_y, grid_x = torch.meshgrid(ys, xs, indexing="ij")
+    points = torch.stack([grid_x, grid_y, torch.ones_like(grid_x)], dim=-1)  # (H, W, 3)
+    expected = torch.einsum("bkj,hwj->bhwk", matrix, points)
+    torch.testing.assert_close(project_grid(matrix, xs, ys), expected, rtol=1e-12, atol=1e-12)
+    x, y, ahead = map_pixel_grid(matrix, 5, 7, 1e-12)
+    pixels = torch.stack(torch.meshgrid(torch.arange(5.0), torch.arange(7.0), indexing="ij")[::-1], -1)
+    mapped = torch.einsum("bkj,nj->bnk", matrix, torch.cat([pixels.reshape(-1, 2), torch.ones(35, 1)], 1).double())
+    torch.testing.assert_close(ahead, mapped[..., 2] > 1e-12)
+    depth = torch.where(ahead, mapped[..., 2], 1.0)
+    torch.testing.assert_close(x, mapped[..., 0] / depth, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(y, mapped[..., 1] / depth, rtol=1e-12, atol=1e-12)
 
 
 @pytest.mark.parametrize("name", sorted(_frame_warps()))
