@@ -8,6 +8,7 @@ import kornia
 import pytest
 import torch
 
+import kornia_lk.solver.cost as cost_module
 import kornia_lk.solver.gathered as gathered_module
 import kornia_lk.solver.sampling as sampling_module
 from kornia_lk.geometry import map_pixel_grid, pixel_from_normalized, project_grid
@@ -185,6 +186,35 @@ def test_one_reference_for_many_starts_equals_expanded_batch(channels, monkeypat
         astuple(copied.evaluate(params[index], index)), astuple(shared.evaluate(params[index], index)), strict=True
     ):
         torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("channels", [2, 40])
+@pytest.mark.parametrize("reference_batch", [1, 5])
+def test_evaluation_in_groups_of_samples_equals_one_pass(channels, reference_batch, monkeypatch):
+    """A batch evaluated a few samples at a time (the CPU's grouping of large levels) gives what one pass over the
+    whole batch gives: for a shared reference and one per sample, all samples or a subset ``index``, with
+    per-sample intrinsics (a rotation with one ``K`` per sample) and with a mask."""
+    generator = torch.Generator().manual_seed(4)
+    template = torch.rand(1, channels, 14, 16, generator=generator, dtype=torch.float64)
+    reference = template.roll(1, dims=-1) + 0.05 * torch.rand(reference_batch, channels, 14, 16, generator=generator)
+    K = intrinsics_from_fov(60.0, 14, 16, dtype=torch.float64)
+    frame = pixel_from_normalized(14, 16, torch.zeros(1, dtype=torch.float64))
+    scales = [torch.tensor([1.0 + 0.1 * i, 1.0 + 0.1 * i, 1.0], dtype=torch.float64)[:, None] for i in range(5)]
+    batched = Rotation(torch.stack([K * scale for scale in scales])).in_frame(frame)
+    weight = torch.rand(1, 1, 14, 16, generator=generator, dtype=torch.float64)
+    cases = [(Homography(), torch.randn(5, 8, generator=generator, dtype=torch.float64) * 1e-2), (batched, None)]
+    for warp, params in cases:
+        params = torch.randn(5, 3, generator=generator, dtype=torch.float64) * 1e-2 if params is None else params
+        solver = LevelSolver(warp, template, reference, SolverOptions(), weight=weight)
+        assert solver.cost.cpu_tiling
+        for rows in (None, torch.tensor([4, 0, 2])):
+            sub = params if rows is None else params[rows]
+            expected = solver.evaluate(sub, rows)
+            monkeypatch.setattr(cost_module, "CPU_EVALUATION_ELEMENTS", 14 * 16 * 2)  # groups of two samples
+            grouped = solver.evaluate(sub, rows)
+            monkeypatch.undo()
+            for a, b in zip(astuple(expected), astuple(grouped), strict=True):
+                torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
 
 
 def test_stall_rule_stops_samples_that_no_longer_move():

@@ -18,7 +18,7 @@ and so the inverse-compositional Hessian, does not depend on it.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from functools import cached_property
 
 import torch
@@ -33,7 +33,11 @@ from kornia_lk.solver.options import SolverOptions
 from kornia_lk.solver.sampling import residual_reductions, sample
 from kornia_lk.warps.base import Warp
 
-__all__ = ["Evaluation", "LevelCost", "TemplateState", "normalized_grid"]
+__all__ = ["CPU_EVALUATION_ELEMENTS", "Evaluation", "LevelCost", "TemplateState", "normalized_grid"]
+
+#: Template pixels per group of samples evaluated together on the CPU (:meth:`LevelCost.evaluate`): a batch of many
+#: starts on a large level is evaluated this many pixels' worth of samples at a time.
+CPU_EVALUATION_ELEMENTS = 1 << 18
 
 
 @dataclass
@@ -200,16 +204,33 @@ class LevelCost:
         One pass maps the template points, one samples the reference and reduces the residual over channels, and
         one matrix product (:meth:`~kornia_lk.solver.normal_equations.MomentAssembler.sums`) gives the normal
         equations, the pixel count and the cost sum together; the pixel weights are a handful of elementwise ops.
+        On the CPU (without a graph) a large batch is evaluated a few samples at a time
+        (:data:`CPU_EVALUATION_ELEMENTS`), so that the per-pixel temporaries stay cache-sized instead of being
+        fresh pages of tens of megabytes per iteration.
 
         Args:
             warp: the model for these samples (``warp.select(index)`` of the level's model).
             params: ``(b, P)`` parameters in the level's normalised frame.
             index: ``(b,)`` rows of the batch these samples are, or ``None`` for all of them in order.
         """
-        b = params.shape[0]
         matrix = warp.matrix(params)
         if self.reference_from_template is not None:
             matrix = self.reference_from_template.to(matrix) @ matrix
+        b = matrix.shape[0]
+        chunk = b if not self.cpu_tiling else max(1, CPU_EVALUATION_ELEMENTS // (self.height * self.width))
+        if chunk >= b:
+            return self._evaluate(matrix, index)
+        parts = []
+        for first in range(0, b, chunk):
+            last = min(first + chunk, b)
+            rows = index[first:last] if index is not None else torch.arange(first, last, device=matrix.device)
+            parts.append(self._evaluate(matrix[first:last], rows))
+        return Evaluation(*(torch.cat([getattr(part, f.name) for part in parts]) for f in fields(Evaluation)))
+
+    def _evaluate(self, matrix: Tensor, index: Tensor | None) -> Evaluation:
+        """:meth:`evaluate` of ``(b, 3, 3)`` normalised matrices (template to reference level) of the samples
+        ``index``, in one pass."""
+        b = matrix.shape[0]
         mapped = project_grid(matrix, self.xs, self.ys)  # (b, H, W, 3)
         w = mapped[..., 2:]
         w = torch.where(w.abs() < 1e-12, 1e-12, w)
