@@ -1,11 +1,12 @@
 """The CPU's residual pass for many channels: bilinear samples gathered as channels-last rows.
 
 ``grid_sample`` on the CPU interpolates one channel plane at a time, so every channel repeats the four scattered
-reads of every point. With the reference stored channels last, a point's two horizontal neighbours are one
-contiguous run of ``2 C`` values: two row gathers per point (the upper and the lower pair) fetch all four
-neighbours of every channel, and the residual and its two channel reductions follow on the same rows while they
-are in cache. From about 32 channels this is 2-4x faster than the planes of :func:`~kornia_lk.solver.sampling.sample`
-(``docs/benchmarks.md``); with fewer, the per-point work of the indices dominates and ``grid_sample`` stays faster.
+reads of every point. With the reference stored channels last, a neighbour of a point is one contiguous row of
+``C`` values, and the bilinear value of every channel is the weighted sum of four rows: one weighted gather
+(``embedding_bag``'s ``"sum"`` mode with per-row weights) forms it in one pass, and the residual and its two
+channel reductions follow on the same rows while they are in cache. From about 32 channels this is several times
+faster than the planes of :func:`~kornia_lk.solver.sampling.sample` (``docs/benchmarks.md``); with fewer, the
+per-point work of the indices dominates and ``grid_sample`` stays faster.
 
 The values are those of ``grid_sample`` (bilinear, ``align_corners=True``, zeros outside) up to float rounding. No
 autograd graph goes through it: the solver uses it only for passes that build none.
@@ -14,6 +15,7 @@ autograd graph goes through it: the solver uses it only for passes that build no
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor
 
 __all__ = ["GATHER_MIN_CHANNELS", "GatheredReference", "channels_last_rows"]
@@ -46,9 +48,8 @@ def _transpose_into(rows: Tensor, planes: Tensor) -> None:
 class GatheredReference:
     """A reference level stored as channels-last rows with a zero row before and after every image.
 
-    Row ``s (H W + 2) + 1 + p`` of ``table`` is pixel ``p = y W + x`` of reference ``s``; ``pairs`` views the table
-    as overlapping rows of ``2 C`` values, a pixel and the next one, so that one gather fetches both horizontal
-    neighbours (the zero rows stand in for the neighbours beyond the first and last pixel).
+    Row ``s (H W + 2) + 1 + p`` of ``table`` is pixel ``p = y W + x`` of reference ``s``; the zero rows stand in
+    for the neighbours beyond the first and last pixel (a neighbour beyond the left or right edge has weight 0).
 
     Args:
         reference: ``(B, C, H', W')`` finite features.
@@ -67,7 +68,6 @@ class GatheredReference:
         else:
             _transpose_into(table[:, 1:-1], reference.reshape(batch, channels, height * width))
         self.table = table.view(batch * self.stride, channels)
-        self.pairs = self.table.as_strided((self.table.shape[0] - 1, 2 * channels), (channels, 1))
 
     def reductions(
         self, grid: Tensor, rows: Tensor | None, template: Tensor, gradient: Tensor
@@ -96,24 +96,25 @@ class GatheredReference:
         for first in range(0, b, per_block):
             samples = slice(first, first + per_block)
             # Indices and weights per block of samples, so that their memory does not grow with the batch.
-            upper, lower, weights = self._neighbours(points_of[samples], None if rows is None else rows[samples])
+            neighbours, weights = self._neighbours(points_of[samples], None if rows is None else rows[samples])
             for start in range(0, n, points):
                 block = slice(start, start + points)
-                top = self.pairs.index_select(0, upper[:, block].reshape(-1))
-                bottom = self.pairs.index_select(0, lower[:, block].reshape(-1))
-                w = weights[:, block].reshape(-1, 4, 1)
-                values = torch.mul(top[:, :channels], w[:, 0])
-                values.addcmul_(top[:, channels:], w[:, 1]).addcmul_(bottom[:, :channels], w[:, 2])
-                values.addcmul_(bottom[:, channels:], w[:, 3])
-                residual = values.view(upper.shape[0], -1, channels).sub_(_rows_of(template, samples, block))
-                squared.append((residual * residual).sum(-1))
+                # The weighted sum of every point's four neighbour rows, in one pass (embedding_bag's "sum" mode).
+                values = F.embedding_bag(
+                    neighbours[:, block].reshape(-1, 4),
+                    self.table,
+                    per_sample_weights=weights[:, block].reshape(-1, 4),
+                    mode="sum",
+                )
+                residual = values.view(neighbours.shape[0], -1, channels).sub_(_rows_of(template, samples, block))
+                squared.append(torch.linalg.vector_norm(residual, dim=-1).square_())
                 vector.append((_rows_of(gradient, samples, block, dim=2) * residual.unsqueeze(1)).sum(-1))
         return _assemble(squared, b, per_block > 1), _assemble(vector, b, per_block > 1)
 
-    def _neighbours(self, points: Tensor, rows: Tensor | None) -> tuple[Tensor, Tensor, Tensor]:
-        """Pair rows above and below every point ``(b, N)`` of ``(b, N, 2)`` normalised ``points`` on the references
-        ``rows`` ``(b,)`` (``None``: reference 0) and its four bilinear weights ``(b, N, 4)`` (upper left, upper
-        right, lower left, lower right), 0 for a neighbour outside the image."""
+    def _neighbours(self, points: Tensor, rows: Tensor | None) -> tuple[Tensor, Tensor]:
+        """The table rows of the four neighbours of every point ``(b, N, 4)`` (upper left, upper right, lower left,
+        lower right) of ``(b, N, 2)`` normalised ``points`` on the references ``rows`` ``(b,)`` (``None``: reference
+        0), and their bilinear weights ``(b, N, 4)``, 0 for a neighbour outside the image."""
         height, width = self.height, self.width
         x = ((points[..., 0] + 1.0) * ((width - 1) / 2.0)).clamp_(-2.0, width + 1.0)
         y = ((points[..., 1] + 1.0) * ((height - 1) / 2.0)).clamp_(-2.0, height + 1.0)
@@ -126,11 +127,11 @@ class GatheredReference:
         bottom = ((yi >= -1) & (yi < height - 1)).to(fy.dtype) * fy
         weights = torch.stack([left * top, right * top, left * bottom, right * bottom], dim=-1)
         base = 0 if rows is None else (rows * self.stride)[:, None]
-        last = self.stride - 2  # the pair of the last pixel and the zero row after it
+        last = self.stride - 2  # the last pixel's row: its right neighbour is the zero row after it
         pixel = yi * width + xi + 1
         upper = pixel.clamp(0, last) + base
         lower = (pixel + width).clamp(0, last) + base
-        return upper, lower, weights
+        return torch.stack([upper, upper + 1, lower, lower + 1], dim=-1), weights
 
 
 def _rows_of(values: Tensor, samples: slice, block: slice, dim: int = 1) -> Tensor:
