@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import copy
 import importlib.util
+import pickle
 import subprocess
 import sys
 import textwrap
@@ -455,6 +457,38 @@ def test_bf16_levels_are_fp32_nchw_and_close(random_pyramid: VGG16Pyramid, norma
         assert not torch.equal(a.features, b.features)  # it did run in bfloat16
         error = float((b.features - a.features).norm() / a.features.norm())
         assert error < 0.03, (b.name, error)
+
+
+@needs_bf16
+def test_bf16_inference_weights_are_cached_and_follow_changes(random_pyramid: VGG16Pyramid) -> None:
+    """Without a graph the bf16 pass uses bfloat16 copies of the weights made once: the same features as autocast
+    casting them per call, remade when the weights change in place, and none in a copy or a pickle."""
+    levels = ["relu1_2", "relu2_2", "relu3_1"]
+    pyramid = VGG16Pyramid(weights=None, levels=levels, precision="bf16").eval()
+    pyramid.load_state_dict(random_pyramid.state_dict(), strict=False)
+    images = torch.nn.functional.interpolate(bundled_image("graf1.jpg"), size=(48, 56), mode="area")
+
+    def per_call_casts(module: VGG16Pyramid) -> list[torch.Tensor]:  # grad mode on: autocast casts every weight
+        with torch.enable_grad():
+            return [level.features.detach() for level in module(images)]
+
+    with torch.no_grad():
+        cached = [level.features for level in pyramid(images)]
+    copies = pyramid._low_weights._copies
+    assert len(copies) == 5  # conv1_1 ... conv3_1
+    for a, b in zip(cached, per_call_casts(pyramid), strict=True):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+    with torch.no_grad():
+        pyramid.convs["conv1_1"].weight.mul_(-1.0)  # in place: the same tensor, a new version
+        changed = [level.features for level in pyramid(images)]
+    for a, b in zip(changed, per_call_casts(pyramid), strict=True):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+    assert not torch.equal(changed[0], cached[0])
+    clone = pickle.loads(pickle.dumps(pyramid))
+    assert clone._low_weights._copies == {} and copy.deepcopy(pyramid)._low_weights._copies == {}
+    with torch.no_grad():
+        for a, b in zip(changed, [level.features for level in clone(images)], strict=True):
+            torch.testing.assert_close(a, b, rtol=0, atol=0)
 
 
 def test_bf16_leaves_float64_in_float64(random_pyramid: VGG16Pyramid) -> None:

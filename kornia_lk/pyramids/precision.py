@@ -26,13 +26,16 @@ from __future__ import annotations
 
 import platform
 import warnings
+import weakref
 
 import torch
-from torch import Tensor
+import torch.nn.functional as F
+from torch import Tensor, nn
 
 __all__ = [
     "DEFAULT_PRECISION",
     "PRECISIONS",
+    "LowPrecisionWeights",
     "bf16_unsupported_reason",
     "check_precision",
     "low_precision",
@@ -138,3 +141,46 @@ def to_contiguous(features: Tensor, dtype: torch.dtype) -> Tensor:
         for top in range(0, height, rows):
             out[b, :, top : top + rows].copy_(features[b, :, top : top + rows])
     return out
+
+
+class LowPrecisionWeights:
+    """bfloat16 copies of convolution weights for passes that build no graph, made once and remade when a weight
+    changes (an optimiser step or ``load_state_dict`` writes it in place, ``.to()`` moves it).
+
+    Under :func:`torch.autocast` every call casts each float32 weight to bfloat16 again (VGG-16's 14.7 million
+    convolution weights: about 3 ms a 224x224 frame on the development CPU); the copies cost half the weights'
+    memory once. Where autocast would record a graph for the weights (grad mode on and a weight that requires
+    grad), the convolution runs as usual, so training is unchanged. Copies and pickles of a module start with no
+    cached weights.
+    """
+
+    def __init__(self) -> None:
+        self._copies: dict[int, tuple] = {}
+
+    def __deepcopy__(self, memo: dict) -> LowPrecisionWeights:
+        return LowPrecisionWeights()
+
+    def __getstate__(self) -> dict:
+        return {}
+
+    def __setstate__(self, state: dict) -> None:
+        self._copies = {}
+
+    def conv2d(self, conv: nn.Conv2d, x: Tensor) -> Tensor:
+        """``conv(x)`` for bfloat16 ``x`` (channels last) under autocast, with the cached bfloat16 weights where no
+        graph is built."""
+        weight, bias = conv.weight, conv.bias
+        if torch.is_grad_enabled() and (weight.requires_grad or (bias is not None and bias.requires_grad)):
+            return conv(x)
+        stamp = _stamp(weight) + (() if bias is None else _stamp(bias))
+        cached = self._copies.get(id(conv))
+        if cached is None or cached[0]() is not conv or cached[1] != stamp:
+            low_weight = weight.detach().to(torch.bfloat16).contiguous(memory_format=torch.channels_last)
+            low_bias = None if bias is None else bias.detach().to(torch.bfloat16)
+            cached = self._copies[id(conv)] = (weakref.ref(conv), stamp, low_weight, low_bias)
+        return F.conv2d(x, cached[2], cached[3], conv.stride, conv.padding, conv.dilation, conv.groups)
+
+
+def _stamp(tensor: Tensor) -> tuple:
+    """What changes when a parameter's values may have: its object, in-place writes, storage, dtype and device."""
+    return (id(tensor), tensor._version, tensor.data_ptr(), tensor.dtype, tensor.device)

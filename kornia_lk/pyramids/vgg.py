@@ -12,7 +12,13 @@ from torch import Tensor, nn
 
 from kornia_lk.checkpoint_weights import VGG16Checkpoint, is_checkpoint
 from kornia_lk.pyramids.base import PyramidLevel, compose_geometry
-from kornia_lk.pyramids.precision import DEFAULT_PRECISION, check_precision, low_precision, to_contiguous
+from kornia_lk.pyramids.precision import (
+    DEFAULT_PRECISION,
+    LowPrecisionWeights,
+    check_precision,
+    low_precision,
+    to_contiguous,
+)
 from kornia_lk.weights import (
     VGG16_CONV_INDICES,
     VGG16_LAYER_NAMES,
@@ -109,6 +115,7 @@ class VGG16Pyramid(nn.Module):
         super().__init__()
         self.levels = _parse_levels(levels)
         self.precision = check_precision(DEFAULT_PRECISION if precision is None else precision)
+        self._low_weights = LowPrecisionWeights()  # bf16 copies of the weights for passes without a graph
         self._warn_fallback = precision is not None
         if normalize not in ("std", None):
             raise ValueError(f"normalize must be 'std' or None, got {normalize!r}")
@@ -210,7 +217,7 @@ class VGG16Pyramid(nn.Module):
                     x = F.relu(F.conv2d(x, weight, bias, padding=1), inplace=low)
                     outputs.append((index, geometry, x))
                     break
-                x = F.relu(conv(x), inplace=low)  # bf16: one activation allocation less per convolution
+                x = F.relu(self._low_weights.conv2d(conv, x) if low else conv(x), inplace=low)  # bf16: in place
                 if index in wanted:
                     outputs.append((index, geometry, x.index_select(1, subsets[index]) if index in subsets else x))
         levels = []
