@@ -288,6 +288,31 @@ def test_gathered_rows_equal_sampled_planes(samples, reference_batch, rows, bloc
         torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
 
 
+def test_gathered_pass_gradients_to_the_points_equal_grid_samples():
+    """A graph through the warped points (the parameters of a coarser level, in training) goes through the gathered
+    pass: its gradients with respect to the points are ``grid_sample``'s (away from pixel edges, where the bilinear
+    map has kinks)."""
+    generator = torch.Generator().manual_seed(9)
+    channels = 33
+    reference = torch.rand(1, channels, 11, 13, generator=generator, dtype=torch.float64)
+    template = torch.rand(2, channels, 6, 7, generator=generator, dtype=torch.float64)
+    gradient = torch.randn(2, 2, channels, 6, 7, generator=generator, dtype=torch.float64)
+    points = torch.rand(2, 6, 7, 2, generator=generator, dtype=torch.float64) * 2.2 - 1.1
+    weights = torch.rand(3, 2, 42, generator=generator, dtype=torch.float64)
+    gathered = gathered_module.GatheredReference(reference)
+    rows = gathered_module.channels_last_rows(template), gradient.flatten(3).transpose(2, 3).contiguous()
+    grads = []
+    for reduce in (
+        lambda grid: residual_reductions(reference, template, gradient, grid, cpu_tiling=False),
+        lambda grid: gathered.reductions(grid, None, *rows),
+    ):
+        grid = points.clone().requires_grad_()
+        squared, vector = reduce(grid)
+        loss = (weights[0] * squared).sum() + (weights[1:].transpose(0, 1) * vector).sum()
+        grads.append(torch.autograd.grad(loss, grid)[0])
+    torch.testing.assert_close(grads[1], grads[0], rtol=1e-10, atol=1e-10)
+
+
 def test_a_tracked_pass_samples_whole_volumes_with_the_same_gradients(monkeypatch):
     """With a graph, tiles would each cost a full-size zero gradient in the backward pass: the tracked pass samples
     whole volumes, and its gradients equal those of the tiled computation."""

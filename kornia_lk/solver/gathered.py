@@ -8,8 +8,10 @@ channel reductions follow on the same rows while they are in cache. From about 3
 faster than the planes of :func:`~kornia_lk.solver.sampling.sample` (``docs/benchmarks.md``); with fewer, the
 per-point work of the indices dominates and ``grid_sample`` stays faster.
 
-The values are those of ``grid_sample`` (bilinear, ``align_corners=True``, zeros outside) up to float rounding. No
-autograd graph goes through it: the solver uses it only for passes that build none.
+The values are those of ``grid_sample`` (bilinear, ``align_corners=True``, zeros outside) up to float rounding, and
+so are the gradients with respect to the points (a graph through a coarser level's parameters, in training); a
+pass whose graph reaches the features themselves samples whole volumes with ``grid_sample`` instead
+(:class:`~kornia_lk.solver.cost.LevelCost`'s rule).
 """
 
 from __future__ import annotations
@@ -107,7 +109,7 @@ class GatheredReference:
                     mode="sum",
                 )
                 residual = values.view(neighbours.shape[0], -1, channels).sub_(_rows_of(template, samples, block))
-                squared.append(torch.linalg.vector_norm(residual, dim=-1).square_())
+                squared.append(torch.linalg.vector_norm(residual, dim=-1).square())
                 vector.append((_rows_of(gradient, samples, block, dim=2) * residual.unsqueeze(1)).sum(-1))
         return _assemble(squared, b, per_block > 1), _assemble(vector, b, per_block > 1)
 
