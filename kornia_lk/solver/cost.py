@@ -195,8 +195,8 @@ class LevelCost:
         self.height, self.width = height, width
         self.xs, self.ys = normalized_grid(height, width, state.template)
         grid_y, grid_x = torch.meshgrid(self.ys, self.xs, indexing="ij")
-        points = torch.stack([grid_x.reshape(-1), grid_y.reshape(-1)], dim=-1)  # (N, 2)
-        self.assembler = make_assembler(warp, points, self.xs, self.ys)
+        self.points = torch.stack([grid_x.reshape(-1), grid_y.reshape(-1)], dim=-1)  # (N, 2) template pixel centres
+        self.assembler = make_assembler(warp, self.points, self.xs, self.ys)
 
     def evaluate(self, warp: Warp, params: Tensor, index: Tensor | None = None) -> Evaluation:
         """Cost and normal equations of the warps ``params`` ``(b, P)`` of the samples ``index``.
@@ -293,10 +293,7 @@ class LevelCost:
         if state.valid is None:  # every pixel finite: is there a pixel inside the ramp? (no pass over the image)
             inside = self.options.border == 0 or min(self.height, self.width) >= 3
             return state.template.new_full((state.template.shape[0],), 1.0 if inside else 0.0)
-        xs, ys = normalized_grid(self.height, self.width, state.template)
-        grid_y, grid_x = torch.meshgrid(ys, xs, indexing="ij")
-        points = torch.stack([grid_x.reshape(1, -1), grid_y.reshape(1, -1)], dim=-1)  # (1, N, 2)
-        inside = self._border_weight(points, self.height, self.width)
+        inside = self._border_weight(self.points[None], self.height, self.width)
         return (state.valid * inside).mean(dim=1)
 
     def _border_weight(self, points: Tensor, height: int | None = None, width: int | None = None) -> Tensor:
