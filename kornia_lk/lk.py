@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import contextlib
 from collections.abc import Callable, Sequence
+from dataclasses import replace
 
 import torch
 from torch import Tensor, nn
@@ -17,6 +18,7 @@ from torch import Tensor, nn
 from kornia_lk.checks import (
     check_level_pair,
     check_mask,
+    check_number,
     check_pair,
     initial_params,
     warn_training_mode,
@@ -63,7 +65,12 @@ class LucasKanade(nn.Module):
             that homography and affine warps skip VGG-16's finest level ``relu1_1``, see
             :func:`~kornia_lk.schedule.default_schedule`), one int for all, one per level (finest first), or a
             mapping by level name (``{"relu1_1": 0, "*": 30}``; ``"*"`` for the levels not named, else 50).
-        tol: step tolerance in level pixels (see :class:`~kornia_lk.solver.SolverOptions`).
+        tol: step tolerance in level pixels (see :class:`~kornia_lk.solver.SolverOptions`) of the finest level the
+            schedule runs.
+        coarse_tol: the step tolerance, in level pixels, of the levels before it, or ``None`` for ``tol`` there too;
+            the larger of ``tol`` and ``coarse_tol`` applies. A coarser level only hands a start to the next finer
+            one, whose pixels are half as large: 0.1 of its pixels (the default) is 0.2 of the finer level's, well
+            inside its basin, and the iterations that would refine it further are spent again on the finer level.
         damping: ``None`` (Gauss-Newton) or the initial Levenberg-Marquardt ``lambda``.
         robust: ``"l2"``, ``"huber"``, ``"cauchy"``, ``"tukey"`` or a :class:`~kornia_lk.robust.RobustLoss`.
         robust_scale: scale of the robust loss in feature units; ``None`` estimates it per iteration (MAD).
@@ -114,6 +121,7 @@ class LucasKanade(nn.Module):
         pyramid: str | Pyramid | None = "rgb",
         iterations: Schedule = None,
         tol: float = 1e-2,
+        coarse_tol: float | None = 0.1,
         damping: float | None = None,
         robust: str | RobustLoss | None = "l2",
         robust_scale: float | None = None,
@@ -135,6 +143,7 @@ class LucasKanade(nn.Module):
         self.options = SolverOptions(
             tol=tol, damping=damping, robust=robust, border=border, min_overlap=min_overlap, **options
         )
+        self.coarse_tol = None if coarse_tol is None else check_number(coarse_tol, "coarse_tol", minimum=0.0)
         self._channels = LevelChannels(channels)
         self.channels = self._channels.selection or self._channels.subsets
         if self._channels.selection is not None and self.pyramid is not None:
@@ -149,6 +158,14 @@ class LucasKanade(nn.Module):
         """The iterations this layer runs on each of ``levels``, finest first (0: skipped), resolved from
         ``iterations`` by :func:`~kornia_lk.schedule.level_schedule`."""
         return level_schedule(self.iterations, [level.name for level in levels], self.warp)
+
+    def level_options(self, schedule: Sequence[int], level: int) -> SolverOptions:
+        """The solver options of ``level`` under ``schedule`` (iterations per level, finest first): ``tol`` on the
+        finest level that runs, the larger of ``tol`` and ``coarse_tol`` on the coarser ones."""
+        finest = next((index for index, count in enumerate(schedule) if count > 0), 0)
+        if self.coarse_tol is None or level <= finest or self.coarse_tol <= self.options.tol:
+            return self.options
+        return replace(self.options, tol=self.coarse_tol)
 
     def initial_params(self, init: Tensor | None, batch_size: int, like: Tensor, warp: Warp | None = None) -> Tensor:
         """Parameters ``(B, P)`` from ``init``: ``None`` (identity), ``(B|1, P)`` parameters or ``(B|1, 3, 3)``
@@ -342,7 +359,9 @@ class LucasKanade(nn.Module):
             for level in reversed(range(num_levels)):
                 if schedule[level] == 0:
                     continue
-                solver, input_from_normalized = self._level_solver(prepared, reference_levels, level, warp, batch)
+                solver, input_from_normalized = self._level_solver(
+                    prepared, reference_levels, level, warp, batch, self.level_options(schedule, level)
+                )
                 with torch.profiler.record_function("kornia_lk.iterate"):
                     outcome = solver.run(warp.params_to_frame(params, input_from_normalized), schedule[level])
                 # A sample whose warp left the image (or became non-finite) on this level keeps the warp it
@@ -406,8 +425,10 @@ class LucasKanade(nn.Module):
         level: int,
         warp: Warp,
         batch: int,
+        options: SolverOptions | None = None,
     ) -> tuple[LevelSolver, Tensor]:
-        """The solver of one level and the map from its normalised coordinates to input pixels."""
+        """The solver of one level (under ``options``, default the layer's) and the map from its normalised
+        coordinates to input pixels."""
         template_level = prepared.levels[level]
         tpl = template_level.features
         reference_level = self._used_level(reference_levels[level], level)
@@ -418,7 +439,7 @@ class LucasKanade(nn.Module):
         weight = None if prepared.weights is None else prepared.weights[level]
         with torch.profiler.record_function("kornia_lk.prepare"):
             solver = LevelSolver(
-                warp.in_frame(frame), tpl, ref, self.options, prepared.states[level], to_reference, weight
+                warp.in_frame(frame), tpl, ref, options or self.options, prepared.states[level], to_reference, weight
             )
         return solver, frame
 
@@ -439,7 +460,7 @@ class LucasKanade(nn.Module):
         return level if features is level.features else level.with_features(features)
 
     def extra_repr(self) -> str:
-        return f"warp={self.warp!r}, iterations={self.iterations}, options={self.options}"
+        return f"warp={self.warp!r}, iterations={self.iterations}, coarse_tol={self.coarse_tol}, options={self.options}"
 
 
 #: The dtypes the solver computes in; features of other float dtypes (half, bfloat16) are aligned in float32, so

@@ -52,8 +52,9 @@ def align_each_level(
     for level in reversed(range(len(schedule))):
         if schedule[level] == 0:
             continue
-        one_level = copy.copy(lk)  # shares the pyramid and options; only the schedule differs
+        one_level = copy.copy(lk)  # shares the pyramid; only the schedule and this level's options differ
         one_level.iterations = tuple(count if index == level else 0 for index, count in enumerate(schedule))
+        one_level.options, one_level.coarse_tol = lk.level_options(schedule, level), None
         result = one_level.align_levels(template, reference_levels, params)
         params = result.params
         steps.append((level, result))

@@ -262,6 +262,32 @@ class TestSchedule:
         assert (result.status == Status.MAX_ITERATIONS).all()
         assert not result.converged.any()
 
+    def test_coarse_levels_stop_at_coarse_tol(self, image):
+        """Levels before the finest stop at ``coarse_tol``: fewer iterations there, the same final warp."""
+        height, width = image.shape[-2:]
+        truth = perturbed_corners(torch.eye(3)[None].expand(3, 3, 3), height, width, pixels=10.0, seed=12)
+        reference = render(image, truth)
+        results = {
+            coarse_tol: kl.LucasKanade("homography", pyramid="rgb", coarse_tol=coarse_tol)(image, reference)
+            for coarse_tol in (None, 0.1)
+        }
+        strict, loose = results[None], results[0.1]
+        assert (loose.iterations[:, 1:].sum(1) < strict.iterations[:, 1:].sum(1)).all()
+        assert (loose.status[:, 0] == Status.CONVERGED).all() and loose.converged.all()
+        assert corner_error(loose.matrix, truth, height, width).max() < 0.05
+        assert corner_error(loose.matrix, strict.matrix, height, width).max() < 0.01
+
+    def test_level_options(self):
+        lk = kl.LucasKanade("homography", pyramid=None, tol=0.02, coarse_tol=0.1)
+        assert [lk.level_options([30, 30, 30], level).tol for level in range(3)] == [0.02, 0.1, 0.1]
+        # Level 0 skipped: level 1 is the finest that runs.
+        assert [lk.level_options([0, 30, 30], level).tol for level in (1, 2)] == [0.02, 0.1]
+        for coarse_tol in (None, 0.01):  # off, or below ``tol``: ``tol`` everywhere
+            lk = kl.LucasKanade("homography", pyramid=None, tol=0.02, coarse_tol=coarse_tol)
+            assert all(lk.level_options([30, 30], level) is lk.options for level in range(2))
+        with pytest.raises(ValueError, match="coarse_tol"):
+            kl.LucasKanade("homography", pyramid=None, coarse_tol=-0.1)
+
     def test_levenberg_marquardt(self, image):
         height, width = image.shape[-2:]
         truth = perturbed_corners(torch.eye(3)[None], height, width, pixels=8.0, seed=8)

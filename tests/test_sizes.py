@@ -174,9 +174,13 @@ class TestSameSizeUnchanged:
         reference = render(image, truth).clamp(0, 1)
         if name == "max_size":
             options = {**options, "max_size": 64}
+        options = {**options, "coarse_tol": None}  # the layer recorded ran ``tol`` on every level
         result = kl.align(image, reference, **options)
         recorded = torch.tensor(RECORDED[name], dtype=torch.float64)
         torch.testing.assert_close(result.matrix[0], recorded, atol=1e-6, rtol=0.0)
+        # The coarse levels' looser default tolerance moves the final warp by far less than the finest level's tol.
+        default = kl.align(image, reference, **{**options, "coarse_tol": 0.1})
+        assert corner_error(default.matrix, recorded[None], *image.shape[-2:]).item() < 1e-3
         if name == "homography":  # a mask of ones and a region that is the whole image change nothing
             ones = torch.ones(1, 1, *image.shape[-2:], dtype=torch.bool)
             whole = (0, 0, image.shape[-1], image.shape[-2])
