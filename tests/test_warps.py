@@ -98,6 +98,13 @@ class TestParameters:
         params = random_params(warp, 3, 0.2)
         torch.testing.assert_close(warp.compose_inverse(params, params), warp.identity(3, dtype=torch.float64))
 
+    def test_compose_inverse_of_a_singular_update_is_not_finite(self):
+        """A singular ``M(dp)`` gives non-finite parameters (which stop the sample), never an error."""
+        warp = Homography()
+        delta = torch.tensor([[-1.0, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0], [0.01, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]])
+        composed = warp.compose_inverse(torch.zeros(2, 8), delta)
+        assert not torch.isfinite(composed[0]).all() and torch.isfinite(composed[1]).all()
+
     def test_frame_roundtrip_and_conjugation(self, warp):
         frame = torch.tensor([[4.0, 0.0, 1.5], [0.0, 2.0, 0.5], [0.0, 0.0, 1.0]], dtype=torch.float64)
         params = random_params(warp, 3, 0.05)

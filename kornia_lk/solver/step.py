@@ -31,19 +31,19 @@ def damped_step(
         ``dp (b, P)`` and ``degenerate (b,)`` bool.
     """
     eye = _identity(hessian)
-    finite = torch.isfinite(hessian.sum(dim=(1, 2)) + vector.sum(dim=1))
+    finite = torch.isfinite(torch.cat([hessian.flatten(1), vector], dim=1).sum(dim=1))
     hessian = torch.where(finite[:, None, None], hessian, eye)
-    vector = vector.masked_fill(~finite[:, None], 0.0)
     diagonal = hessian.diagonal(dim1=-2, dim2=-1)
     inverse_scale = diagonal.clamp_min(torch.finfo(hessian.dtype).tiny).rsqrt()
     scaled = hessian * (inverse_scale[:, :, None] * inverse_scale[:, None, :])
     with torch.no_grad():
         smallest = torch.linalg.eigvalsh(scaled)[:, 0]  # eigenvalues come in ascending order
-        tiny = diagonal.amax(-1).clamp_min(1e-30) * 1e-12
-        degenerate = (~finite) | (smallest < min_eigenvalue) | (diagonal.amin(-1) <= tiny)
+        low, high = torch.aminmax(diagonal, dim=-1)
+        degenerate = ~finite | (smallest < min_eigenvalue) | (low <= high.clamp_min(1e-30) * 1e-12)
     scaled = torch.where(degenerate[:, None, None], eye, scaled)
     if damping is not None:
         scaled = scaled + damping[:, None, None] * eye
+    # A non-finite system is degenerate: its right-hand side is zeroed here, before it reaches the solve.
     rhs = (vector * inverse_scale).masked_fill(degenerate[:, None], 0.0)
     chol, _ = torch.linalg.cholesky_ex(scaled)
     delta = torch.cholesky_solve(rhs.unsqueeze(-1), chol).squeeze(-1) * inverse_scale

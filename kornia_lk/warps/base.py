@@ -66,9 +66,10 @@ class Warp(ABC):
             delta: ``(B, P)`` update parameters.
 
         Returns:
-            ``(B, P)`` parameters of ``M(p) @ M(dp)^-1``.
+            ``(B, P)`` parameters of ``M(p) @ M(dp)^-1`` (non-finite where ``M(dp)`` is singular: solved without a
+            check that would wait for the device).
         """
-        return self.from_matrix(self.matrix(params) @ torch.linalg.inv(self.matrix(delta)))
+        return self.from_matrix(torch.linalg.solve_ex(self.matrix(delta), self.matrix(params), left=False)[0])
 
     def in_frame(self, input_from_frame: Tensor) -> Warp:
         """The same model expressed in other coordinates ``u`` (``x_input = F u``); matrix models are independent
