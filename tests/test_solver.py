@@ -90,6 +90,32 @@ def test_moment_assembly_equals_dense(name):
     torch.testing.assert_close(vector_dense, torch.einsum("bnkp,bkn->bp", jacobian, rhs), rtol=1e-9, atol=1e-9)
 
 
+def test_jacobian_fits_are_reused_for_equal_models_only():
+    """Rotations with equal intrinsics share one fit; other intrinsics get their own, still equal to the dense
+    assembly; a learnt ``K`` (part of a graph) is fitted every time, and its gradient reaches ``K``."""
+    points, xs, ys = _grid(11, 13)
+    K = intrinsics_from_fov(60.0, 11, 13, dtype=torch.float64)
+    frame = pixel_from_normalized(11, 13, torch.zeros(1, dtype=torch.float64))
+    first = make_assembler(Rotation(K.clone()).in_frame(frame), points, xs, ys)
+    again = make_assembler(Rotation(K.clone()).in_frame(frame), points, xs, ys)
+    assert again.coefficients is first.coefficients
+    wider = Rotation(intrinsics_from_fov(75.0, 11, 13, dtype=torch.float64)).in_frame(frame)
+    other = make_assembler(wider, points, xs, ys)
+    assert other.coefficients is not first.coefficients
+    weights = torch.rand(1, 3, points.shape[0], generator=torch.Generator().manual_seed(4), dtype=torch.float64)
+    rhs = torch.rand(1, 2, points.shape[0], generator=torch.Generator().manual_seed(5), dtype=torch.float64)
+    for assembler, warp in ((other, wider), (first, Rotation(K).in_frame(frame))):
+        expected = DenseAssembler(warp.jacobian(points))(weights, rhs, None)
+        for got, want in zip(assembler(weights, rhs, None), expected, strict=True):
+            torch.testing.assert_close(got, want, rtol=1e-9, atol=1e-9)
+    learnt = K.clone().requires_grad_(True)
+    assert Rotation(learnt).jacobian_key() is None
+    tracked = make_assembler(Rotation(learnt).in_frame(frame), points, xs, ys)
+    assert tracked.coefficients is not first.coefficients
+    tracked(weights, rhs, None)[0].sum().backward()
+    assert learnt.grad is not None and bool(learnt.grad.abs().sum() > 0)
+
+
 @pytest.mark.parametrize("name", ["homography", "rotation-batched"])
 def test_sums_give_the_normal_equations_and_plain_sums_of_further_rows(name):
     """One moment product gives ``H``, ``b`` and the sums of the rows after them, for both assemblers."""

@@ -130,9 +130,11 @@ def moment_maps(coefficients: Tensor) -> tuple[Tensor, Tensor]:
     return gather_index, normal_map.contiguous()
 
 
-#: Coefficients and moment maps of warp models without state (their Jacobian is their class's), per dtype and
-#: device: ``None`` for a model whose Jacobian is not polynomial.
-_STATELESS: dict[tuple[type, torch.dtype, torch.device], tuple[Tensor, tuple[Tensor, Tensor]] | None] = {}
+#: Coefficients and moment maps of the polynomial fits of warp Jacobians, by class, :meth:`Warp.jacobian_key
+#: <kornia_lk.warps.base.Warp.jacobian_key>`, dtype and device (``None`` for a Jacobian that is not polynomial); at
+#: most :data:`_FIT_CACHE_SIZE` of them, the oldest dropped first.
+_FITS: dict[tuple, tuple[Tensor, tuple[Tensor, Tensor]] | None] = {}
+_FIT_CACHE_SIZE = 256
 
 
 def _fit_polynomial(jacobian_fn, like: Tensor) -> Tensor | None:
@@ -161,15 +163,17 @@ def make_assembler(warp, points: Tensor, xs: Tensor, ys: Tensor) -> DenseAssembl
         xs: ``(W,)`` normalised column coordinates.
         ys: ``(H,)`` normalised row coordinates.
     """
-    key = (type(warp), points.dtype, points.device)
-    stateless = not vars(warp)  # no attribute of its own: every level and call has the same Jacobian
-    if stateless and key in _STATELESS:
-        cached = _STATELESS[key]
+    state = warp.jacobian_key()  # None: not known to equal another model's, fitted anew
+    key = None if state is None else (type(warp), state, points.dtype, points.device)
+    if key is not None and key in _FITS:
+        cached = _FITS[key]
     else:
         coefficients = _fit_polynomial(warp.to(dtype=torch.float64).jacobian, points)
         cached = None if coefficients is None else (coefficients, moment_maps(coefficients))
-        if stateless:
-            _STATELESS[key] = cached
+        if key is not None:
+            if len(_FITS) >= _FIT_CACHE_SIZE:
+                del _FITS[next(iter(_FITS))]
+            _FITS[key] = cached
     if cached is None:
         return DenseAssembler(warp.jacobian(points))
     return MomentAssembler(cached[0], xs, ys, cached[1])

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from collections.abc import Hashable
 
 import torch
 from torch import Tensor
@@ -57,6 +58,13 @@ class Warp(ABC):
         Returns:
             ``(B, N, 2, P)``, with ``B = 1`` unless the model itself is batched (a batch of intrinsics).
         """
+
+    def jacobian_key(self) -> Hashable | None:
+        """What :meth:`jacobian` depends on besides the model's class, as a hashable value, so that the solver
+        reuses its fit of the Jacobian for every level solver of an equal model; ``None`` where that cannot be told
+        (then it is fitted anew each time). The default: ``()`` for a model without attributes of its own, else
+        ``None``; a model with state overrides it (:class:`~kornia_lk.warps.Rotation`: its intrinsics)."""
+        return () if not vars(self) else None
 
     def compose_inverse(self, params: Tensor, delta: Tensor) -> Tensor:
         """Inverse-compositional update ``W(x; p) <- W(x; p) o W(x; dp)^-1``.

@@ -241,6 +241,13 @@ class Rotation(Warp):
         projection = k[:, None, :2, :] - x[..., :, None] * e3
         return projection @ neg_hat
 
+    def jacobian_key(self) -> tuple | None:
+        """The intrinsics' shape and values (read from the device: one transfer per level solver, in place of a
+        least-squares fit), or ``None`` while ``K`` is part of a graph (a learnt ``K``)."""
+        if self.K.requires_grad and torch.is_grad_enabled():
+            return None
+        return tuple(self.K.shape), tuple(self.K.detach().reshape(-1).tolist())
+
     def compose_inverse(self, params: Tensor, delta: Tensor) -> Tensor:
         """``(So3.exp(params) * So3.exp(delta).inverse()).log()``, in closed form (:mod:`kornia_lk.warps.so3`)."""
         return so3.compose_inverse(params, delta)
