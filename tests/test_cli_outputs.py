@@ -15,6 +15,7 @@ from PIL import Image
 
 import kornia_lk.cli.basin as basin_cli
 import kornia_lk.cli.mosaic as mosaic_cli
+import kornia_lk.cli.mosaic_render as mosaic_render
 import kornia_lk.io as kio
 import kornia_lk.mosaic as mosaic
 from kornia_lk.cli import main
@@ -198,7 +199,7 @@ def test_pano_width_is_bounded(files, capsys):
 
 def test_a_panorama_of_tens_of_gigabytes_is_refused(files, tmp_path, capsys, monkeypatch):
     # A footprint a hair wide: the height at the width's resolution would be billions of pixels.
-    monkeypatch.setattr(mosaic_cli, "footprint_extent", lambda *args: (0.0, 1e-6, -0.5, 0.5))
+    monkeypatch.setattr(mosaic_render, "footprint_extent", lambda *args: (0.0, 1e-6, -0.5, 0.5))
     argv = ["mosaic", "a.png", "--fov", "60", "--iterations", "2", "--out", "pano.png", "--pano-width", "2000"]
     assert main([*argv, "--poses", "poses.json"]) == 2
     line = _error_line(capsys, after_work=True)

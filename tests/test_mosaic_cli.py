@@ -96,6 +96,33 @@ def test_mosaic_writes_panorama_and_poses(sequence, tmp_path, capsys):
     assert not list(tmp_path.glob(".*.tmp"))
 
 
+def test_coverage_map_and_its_figures(sequence, tmp_path, capsys):
+    """--coverage writes the frames-per-pixel picture of the panorama (black where no frame projects), and the
+    poses record the fractions covered."""
+    pano, coverage, poses = tmp_path / "pano.png", tmp_path / "coverage.png", tmp_path / "poses.json"
+    argv = ["mosaic", *sequence["paths"][:3], "--fov", str(FOV), "--out", str(pano), "--poses", str(poses)]
+    assert main([*argv, "--coverage", str(coverage)]) == 0
+    stdout = capsys.readouterr().out
+    record = json.loads(poses.read_text())["panorama"]["coverage"]
+    picture = np.asarray(Image.open(coverage).convert("RGB"))
+    assert picture.shape[1::-1] == Image.open(pano).size
+    seen = picture.any(axis=2)
+    assert record["file"] == str(coverage) and record["max_frames"] == 3 and f"coverage: {coverage}" in stdout
+    assert record["covered"] == pytest.approx(seen.mean(), abs=1e-12) and 0.5 < record["overlapped"] < record["covered"]
+    assert len(np.unique(picture[seen].reshape(-1, 3), axis=0)) == 3, "one colour per count of frames"
+    assert not (np.asarray(Image.open(pano).convert("RGB")).any(axis=2) & ~seen).any(), "colour only where covered"
+
+
+@pytest.mark.parametrize(("name", "word"), [("pano.png", "--out"), ("map.xyz", "extension")])
+def test_bad_coverage_path(sequence, name, word, tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    argv = ["mosaic", *sequence["paths"][:2], "--fov", str(FOV), "--out", "pano.png", "--coverage", name]
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--coverage" in err[0] and word in err[0], err
+    assert not (tmp_path / "pano.png").exists()
+
+
 def test_intrinsics_file_with_downscaling(sequence, tmp_path):
     K_file = tmp_path / "K.txt"
     np.savetxt(K_file, sequence["K"].numpy())

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import argparse
 import functools
-import math
 import sys
 import time
 from typing import Any
@@ -55,20 +54,15 @@ from kornia_lk.cli.mosaic_frames import (
     mosaic_frames,
 )
 from kornia_lk.cli.mosaic_poses import MosaicRun, document, frame_record, kept, refine, summary
-from kornia_lk.io import save_image
-from kornia_lk.mosaic import RotationTracker, TrackerConfig, render_panorama
+from kornia_lk.cli.mosaic_render import MAX_PANORAMA_PIXELS, render_tracked, save_output
+from kornia_lk.mosaic import RotationTracker, TrackerConfig
 from kornia_lk.mosaic.blending import BLEND_MODES
-from kornia_lk.mosaic.canvas import render_frames
+from kornia_lk.mosaic.coverage import coverage_image, coverage_record
 from kornia_lk.mosaic.exposure import EXPOSURE_MODES
-from kornia_lk.mosaic.projection import footprint_extent
 from kornia_lk.mosaic.tracker import TRACKER_VGG16_LEVELS
 from kornia_lk.pyramids.resize import resize_images
 
 __all__ = ["MAX_PANORAMA_PIXELS", "MAX_PANORAMA_WIDTH", "add_parser", "run"]
-
-#: Largest panorama the command composites: compositing takes about 150 bytes a pixel (rays, sums, weights and the
-#: projected frames), so about 5 GB at this size (8192 x 4096 pixels).
-MAX_PANORAMA_PIXELS = 1 << 25
 
 #: Largest ``--pano-width`` (every image format's side limit is above it; JPEG's is 65535).
 MAX_PANORAMA_WIDTH = 32768
@@ -197,6 +191,12 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     )
     parser.add_argument("--out", metavar="FILE", required=True, help="panorama image file (.png, .jpg, ...)")
     parser.add_argument(
+        "--coverage",
+        metavar="FILE",
+        help="also write the panorama's coverage map, the frames over each pixel (black: none; the colour map "
+        "from one frame to the most of any pixel), as an image file; the fractions covered go to --poses",
+    )
+    parser.add_argument(
         "--poses",
         metavar="FILE",
         help="also write the per-frame rotations as JSON to FILE ('-': to standard output, the summary then going to "
@@ -270,57 +270,6 @@ def _track(args: argparse.Namespace, tracker: RotationTracker, size: tuple[int, 
         bar.close()
 
 
-# -- panorama -------------------------------------------------------------------------------------------------------
-def _panorama_size(width: int, rotations: Tensor, K: Tensor, size: tuple[int, int]) -> tuple[int, int]:
-    """``(height, width)`` of a panorama ``width`` pixels wide at the aspect of the frames' angular extent; a user
-    error when that is more than :data:`MAX_PANORAMA_PIXELS` pixels."""
-    lon0, lon1, lat0, lat1 = footprint_extent(rotations, K, size)
-    aspect = float(lat1 - lat0) / max(float(lon1 - lon0), 1e-9)
-    height = max(2, round(width * aspect))
-    if height * width > MAX_PANORAMA_PIXELS:
-        widest = math.isqrt(int(MAX_PANORAMA_PIXELS / max(aspect, 1e-9)))
-        advice = (
-            f"give a --pano-width of at most {widest}"
-            if widest >= 16
-            else f"the frames' footprint is too narrow for any width (height/width {aspect:.3g})"
-        )
-        raise CliError(
-            f"--pano-width {width}: the panorama would be {width}x{height} pixels, more than the "
-            f"{MAX_PANORAMA_PIXELS} this command composites (about 150 bytes a pixel); {advice}"
-        )
-    return height, width
-
-
-def _panorama(
-    args: argparse.Namespace, tracker: RotationTracker, K: Tensor, run: MosaicRun, canvas: tuple[int, int] | None
-) -> Any:
-    """Composite the tracked frames (or the keyframes) onto the sphere; ``None`` when no frame was tracked."""
-    device = args.device
-    if args.keyframes_only:
-        images = [keyframe.frame for keyframe in tracker.keyframes]
-        rotations = [keyframe.rotation for keyframe in tracker.keyframes]
-    else:
-        chosen = [i for i, record in enumerate(run.records) if record["tracked"]]
-        images = [run.images[i] for i in chosen]
-        rotations = [torch.tensor(run.records[i]["rotation"], dtype=torch.float64) for i in chosen]
-    if not images:
-        return None
-    if canvas is not None:
-        rotation = torch.stack([r.to(device=device, dtype=images[0].dtype) for r in rotations])
-        size = None if args.pano_width is None else _panorama_size(args.pano_width, rotation, K.to(rotation), canvas)
-        with torch.no_grad():
-            frames, K_frames = [image.to(device) for image in images], K.to(rotation)
-            return render_frames(frames, rotation, K_frames, canvas, size, exposure=args.exposure, blend=args.blend)
-    stack = torch.cat([image.to(device) for image in images])
-    rotation = torch.stack([r.to(device=device, dtype=stack.dtype) for r in rotations])
-    size = None
-    if args.pano_width is not None:
-        size = _panorama_size(args.pano_width, rotation, K.to(stack), tuple(stack.shape[-2:]))
-    with torch.no_grad():
-        K_stack = K.to(device=device, dtype=stack.dtype)
-        return render_panorama(stack, rotation, K_stack, size=size, exposure=args.exposure, blend=args.blend)
-
-
 # -- the subcommand -------------------------------------------------------------------------------------------------
 def run(args: argparse.Namespace) -> int:
     """The ``mosaic`` subcommand: track every frame, write the panorama and (``--poses``) the rotations.
@@ -336,8 +285,10 @@ def run(args: argparse.Namespace) -> int:
     """
     inputs = [("FRAMES", path) for path in args.frames]
     inputs += [("--K", args.intrinsics), ("--weights", weights_file(args.weights)), ("--channels", args.channels)]
-    check_distinct(inputs, [("--out", args.out), ("--poses", args.poses)])
+    check_distinct(inputs, [("--out", args.out), ("--poses", args.poses), ("--coverage", args.coverage)])
     check_image_output(args.out, "--out")
+    if args.coverage is not None:
+        check_image_output(args.coverage, "--coverage")
     check_writable(args.poses, "--poses")
     check_device(args.device)
     frames = mosaic_frames(args.frames, args.max_size)
@@ -370,12 +321,11 @@ def run(args: argparse.Namespace) -> int:
     if args.poses != STDOUT:  # kept whatever happens to the panorama; standard output gets the final document once
         write_json(args.poses, poses, "--poses")
     try:
-        panorama = _panorama(args, tracker, K, run_, frames.canvas)
+        panorama = render_tracked(args, tracker, K, run_, frames.canvas)
         if panorama is not None:
-            try:
-                save_image(args.out, panorama.image)
-            except OSError as error:
-                raise CliError(f"--out {args.out}: cannot write: {error.strerror or error}") from None
+            save_output(args.out, panorama.image, "--out")
+            if args.coverage is not None:
+                save_output(args.coverage, coverage_image(panorama.coverage), "--coverage")
     except KeyboardInterrupt:
         if args.poses == STDOUT:
             write_json(args.poses, poses, "--poses")
@@ -390,6 +340,7 @@ def run(args: argparse.Namespace) -> int:
         poses["panorama"] = {"file": args.out, "size": list(panorama.size), "extent": extent}
         gains = None if panorama.gains is None else [float(g) for g in panorama.gains[:, 0]]
         poses["panorama"].update(exposure="none" if gains is None else "gain", gains=gains, blend=panorama.blend)
+        poses["panorama"]["coverage"] = {"file": args.coverage, **coverage_record(panorama.coverage)}
         write_json(args.poses, poses, "--poses")
     elif args.poses == STDOUT:
         write_json(args.poses, poses, "--poses")

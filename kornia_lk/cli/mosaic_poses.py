@@ -134,7 +134,15 @@ def summary(document: dict, run: MosaicRun, panorama: Any, out: str) -> str:
         lines.append(f"panorama: none written to {out} (no frame was tracked)")
     else:
         height, width = panorama.image.shape[-2:]
-        lines.append(f"panorama: {width}x{height} px -> {out}")
+        covered = document.get("panorama", {}).get("coverage")
+        seen = (
+            ""
+            if covered is None
+            else (f" (covered {covered['covered']:.0%}, by two frames or more {covered['overlapped']:.0%})")
+        )
+        lines.append(f"panorama: {width}x{height} px -> {out}{seen}")
+        if covered is not None and covered["file"] is not None:
+            lines.append(f"coverage: {covered['file']} (up to {covered['max_frames']} frames over a pixel)")
     return "\n".join(lines)
 
 

@@ -8,7 +8,8 @@ global search :mod:`~kornia_lk.mosaic.search` (with :mod:`~kornia_lk.mosaic.evid
 :func:`refine_map` aligns every pair of overlapping keyframes and refines their rotations jointly,
 :mod:`~kornia_lk.mosaic.consistency` and :mod:`~kornia_lk.mosaic.graph`), :func:`project_to_panorama` warps images
 onto the sphere (:mod:`~kornia_lk.mosaic.projection`, which also states the axes), and :func:`feather_composite`
-blends them (:mod:`~kornia_lk.mosaic.compositing`); :func:`render_panorama` chains the last two.
+blends them (:mod:`~kornia_lk.mosaic.compositing`); :func:`render_panorama` chains the last two, and
+:func:`coverage_image` pictures how many frames cover each of its pixels (:mod:`~kornia_lk.mosaic.coverage`).
 Frames of different sizes are centred on one canvas (:mod:`~kornia_lk.mosaic.canvas`, :func:`render_frames`);
 :func:`estimate_fov` finds the field of view of an uncalibrated sequence (:mod:`~kornia_lk.mosaic.focal`).
 :func:`render_rotation_sequence` renders test sequences of a camera rotating in front of a real image. Inputs are
@@ -21,6 +22,7 @@ from kornia_lk.mosaic.canvas import FrameCanvas, canvas_size, render_frames
 from kornia_lk.mosaic.compositing import Panorama, feather_composite, feather_weights, render_panorama
 from kornia_lk.mosaic.config import MOTION_MODELS, QUALITY_SOURCES, TrackerConfig
 from kornia_lk.mosaic.consistency import MapRefinement, refine_map
+from kornia_lk.mosaic.coverage import coverage_image, coverage_record
 from kornia_lk.mosaic.focal import FovEstimate, estimate_fov
 from kornia_lk.mosaic.keyframes import Keyframe, KeyframeMap, view_overlap
 from kornia_lk.mosaic.projection import (
@@ -59,6 +61,8 @@ __all__ = [
     "TrackerConfig",
     "camera_rays",
     "canvas_size",
+    "coverage_image",
+    "coverage_record",
     "equirectangular_rays",
     "estimate_fov",
     "feather_composite",

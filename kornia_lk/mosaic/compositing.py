@@ -139,6 +139,8 @@ class Panorama:
         extent: ``(lon_min, lon_max, lat_min, lat_max)`` in radians, the canvas' outer edges.
         gains: ``(N, C)`` exposure gains the images were multiplied by, or ``None`` (``exposure="none"``).
         blend: ``"feather"`` or ``"multiband"``, how ``image`` was blended.
+        coverage: ``(1, Hp, Wp)`` int32, the number of images whose footprint contains each pixel (0 where nothing
+            projects; :mod:`~kornia_lk.mosaic.coverage` pictures and sums it up), or ``None``.
     """
 
     image: Tensor
@@ -146,6 +148,7 @@ class Panorama:
     extent: Extent
     gains: Tensor | None = None
     blend: str = "feather"
+    coverage: Tensor | None = None
 
     @property
     def size(self) -> tuple[int, int]:
@@ -205,7 +208,8 @@ def render_panorama(
         levels: multiband pyramid levels below the finest (``None``: :func:`~kornia_lk.mosaic.blending.default_levels`).
 
     Returns:
-        :class:`Panorama` with ``image (C, Hp, Wp)``, ``weight (1, Hp, Wp)``, the ``extent`` used and the gains.
+        :class:`Panorama` with ``image (C, Hp, Wp)``, ``weight (1, Hp, Wp)``, the ``extent`` used, the gains and
+        the ``coverage (1, Hp, Wp)`` (images per pixel).
 
     Memory: feathering holds about ``CHUNK_ELEMENTS`` projected values at once; multiband adds the blended pyramid
     and, per image, about ``8 (C + 2) Hp Wp`` values.
@@ -288,6 +292,7 @@ def composite_groups(
     total = like.new_zeros(channels, *size)
     weight = like.new_zeros(1, *size)
     strongest = like.new_zeros(1, *size)
+    coverage = torch.zeros(1, *size, dtype=torch.int32, device=like.device)
 
     def project(g: ImageGroup, part: slice) -> tuple[Tensor, Tensor, Tensor]:
         block = g.images[part]
@@ -299,12 +304,13 @@ def composite_groups(
 
     for g in groups:
         for start in range(0, g.images.shape[0], chunk):
-            values, weights, _ = project(g, slice(start, start + chunk))
+            values, weights, valid = project(g, slice(start, start + chunk))
             part_total, part_weight = _accumulate(values, weights)
             total, weight = total + part_total, weight + part_weight
+            coverage += valid.sum(0, dtype=torch.int32)
             strongest = torch.maximum(strongest, torch.nan_to_num(weights, nan=0.0).amax(0))
     if blend == "feather":
-        return Panorama(_normalise(total, weight), weight, extent, gains, blend)
+        return Panorama(_normalise(total, weight), weight, extent, gains, blend, coverage)
     accumulator = MultibandAccumulator(channels, size, levels, like.device, like.dtype)
     for g in groups:
         for index in range(g.images.shape[0]):
@@ -313,4 +319,4 @@ def composite_groups(
             accumulator.add(values, seam, valid)
     image, _ = accumulator.result()
     image = torch.where(weight > 0, image, torch.zeros_like(image))
-    return Panorama(image, weight, extent, gains, blend)
+    return Panorama(image, weight, extent, gains, blend, coverage)
