@@ -19,8 +19,9 @@ fov an earlier RGB run (its ``--json``) chose for each set and search setting, s
 frames of that run, the first included; "s/frame" is its tracking time (features included) over all frames of the
 set, "search s" the time of all its field-of-view candidates. OpenCV registers what ``stitch`` keeps in its final
 panorama (``Stitcher.component()``; none when ``stitch`` fails), in ``PANORAMA`` mode with its own defaults.
-Panoramas of both go to ``--out`` (kornia-lk's of the search-on runs; the weir set carries no licence, so keep them
-out of the repository).
+Panoramas of both go to ``--out`` (kornia-lk's of the search-on runs, with their coverage maps,
+``<set>_<pyramid>_coverage.png``, and the fraction covered in the table; the weir set carries no licence, so keep
+them out of the repository).
 
 ``--seams`` also fits exposure gains to each search-on panorama (:func:`~kornia_lk.mosaic.render_frames` or
 ``render_panorama`` with ``exposure="gain"``), writes it with gains and multi-band blending
@@ -75,7 +76,7 @@ from torch import Tensor
 from tqdm import tqdm
 
 from kornia_lk.io import save_image
-from kornia_lk.mosaic import RotationTracker, TrackerConfig
+from kornia_lk.mosaic import RotationTracker, TrackerConfig, coverage_image, coverage_record
 from kornia_lk.mosaic.consistency import refine_map
 
 
@@ -201,17 +202,20 @@ def run_refinement(name: str, frames: list[Tensor], pyramid: str, out: Path) -> 
 
 
 def _panorama(run: dict[str, Any], frames: list[Tensor], out: Path, stem: str, seams: bool) -> str:
-    """Write the run's panorama (``--seams``: also its gains and overlaps, into ``run["seams"]``); its ``WxH``."""
+    """Write the run's panorama and its coverage map (``_coverage.png``, the figures into ``run["coverage"]``;
+    ``--seams``: also its gains and overlaps, into ``run["seams"]``); its ``WxH`` and the fraction covered."""
     chosen = [i for i, r in enumerate(run["results"]) if r.tracked]
     rotations = torch.stack([run["results"][i].rotation for i in chosen])
     tracked, K, canvas = [frames[i] for i in chosen], run["tracker"].K, frame_canvas(frames)
     panorama = render(tracked, rotations, K, canvas)
     save_image(out / f"{stem}.png", panorama.image)
+    save_image(out / f"{stem}_coverage.png", coverage_image(panorama.coverage))
+    run["coverage"] = coverage_record(panorama.coverage)
     if seams:
         run["seams"] = seam_figures(tracked, rotations, K, canvas, out, stem)
         for pair in run["seams"]["pairs"]:
             pair["pair"] = [chosen[k] for k in pair["pair"]]
-    return f"{panorama.size[1]}x{panorama.size[0]}"
+    return f"{panorama.size[1]}x{panorama.size[0]}, {run['coverage']['covered']:.0%} covered"
 
 
 def _seam_lines(name: str, key: str, seams: dict[str, Any]) -> list[str]:
