@@ -493,7 +493,8 @@ class TestRotationTracker:
     def test_min_view_overlap_rejects_alignments(self, camera, sweep):
         """Consecutive sweep frames overlap by about 93%: a threshold above that rejects every alignment."""
         frames, _ = sweep
-        results = RotationTracker(camera["K"], min_view_overlap=0.99).track_sequence(frames[:2], progress=False)
+        tracker = RotationTracker(camera["K"], min_view_overlap=0.99, search_wide_overlap=None)
+        results = tracker.track_sequence(frames[:2], progress=False)
         assert results[0].tracked and not results[1].tracked
 
     def test_border_crop(self, camera, sweep):
@@ -732,7 +733,7 @@ class TestTrackerConfig:
         assert config.motion_model in MOTION_MODELS and config.lk_options == {}
         assert (config.search, config.search_starts, config.search_rank) == (True, 4, "correlation")
         assert (config.refine, config.refine_overlap) == (True, 0.3)
-        assert (config.search_ratio, len(TrackerConfig.field_names())) == (0.8, 29)
+        assert (config.search_ratio, config.search_wide_overlap, len(TrackerConfig.field_names())) == (0.8, 0.15, 30)
 
     @pytest.mark.parametrize(
         ("field", "value"),
@@ -884,7 +885,7 @@ class TestTrackerParts:
 
     def test_budget_bounds_the_cost_of_a_lost_frame(self, camera, sweep):
         """A frame of another scene runs at most 1 + recovery_budget alignments (without the global search; with it,
-        search_starts more); the exhaustive search runs more."""
+        search_starts more in each of its two searches); the exhaustive search runs more."""
         frames, _ = sweep
         sequence = [*frames[:8], other_scene("graf2.jpg")[0]]
         counts = {}
@@ -897,7 +898,7 @@ class TestTrackerParts:
         off = RotationTracker(K=camera["K"], recovery_budget=0, search=False).track_sequence(sequence, progress=False)
         assert not off[-1].tracked and off[-1].attempts == 1
         searched = RotationTracker(K=camera["K"], search_starts=3).track_sequence(sequence, progress=False)[-1]
-        assert searched.found == "lost" and counts[4] < searched.attempts <= 1 + 4 + 3
+        assert searched.found == "lost" and counts[4] < searched.attempts <= 1 + 4 + 2 * 3  # two searches
 
     def test_budgeted_recovery_keeps_the_exhaustive_poses_on_a_sweep(self, camera, sweep, tracked_sweep):
         """Where every first alignment is strong the poses are those of the exhaustive search, bit for bit; after a

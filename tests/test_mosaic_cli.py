@@ -82,7 +82,7 @@ def test_mosaic_writes_panorama_and_poses(sequence, tmp_path, capsys):
     assert all(FRAME_KEYS <= set(entry) for entry in frames)
     assert all(entry["tracked"] for entry in frames) and frames[0]["keyframe"]
     assert {entry["found"] for entry in frames} <= {"tracked", "searched", "relocalised"}
-    assert document["search"] == {"starts": 4, "spacing": 2.0, "roll": 0.0, "ratio": 0.8}
+    assert document["search"] == {"starts": 4, "spacing": 2.0, "roll": 0.0, "ratio": 0.8, "wide_overlap": 0.15}
     refined = document["refinement"]  # on by default: keyframe pairs aligned, edge angles before and after
     assert refined["pairs_accepted"] >= len(document["keyframes"]) - 1 and "refinement:" in stdout
     assert refined["mean_edge_degrees_after"] <= refined["mean_edge_degrees_before"] + 1e-9
@@ -246,6 +246,10 @@ def test_search_flags_and_found(jump, tmp_path, capsys):
     assert main([*argv, "--poses", str(tmp_path / "off.json"), "--no-search"]) == 0
     off = json.loads((tmp_path / "off.json").read_text())
     assert [entry["found"] for entry in off["frames"]] == ["tracked", "lost"] and off["search"] is None
+    assert main([*argv, "--poses", str(tmp_path / "narrow.json"), "--no-wide-search"]) == 0
+    narrow = json.loads((tmp_path / "narrow.json").read_text())
+    assert narrow["search"]["wide_overlap"] is None and on["search"]["wide_overlap"] == 0.15
+    assert [entry["found"] for entry in narrow["frames"]] == ["tracked", "searched"]  # the first search found it
 
 
 def test_help_states_the_search_defaults(capsys):

@@ -71,7 +71,30 @@ def test_offsets_reach_and_step() -> None:
     assert rolled.shape[0] > offsets.shape[0] and rolled.shape[0] % offsets.shape[0] == 0
 
 
-@pytest.mark.parametrize("bad", [dict(spacing=0.0), dict(spacing=0.1, min_overlap=1.0), dict(spacing=0.1, roll=-1)])
+def test_ring_offsets_are_the_wider_grid_without_the_inner_one() -> None:
+    K = intrinsics_from_fov(FOV, *SIZE)
+
+    def pan_tilt(offsets: torch.Tensor) -> set[tuple[float, float]]:
+        pan = torch.atan2(offsets[:, 0, 2], offsets[:, 2, 2])
+        tilt = torch.asin(-offsets[:, 1, 2])
+        return {(round(float(p), 4), round(float(t), 4)) for p, t in zip(pan, tilt, strict=True)}
+
+    inner = pan_tilt(search_offsets(K, SIZE, spacing=0.1, min_overlap=0.3))
+    wide = pan_tilt(search_offsets(K, SIZE, spacing=0.1, min_overlap=0.15))
+    ring = pan_tilt(search_offsets(K, SIZE, spacing=0.1, min_overlap=0.15, inner_overlap=0.3))
+    assert ring and not ring & inner and ring | inner == wide and (0.0, 0.0) not in ring
+    assert search_offsets(K, SIZE, spacing=10.0, min_overlap=0.15, inner_overlap=0.3).shape == (0, 3, 3)
+
+
+@pytest.mark.parametrize(
+    "bad",
+    [
+        dict(spacing=0.0),
+        dict(spacing=0.1, min_overlap=1.0),
+        dict(spacing=0.1, roll=-1),
+        dict(spacing=0.1, min_overlap=0.3, inner_overlap=0.3),
+    ],
+)
 def test_offsets_refuse_bad_settings(bad) -> None:
     with pytest.raises(ValueError):
         search_offsets(intrinsics_from_fov(FOV, *SIZE), SIZE, **bad)
@@ -88,6 +111,8 @@ def test_offsets_refuse_bad_settings(bad) -> None:
         dict(search=1),
         dict(search_ratio=1.0),
         dict(search_ratio=0.0),
+        dict(search_wide_overlap=0.3),
+        dict(search_wide_overlap=0.0),
     ],
 )
 def test_config_refuses_bad_search_settings(bad) -> None:
@@ -137,6 +162,21 @@ def test_sparse_jumps_are_registered_by_the_search(sparse) -> None:
     assert {frame.found for frame in found} <= set(FOUND)
     config = TrackerConfig()
     assert max(frame.attempts for frame in found) <= 1 + config.recovery_budget + config.search_starts
+
+
+@pytest.mark.parametrize("pan", [45.0, 47.0])
+def test_a_photograph_overlapping_by_a_quarter_is_registered_by_the_wider_search(pan) -> None:
+    """A view 45-47 degrees of pan from the keyframe (60 degree field of view) overlaps it by 23-25%, below
+    ``min_view_overlap = 0.3``: the first search cannot accept it, the ring of the second one finds it."""
+    frames, rotations = views(SCENE, [0.0, pan], [0.0, 3.0])
+    without = track(frames, search_wide_overlap=None)[1]
+    assert not without.tracked
+    found = track(frames)[1]
+    assert found.tracked and found.found == "searched", (found.found, found.quality)
+    assert 0.15 <= found.overlap < TrackerConfig().min_view_overlap
+    assert angle_degrees(found.rotation, rotations[1]) < TOLERANCE
+    config = TrackerConfig()
+    assert found.attempts <= 1 + config.recovery_budget + 2 * config.search_starts
 
 
 def test_search_starts_bound_the_alignments(sparse) -> None:

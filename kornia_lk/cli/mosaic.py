@@ -140,6 +140,14 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         "rotations around the last pose and every keyframe (default: search)",
     )
     parser.add_argument(
+        "--no-wide-search",
+        dest="wide_search",
+        action="store_false",
+        help="where the global search finds nothing, report the frame lost without the second search of the "
+        f"rotations overlapping a keyframe by down to {defaults['search_wide_overlap']:g} (default: search them, "
+        "for photographs overlapping their neighbour by less than a third)",
+    )
+    parser.add_argument(
         "--search-starts",
         metavar="N",
         type=int_at_least(1),
@@ -236,6 +244,8 @@ def _tracker_options(args: argparse.Namespace, device: torch.device) -> dict[str
     if args.keyframe_overlap is not None:
         options["keyframe_overlap"] = args.keyframe_overlap
     options["search"] = args.search
+    if not args.wide_search:
+        options["search_wide_overlap"] = None
     options["refine"] = args.refine
     if args.search_starts is not None:
         options["search_starts"] = args.search_starts

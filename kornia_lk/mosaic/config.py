@@ -68,6 +68,10 @@ class TrackerConfig:
             the best of the search's alignments passes ``min_quality`` at one of two scales and beats the others by
             Lowe's ratio test at this ratio of gradient distances, in ``(0, 1)``; ``None``: the search's alignments
             pass the tracker's checks only. Used with ``search_rank="correlation"``.
+        search_wide_overlap: where the search finds nothing, search once more over the ring of rotations beyond
+            its grid out to this overlap with a keyframe, the ring's alignments judged by the checks at this
+            overlap instead of ``min_view_overlap`` (never on evidence): a photograph overlapping its neighbour by
+            less than ``min_view_overlap``; in ``(0, min_view_overlap)``, or ``None``: no second search.
         refine: after tracking, align every pair of overlapping keyframes and refine the keyframe rotations
             jointly (:func:`~kornia_lk.mosaic.consistency.refine_map`, which ``kornia-lk mosaic`` calls; tracking
             itself is the same either way); ``False`` keeps the poses as tracked.
@@ -118,6 +122,7 @@ class TrackerConfig:
     search_roll: float = 0.0
     search_rank: str = "correlation"
     search_ratio: float | None = 0.8
+    search_wide_overlap: float | None = 0.15
     refine: bool = True
     refine_overlap: float = 0.3
     min_texture: float = 0.01
@@ -186,6 +191,11 @@ class TrackerConfig:
             raise ValueError(f"search_rank must be one of {SEARCH_RANKS}, got {self.search_rank!r}")
         if self.search_ratio is not None and not 0.0 < self.search_ratio < 1.0:
             raise ValueError(f"search_ratio must be in (0, 1) or None, got {self.search_ratio}")
+        if self.search_wide_overlap is not None and not 0.0 < self.search_wide_overlap < self.min_view_overlap:
+            raise ValueError(
+                f"search_wide_overlap must be in (0, min_view_overlap={self.min_view_overlap}) or None, "
+                f"got {self.search_wide_overlap}"
+            )
         if not isinstance(self.refine, bool):
             raise ValueError(f"refine must be True or False, got {self.refine!r}")
         if not 0.0 < self.refine_overlap <= 1.0:

@@ -7,12 +7,17 @@ from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 
 import torch
+from kornia.geometry.liegroup import So3
 from torch import Tensor
 
+from kornia_lk.lk import LucasKanade
 from kornia_lk.mosaic.checks import check_intrinsics, check_rotations, check_size
 from kornia_lk.mosaic.projection import camera_rays, pixel_coordinates, pixels_inside
 from kornia_lk.prepared import PreparedTemplate
 from kornia_lk.pyramids import PyramidLevel
+from kornia_lk.quality import warped_gradient_ncc
+from kornia_lk.result import AlignmentResult
+from kornia_lk.warps import Rotation
 
 __all__ = ["Keyframe", "KeyframeMap", "view_overlap"]
 
@@ -177,6 +182,42 @@ class KeyframeMap(Sequence[Keyframe]):
         if any(level is None for level in levels):
             raise ValueError("these keyframes keep no score level")
         return _batched(levels)
+
+    def align(
+        self,
+        lk: LucasKanade,
+        levels: list[PyramidLevel],
+        score_level: PyramidLevel,
+        indices: Sequence[int],
+        inits: Sequence[Tensor],
+        fraction: Callable[[tuple | None], float],
+    ) -> tuple[AlignmentResult, Tensor, Tensor]:
+        """Align a frame to keyframes ``indices`` from its poses ``inits`` (``(3, 3)`` world-from-camera each), as
+        one batch with the rotation warp of this map's ``K``.
+
+        Args:
+            lk: the tracker's LK layer.
+            levels: the frame's pyramid, batch 1.
+            score_level: the frame's score level (:class:`~kornia_lk.mosaic.quality.QualityLevel`), batch 1.
+            indices: keyframe indices, one per alignment.
+            inits: starting world-from-camera rotations, one per alignment.
+            fraction: the canvas fraction of a region (:meth:`~kornia_lk.mosaic.canvas.FrameCanvas.fraction`): the
+                result's ``overlap`` is made a fraction of each keyframe's own pixels.
+
+        Returns:
+            The :class:`~kornia_lk.result.AlignmentResult`, the ``(B, 3, 3)`` world-from-camera rotations of the
+            frame it gives and their ``(B,)`` :func:`~kornia_lk.quality.warped_gradient_ncc` scores.
+        """
+        keyframe_rotations = self.rotations[list(indices)]  # (B, 3, 3)
+        predicted = torch.stack(list(inits))  # (B, 3, 3) R_wf
+        init = Rotation(self.K).from_rotation_matrix(predicted.transpose(-1, -2) @ keyframe_rotations)
+        references = [level.with_features(level.features.expand(len(indices), -1, -1, -1)) for level in levels]
+        result = lk.align_levels(self.templates(indices), references, init)
+        result.overlap = result.overlap / self.fractions(indices, fraction).to(result.overlap)
+        relative = So3.exp(result.params).matrix()  # R = R_wf^T R_wk
+        rotations = keyframe_rotations @ relative.transpose(-1, -2)  # R_wf = R_wk R^T
+        quality, _ = warped_gradient_ncc(self.score_levels(indices), score_level, result.matrix)
+        return result, rotations, quality
 
 
 def _batched(levels: list[PyramidLevel]) -> PyramidLevel:

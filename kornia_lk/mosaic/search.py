@@ -59,11 +59,17 @@ def _mean_focal(K: Tensor) -> float:
 
 
 def search_offsets(
-    K: Tensor, size: tuple[int, int], spacing: float, min_overlap: float = 0.3, roll: float = 0.0
+    K: Tensor,
+    size: tuple[int, int],
+    spacing: float,
+    min_overlap: float = 0.3,
+    roll: float = 0.0,
+    inner_overlap: float | None = None,
 ) -> Tensor:
     """Camera-frame offsets of a search grid: pan and tilt every ``spacing`` radians out to ``(1 - min_overlap)``
     of the field of view either side, and roll in ``[-roll, roll]`` at the step that moves the image corners by
-    ``spacing * f``; the identity first, then by increasing angle.
+    ``spacing * f``; the identity first, then by increasing angle. With ``inner_overlap``, only the ring beyond the
+    grid of that overlap: the offsets whose pan or tilt reaches past ``(1 - inner_overlap)`` of the field of view.
 
     A pose around a centre ``C`` (world-from-camera) is ``C @ offset``: pans turn the camera right, tilts raise it
     (:func:`~kornia_lk.mosaic.pan_tilt_rotation`).
@@ -74,9 +80,10 @@ def search_offsets(
         spacing: grid step in radians, ``> 0``.
         min_overlap: overlap of the farthest offsets with the centre's view, in ``[0, 1)``.
         roll: largest roll in radians, ``>= 0`` (0: no roll).
+        inner_overlap: leave out the grid reaching this overlap, in ``(min_overlap, 1)``; ``None``: keep it.
 
     Returns:
-        ``(G, 3, 3)`` rotations in ``K``'s dtype.
+        ``(G, 3, 3)`` rotations in ``K``'s dtype (``G`` may be 0 with ``inner_overlap``).
 
     Example:
         >>> K = torch.tensor([[100.0, 0.0, 49.5], [0.0, 100.0, 49.5], [0.0, 0.0, 1.0]])
@@ -90,6 +97,8 @@ def search_offsets(
         raise ValueError(f"min_overlap must be in [0, 1), got {min_overlap}")
     if not roll >= 0:
         raise ValueError(f"roll must be >= 0 radians, got {roll}")
+    if inner_overlap is not None and not min_overlap < inner_overlap < 1.0:
+        raise ValueError(f"inner_overlap must be in (min_overlap={min_overlap}, 1) or None, got {inner_overlap}")
     height, width = size
     fx, fy, cx, cy = (float(v) for v in (K[0, 0], K[1, 1], K[0, 2], K[1, 2]))
     fov_x = math.atan((width - 1 - cx + 0.5) / fx) + math.atan((cx + 0.5) / fx)
@@ -103,8 +112,12 @@ def search_offsets(
     tilts = steps((1.0 - min_overlap) * fov_y, spacing)
     half_diagonal = 0.5 * math.hypot(width, height)
     rolls = steps(roll, spacing * (fx + fy) / 2.0 / half_diagonal) if roll > 0 else torch.zeros(1, dtype=torch.float64)
-    pan, tilt, rol = torch.meshgrid(pans, tilts, rolls, indexing="ij")
-    offsets = pan_tilt_rotation(pan.reshape(-1), tilt.reshape(-1), rol.reshape(-1))
+    pan, tilt, rol = (grid.reshape(-1) for grid in torch.meshgrid(pans, tilts, rolls, indexing="ij"))
+    if inner_overlap is not None:  # the ring: beyond the inner grid's last pan or tilt
+        inner_pan, inner_tilt = (steps((1.0 - inner_overlap) * fov, spacing)[-1] for fov in (fov_x, fov_y))
+        ring = (pan.abs() > inner_pan + 1e-9) | (tilt.abs() > inner_tilt + 1e-9)
+        pan, tilt, rol = pan[ring], tilt[ring], rol[ring]
+    offsets = pan_tilt_rotation(pan, tilt, rol).reshape(-1, 3, 3)
     cos = ((offsets.diagonal(dim1=-2, dim2=-1).sum(-1) - 1.0) / 2.0).clamp(-1.0, 1.0)
     order = torch.argsort(torch.acos(cos).round(decimals=9), stable=True)
     return offsets[order].to(K.dtype)
@@ -144,6 +157,8 @@ class RotationSearch:
         ratio: with ``rank="correlation"``, accept one of the search's alignments on distinct evidence
             (:mod:`~kornia_lk.mosaic.evidence`) at this ratio of gradient distances; ``None``: never.
         min_quality: the tracker's quality gate, which the evidence applies too.
+        inner_overlap: search only the ring of the grid beyond the grid of this overlap (the second, wider search
+            after a first one with ``min_overlap = inner_overlap`` found nothing); ``None``: the whole grid.
 
     Attributes:
         evidence: the :class:`~kornia_lk.mosaic.evidence.SearchEvidence` of each alignment of the last
@@ -166,6 +181,7 @@ class RotationSearch:
         rank: str = "correlation",
         ratio: float | None = None,
         min_quality: float = 0.5,
+        inner_overlap: float | None = None,
     ) -> None:
         if starts < 1 or levels < 1 or not spacing > 0:
             raise ValueError(f"starts and levels must be >= 1 and spacing > 0, got {starts}, {levels}, {spacing}")
@@ -174,6 +190,9 @@ class RotationSearch:
         self.starts, self.spacing, self.levels = int(starts), float(spacing), int(levels)
         self.min_overlap, self.roll = float(min_overlap), float(roll)
         self.rank, self.ratio, self.min_quality = rank, ratio, float(min_quality)
+        if inner_overlap is not None and not self.min_overlap < inner_overlap < 1.0:
+            raise ValueError(f"inner_overlap must be in (min_overlap={min_overlap}, 1) or None, got {inner_overlap}")
+        self.inner_overlap = None if inner_overlap is None else float(inner_overlap)
         self.evidence: list[SearchEvidence] = []
         self.verdict: Verdict | None = None
         self._frame_gray: tuple[PyramidLevel, float] | None = None  # the last searched frame's gray level, stride
@@ -188,9 +207,22 @@ class RotationSearch:
         evidence = {"ratio": config.search_ratio, "min_quality": config.min_quality}
         return cls(*settings, rank=config.search_rank, **evidence)
 
+    @classmethod
+    def wide_of(cls, config: TrackerConfig) -> RotationSearch | None:
+        """The second, wider search of a tracker's settings: the ring out to ``search_wide_overlap`` beyond the
+        first search's grid, its alignments judged by the tracker's checks at that overlap, never on evidence (with
+        little of the keyframe in view the correlation of few pixels is high by chance); ``None`` where
+        ``search_wide_overlap`` is."""
+        if config.search_wide_overlap is None:
+            return None
+        roll = math.radians(config.search_roll)
+        settings = (config.search_starts, config.search_spacing, config.search_levels, config.search_wide_overlap, roll)
+        options = {"ratio": None, "min_quality": config.min_quality, "inner_overlap": config.min_view_overlap}
+        return cls(*settings, rank=config.search_rank, **options)
+
     def recover(
         self,
-        align: Callable[[list[int], list[Tensor]], Attempts],
+        align: Callable[..., Attempts],
         attempts: Attempts,
         lk: LucasKanade,
         keyframes: KeyframeMap,
@@ -201,7 +233,9 @@ class RotationSearch:
         """``attempts`` joined by the alignments from the search's starts (one batch; none when it finds none).
 
         Args:
-            align: aligns the frame to keyframe indices from ``(3, 3)`` starting rotations, as one batch.
+            align: aligns the frame to keyframe indices from ``(3, 3)`` starting rotations, as one batch (and, for
+                a search with ``inner_overlap``, judges them at a third argument, the view overlap its checks
+                require: this search's ``min_overlap``).
             attempts: the frame's alignments so far.
             lk: as in :meth:`search`.
             keyframes: as in :meth:`search`.
@@ -212,7 +246,8 @@ class RotationSearch:
         starts = self.search(lk, keyframes, frame, levels, last)
         if not starts:
             return attempts
-        found = align([start.keyframe for start in starts], [start.rotation for start in starts])
+        keys, rotations = [start.keyframe for start in starts], [start.rotation for start in starts]
+        found = align(keys, rotations) if self.inner_overlap is None else align(keys, rotations, self.min_overlap)
         if self.ratio is not None and self.rank == "correlation":
             focal = _mean_focal(keyframes.K)
             self.evidence = self._evidence(keyframes, starts, found, focal)
@@ -250,7 +285,8 @@ class RotationSearch:
         key = (tuple(K.flatten().tolist()), tuple(size), float(stride), K.device, K.dtype)
         if self._offsets is None or self._offsets[0] != key:
             focal = _mean_focal(K)
-            offsets = search_offsets(K, size, self.spacing * stride / focal, self.min_overlap, self.roll)
+            spacing = self.spacing * stride / focal
+            offsets = search_offsets(K, size, spacing, self.min_overlap, self.roll, self.inner_overlap)
             self._offsets = (key, offsets)
         return self._offsets[1]
 
@@ -320,6 +356,8 @@ class RotationSearch:
         coarse = list(levels[-depth:])
         stride = float(max(coarse[-1].stride))
         offsets = self.offsets(keyframes.K, keyframes.size, stride)
+        if not len(offsets):
+            return []
         warp = Rotation(keyframes.K)
         image = self._gray(frame, stride) if self.rank == "correlation" else None
         self._frame_gray = None if image is None else (image, stride)

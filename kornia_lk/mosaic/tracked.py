@@ -98,7 +98,13 @@ class Attempts:
 
     @classmethod
     def judge(
-        cls, indices: list[int], rotations: Tensor, result: AlignmentResult, quality: Tensor, config: TrackerConfig
+        cls,
+        indices: list[int],
+        rotations: Tensor,
+        result: AlignmentResult,
+        quality: Tensor,
+        config: TrackerConfig,
+        min_view_overlap: float | None = None,
     ) -> Attempts:
         """The tracker's checks on one batch of alignments (steps 4 and 5 of
         :class:`~kornia_lk.mosaic.RotationTracker`).
@@ -114,6 +120,8 @@ class Attempts:
             result: the batch's :class:`~kornia_lk.result.AlignmentResult`.
             quality: ``(B,)`` :func:`~kornia_lk.mosaic.warped_gradient_ncc` scores.
             config: the tracker's settings.
+            min_view_overlap: the view overlap required instead of ``config.min_view_overlap`` (the second, wider
+                global search's), or ``None``.
         """
         status = result.final_status
         converged = status == Status.CONVERGED
@@ -121,7 +129,8 @@ class Attempts:
         ran = result.iterations[:, 0] > 0  # the finest level ran
         finite = torch.isfinite(result.params).all(-1) & torch.isfinite(result.cost)
         sound = status_ok & ran & finite
-        accepted = sound & (result.overlap >= config.min_view_overlap) & (quality >= config.min_quality)
+        min_view_overlap = config.min_view_overlap if min_view_overlap is None else min_view_overlap
+        accepted = sound & (result.overlap >= min_view_overlap) & (quality >= config.min_quality)
         strong = accepted & converged & (quality >= config.keyframe_quality)
         quality = torch.nan_to_num(quality, nan=0.0)
         return cls(list(indices), rotations, accepted, strong, quality, result.cost, status, result.overlap, sound)

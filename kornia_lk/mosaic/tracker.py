@@ -14,7 +14,6 @@ from collections.abc import Callable, Iterable
 from typing import Any
 
 import torch
-from kornia.geometry.liegroup import So3
 from torch import Tensor, nn
 from tqdm.auto import tqdm
 
@@ -25,7 +24,7 @@ from kornia_lk.mosaic.config import TrackerConfig
 from kornia_lk.mosaic.features import CNN_BORDER_CROP, TRACKER_VGG16_LEVELS, tracker_pyramid
 from kornia_lk.mosaic.keyframes import Keyframe, KeyframeMap
 from kornia_lk.mosaic.prediction import PosePredictor
-from kornia_lk.mosaic.quality import QualityLevel, warped_gradient_ncc
+from kornia_lk.mosaic.quality import QualityLevel
 from kornia_lk.mosaic.recovery import RecoveryPlanner, keyframe_order
 from kornia_lk.mosaic.search import RotationSearch
 from kornia_lk.mosaic.tracked import Attempts, TrackedFrame
@@ -71,8 +70,10 @@ class RotationTracker:
        attempt of highest quality wins. If none is accepted and ``search`` is on, a grid of rotations around the
        last pose and every keyframe is scored on the coarsest level and at most ``search_starts`` full
        alignments run from the best (:class:`~kornia_lk.mosaic.search.RotationSearch`; ``found`` says
-       ``"searched"``, or ``"relocalised"`` after lost frames). If still none is accepted the frame is lost: it
-       keeps the last tracked pose and is not added to the map.
+       ``"searched"``, or ``"relocalised"`` after lost frames); if none of those is accepted either, the ring of
+       rotations beyond that grid out to ``search_wide_overlap`` is searched the same way, its alignments judged
+       at that overlap. If still none is accepted the frame is lost: it keeps the last tracked pose and is not
+       added to the map.
     6. A tracked frame becomes a keyframe when its overlap with every keyframe is below ``keyframe_overlap``, or
        (``refresh_ratio``) when its quality fell below ``refresh_ratio`` times the best quality any frame scored
        against the same keyframe and the alignment is strong: the scene's appearance has drifted (lighting,
@@ -170,6 +171,7 @@ class RotationTracker:
         config = self.config
         self._recovery = RecoveryPlanner(config.recovery_budget, config.min_view_overlap, config.recovery_batch)
         self._search = RotationSearch.of(config) if config.search else None
+        self._wide_search = RotationSearch.wide_of(config) if config.search else None
 
     @property
     def keyframes(self) -> list[Keyframe]:
@@ -264,8 +266,9 @@ class RotationTracker:
         if not bool(attempt.strong[0]) and self.config.recovery_budget > 0:
             attempt = self._recovery.recover(align, attempt, self.map, order, overlaps, prediction, self._motion.last)
         before = len(attempt.indices)
-        if self._search is not None and not bool(attempt.accepted.any()):
-            attempt = self._search.recover(align, attempt, self.lk, self.map, frame, levels, self._motion.last)
+        for search in (self._search, self._wide_search):  # the second: the ring beyond the first's grid
+            if search is not None and not bool(attempt.accepted.any()):
+                attempt = search.recover(align, attempt, self.lk, self.map, frame, levels, self._motion.last)
         attempts, k = len(attempt.indices), attempt.best()
         found = "tracked" if k < before else "relocalised" if self._motion.missed else "searched"
         keyframe_index, rotation, status = attempt.indices[k], attempt.rotations[k], int(attempt.status[k])
@@ -332,20 +335,18 @@ class RotationTracker:
         return Keyframe(frame, levels, rotation, index, score_level, prepared=prepared, region=self._region)
 
     def _align(
-        self, levels: list[PyramidLevel], score_level: PyramidLevel, indices: list[int], inits: list[Tensor]
+        self,
+        levels: list[PyramidLevel],
+        score_level: PyramidLevel,
+        indices: list[int],
+        inits: list[Tensor],
+        min_view_overlap: float | None = None,
     ) -> Attempts:
-        """Align the frame to keyframes ``indices`` from predicted poses ``inits`` (one batch)."""
+        """Align the frame to keyframes ``indices`` from predicted poses ``inits`` (one batch), judged by the
+        tracker's checks (with ``min_view_overlap`` instead of its own where given)."""
         assert self.map is not None and self.lk is not None
-        keyframe_rotations = self.map.rotations[indices]  # (B, 3, 3)
-        predicted = torch.stack(inits)  # (B, 3, 3) R_wf
-        init = Rotation(self.K).from_rotation_matrix(predicted.transpose(-1, -2) @ keyframe_rotations)
-        references = [level.with_features(level.features.expand(len(indices), -1, -1, -1)) for level in levels]
-        result = self.lk.align_levels(self.map.templates(indices), references, init)
-        result.overlap = result.overlap / self.map.fractions(indices, self._canvas.fraction).to(result.overlap)
-        relative = So3.exp(result.params).matrix()  # R = R_wf^T R_wk
-        rotations = keyframe_rotations @ relative.transpose(-1, -2)  # R_wf = R_wk R^T
-        quality, _ = warped_gradient_ncc(self.map.score_levels(indices), score_level, result.matrix)
-        return Attempts.judge(indices, rotations, result, quality, self.config)
+        result, rotations, quality = self.map.align(self.lk, levels, score_level, indices, inits, self._canvas.fraction)
+        return Attempts.judge(indices, rotations, result, quality, self.config, min_view_overlap)
 
     def _record_lost(
         self,
