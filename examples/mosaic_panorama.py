@@ -12,8 +12,9 @@ angle, so it does not depend on the image scale: the Adobe sequences (gray, down
 The winning run's keyframe rotations are refined jointly over every pair of overlapping keyframes
 (:func:`kornia_lk.mosaic.consistency.refine_map`). Every tracked frame of the winning run is projected onto an
 equirectangular panorama and feather-blended
-(:func:`kornia_lk.mosaic.render_panorama`). Writes ``OUT/<name>.png`` (``<name>_vgg16.png`` with ``--pyramid vgg16``)
-and ``OUT/<name>_poses.json`` (the field-of-view search, ``K``, and per frame the file, world-from-camera rotation,
+(:func:`kornia_lk.mosaic.render_panorama`). Writes ``OUT/<name>.png`` (``<name>_vgg16.png`` with ``--pyramid vgg16``),
+its coverage map ``OUT/<name>_coverage.png`` (frames per pixel, :func:`kornia_lk.mosaic.coverage_image`) and
+``OUT/<name>_poses.json`` (the field-of-view search, ``K``, and per frame the file, world-from-camera rotation,
 keyframe and tracked flags, how it was found (``tracked``, ``searched``, ``relocalised``, ``lost``), cost and
 quality), and prints a table.
 
@@ -35,7 +36,7 @@ from torch import Tensor
 from tqdm import tqdm
 
 from kornia_lk.io import load_image, save_image, write_json_atomic
-from kornia_lk.mosaic import TrackerConfig, render_panorama
+from kornia_lk.mosaic import TrackerConfig, coverage_image, coverage_record, render_panorama
 from kornia_lk.mosaic.consistency import refine_map
 from kornia_lk.mosaic.focal import FovTrial, estimate_fov, track_at_fov
 from kornia_lk.mosaic.tracker import TRACKER_VGG16_LEVELS
@@ -153,6 +154,7 @@ def build(name: str, args: argparse.Namespace) -> dict[str, Any]:
     suffix = "" if args.pyramid == "rgb" else f"_{args.pyramid}"
     image_path, poses_path = args.out / f"{name}{suffix}.png", args.out / f"{name}{suffix}_poses.json"
     save_image(image_path, panorama.image)
+    save_image(args.out / f"{name}{suffix}_coverage.png", coverage_image(panorama.coverage))
     write_json_atomic(poses_path, _poses(paths, trials, args.pyramid))
     return {
         "sequence": name,
@@ -163,6 +165,7 @@ def build(name: str, args: argparse.Namespace) -> dict[str, Any]:
         "keyframes": len(best.tracker.keyframes),
         "quality": best.quality,
         "panorama": f"{panorama.size[1]}x{panorama.size[0]}",
+        "covered": coverage_record(panorama.coverage)["covered"],
         "seconds": sum(trial.seconds for trial in trials),
         "file": image_path,
     }
@@ -170,12 +173,13 @@ def build(name: str, args: argparse.Namespace) -> dict[str, Any]:
 
 def _table(rows: list[dict[str, Any]]) -> str:
     header = f"{'sequence':<11} {'frames':>6} {'size':>8} {'fov':>5} {'tracked':>7} {'keyfr.':>6} {'quality':>7}  "
-    header += f"{'panorama':>9} {'search s':>8}  file"
+    header += f"{'panorama':>9} {'covered':>7} {'search s':>8}  file"
     lines = [header, "-" * len(header)]
     for r in rows:
         lines.append(
             f"{r['sequence']:<11} {r['frames']:>6} {r['size']:>8} {r['fov']:>5.1f} {r['tracked']:>7} "
-            f"{r['keyframes']:>6} {r['quality']:>7.3f}  {r['panorama']:>9} {r['seconds']:>8.1f}  {r['file']}"
+            f"{r['keyframes']:>6} {r['quality']:>7.3f}  {r['panorama']:>9} {r['covered']:>7.0%} {r['seconds']:>8.1f}  "
+            f"{r['file']}"
         )
     return "\n".join(lines)
 
