@@ -12,7 +12,13 @@ import torch
 from helpers import bundled_image
 
 from kornia_lk.mosaic import RotationTracker, TrackerConfig, pan_tilt_rotation, render_rotation_sequence
-from kornia_lk.mosaic.evidence import SearchEvidence, accept_on_evidence, choose_on_evidence, gradient_distance
+from kornia_lk.mosaic.evidence import (
+    SearchEvidence,
+    accept_on_evidence,
+    choose_on_evidence,
+    gradient_distance,
+    reached_before,
+)
 from kornia_lk.mosaic.keyframes import Keyframe, KeyframeMap
 from kornia_lk.mosaic.search import FOUND, RotationSearch, search_offsets
 from kornia_lk.mosaic.tracked import Attempts
@@ -236,6 +242,31 @@ def test_evidence_accepts_a_distinct_result_and_refuses_an_ambiguous_one() -> No
     assert same_basin.index is None and same_basin.runner_up == -math.inf  # no alternative: no evidence
     unsound = [SearchEvidence(0.9, 0.9, 0.0, 0.9, False)] * 2
     assert choose(unsound, ends).candidate is None
+
+
+def test_evidence_does_not_overrule_the_checks_on_a_pose_they_judged() -> None:
+    """Condition 5: an alignment run before the search (prediction, recovery) that ended in the candidate's basin
+    and was sound refuses the verdict; one ending elsewhere, or unsound, does not."""
+    evidence, ends = two_basins(0.4)  # the candidate, alignment 0, ends at the identity; two grid steps: 10 px
+    verdict = choose(evidence, ends)
+    assert verdict.index == 0 and not verdict.reached
+
+    def before(pans: list[float], sound: list[bool]) -> Attempts:
+        count = len(pans)
+        rotations = pan_tilt_rotation(torch.tensor(pans))
+        no = torch.zeros(count, dtype=torch.bool)
+        zeros = torch.zeros(count)
+        return Attempts([0] * count, rotations, no, no, zeros, zeros, zeros, zeros, torch.tensor(sound))
+
+    judged = reached_before(verdict, before([0.5, 0.05], [True, True]), ends, focal=100.0, apart=10.0)  # 5 px away
+    assert judged.index is None and judged.reached and judged.candidate == 0
+    elsewhere = reached_before(verdict, before([0.5, -0.3], [True, True]), ends, focal=100.0, apart=10.0)  # 30 px
+    assert elsewhere is verdict
+    unsound = reached_before(verdict, before([0.0], [False]), ends, focal=100.0, apart=10.0)
+    assert unsound is verdict
+    assert reached_before(verdict, before([], []), ends, focal=100.0, apart=10.0) is verdict
+    refused = choose(*two_basins(0.85))
+    assert reached_before(refused, before([0.0], [True]), ends, focal=100.0, apart=10.0) is refused
 
 
 def test_accept_on_evidence_only_where_nothing_passed_the_checks() -> None:

@@ -21,7 +21,13 @@ on evidence when
 4. it is distinct, by Lowe's ratio test on the distance ``d = sqrt(2 (1 - score))`` between the normalised gradient
    fields (a correlation is the cosine of their angle): ``d`` is at most ``ratio`` (Lowe's 0.8 by default) times the
    distance of every other alignment of the search that ended more than two grid steps away (another basin); with
-   no such alignment there is no evidence, and no acceptance.
+   no such alignment there is no evidence, and no acceptance;
+5. it is new: no sound alignment from the prediction or the recovery (run before the search, and refused by the
+   checks) ended within two grid steps of it. Where the tracker's own alignments already reached that pose, the
+   checks have judged it, and the evidence does not overrule them: under a lighting change every start can
+   converge to one biased minimum (a video frame of the courbevoie steps sequence, 3.5 degrees from the truth, from
+   the prediction and from five of six search starts alike), which the ratio test rewards; the photographs found on
+   evidence had been reached by none of those (their ends 160-760 px away).
 
 A frame of another scene has no distinct result (its alignments' scores are alike, condition 4, and low,
 condition 2) and is still reported lost; nor is a repetitive scene whose second basin scores close to the first.
@@ -38,7 +44,14 @@ from torch import Tensor
 from kornia_lk.mosaic.recovery import AGREE_PIXELS, shift_pixels
 from kornia_lk.mosaic.tracked import Attempts
 
-__all__ = ["SearchEvidence", "Verdict", "accept_on_evidence", "choose_on_evidence", "gradient_distance"]
+__all__ = [
+    "SearchEvidence",
+    "Verdict",
+    "accept_on_evidence",
+    "choose_on_evidence",
+    "gradient_distance",
+    "reached_before",
+]
 
 
 @dataclass(frozen=True)
@@ -87,6 +100,8 @@ class Verdict:
         supported: condition 3 held (the candidate, or an alignment ending with it, ended within two grid steps of
             its start).
         distance_ratio: ``gradient_distance(score) / gradient_distance(runner_up)`` (``inf`` without a runner-up).
+        reached: condition 5 failed: an alignment run before the search ended within two grid steps of the
+            candidate (see :func:`reached_before`).
     """
 
     index: int | None
@@ -95,6 +110,7 @@ class Verdict:
     runner_up: float
     supported: bool
     distance_ratio: float = math.inf
+    reached: bool = False
 
 
 def choose_on_evidence(
@@ -142,6 +158,26 @@ def choose_on_evidence(
     distinct = distance_ratio <= ratio
     accepted = best.overlap >= min_overlap and best.score >= min_quality and supported and distinct
     return Verdict(k if accepted else None, k, best.score, runner_up, supported, distance_ratio)
+
+
+def reached_before(verdict: Verdict, before: Attempts, ends: Tensor, focal: float, apart: float) -> Verdict:
+    """``verdict`` refused by condition 5 where a sound alignment of ``before`` (the frame's alignments before the
+    search) ended within ``apart`` pixels (two grid steps) of the accepted one; else ``verdict`` itself.
+
+    Args:
+        verdict: the search's :class:`Verdict`.
+        before: the alignments run before the search.
+        ends: ``(B, 3, 3)`` world-from-camera rotations the search's alignments ended at.
+        focal: focal length in pixels.
+        apart: two grid steps, in pixels.
+    """
+    if verdict.index is None or not len(before.indices):
+        return verdict
+    assert before.sound is not None
+    near = shift_pixels(ends[verdict.index], before.rotations, focal) <= apart
+    if not bool((near & before.sound).any()):
+        return verdict
+    return replace(verdict, index=None, reached=True)
 
 
 def accept_on_evidence(attempts: Attempts, verdict: Verdict) -> Attempts:

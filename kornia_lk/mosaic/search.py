@@ -30,7 +30,7 @@ from torch import Tensor
 
 from kornia_lk.lk import LucasKanade
 from kornia_lk.mosaic.config import SEARCH_RANKS, TrackerConfig
-from kornia_lk.mosaic.evidence import SearchEvidence, Verdict, accept_on_evidence, choose_on_evidence
+from kornia_lk.mosaic.evidence import SearchEvidence, Verdict, accept_on_evidence, choose_on_evidence, reached_before
 from kornia_lk.mosaic.keyframes import KeyframeMap
 from kornia_lk.mosaic.projection import pan_tilt_rotation
 from kornia_lk.mosaic.recovery import keyframe_order, shift_pixels
@@ -255,6 +255,7 @@ class RotationSearch:
             apart = 2.0 * self.spacing * self._frame_gray[1]
             settings = (self.ratio, self.min_quality, self.min_overlap)
             self.verdict = choose_on_evidence(self.evidence, found.rotations, focal, apart, *settings)
+            self.verdict = reached_before(self.verdict, attempts, found.rotations, focal, apart)
             found = accept_on_evidence(found, self.verdict)
         return attempts + found
 
