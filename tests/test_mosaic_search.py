@@ -5,6 +5,7 @@ acceptance of a searched frame on distinct evidence."""
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import kornia
 import pytest
@@ -14,13 +15,14 @@ from helpers import bundled_image
 from kornia_lk.mosaic import RotationTracker, TrackerConfig, pan_tilt_rotation, render_rotation_sequence
 from kornia_lk.mosaic.evidence import (
     SearchEvidence,
+    Verdict,
     accept_on_evidence,
     choose_on_evidence,
     gradient_distance,
     reached_before,
 )
 from kornia_lk.mosaic.keyframes import Keyframe, KeyframeMap
-from kornia_lk.mosaic.search import FOUND, RotationSearch, search_offsets
+from kornia_lk.mosaic.search import FOUND, RotationSearch, SearchStart, search_offsets
 from kornia_lk.mosaic.tracked import Attempts
 from kornia_lk.warps import intrinsics_from_fov
 
@@ -267,6 +269,41 @@ def test_evidence_does_not_overrule_the_checks_on_a_pose_they_judged() -> None:
     assert reached_before(verdict, before([], []), ends, focal=100.0, apart=10.0) is verdict
     refused = choose(*two_basins(0.85))
     assert reached_before(refused, before([0.0], [True]), ends, focal=100.0, apart=10.0) is refused
+
+
+def test_a_slid_candidate_gets_one_confirming_start_at_its_nearest_grid_point() -> None:
+    """Condition 3 by construction: where only the support is missing, the search proposes one more start, the grid
+    point of the candidate's keyframe nearest the candidate's end; it proposes none where another condition fails
+    or the candidate is supported."""
+    frames, _ = views(SCENE, [0.0, 25.0], [0.0, -8.0])
+    tracker = RotationTracker(intrinsics_from_fov(FOV, *SIZE), "gray")
+    tracker.track(frames[0])
+    search = RotationSearch(ratio=0.8)
+    levels = tracker._cropped(frames[1:2])
+    assert search.search(tracker.lk, tracker.map, frames[1:2], levels, None)  # sets the coarse stride
+    stride = search._frame_gray[1]
+    end = pan_tilt_rotation(torch.tensor([0.31]), torch.tensor([-0.12]))
+    found = Attempts([0], end, *(torch.zeros(1, dtype=torch.bool),) * 2, *(torch.zeros(1),) * 3)
+    starts = [SearchStart(0, torch.eye(3), -0.5)]
+    focal = float(tracker.K[0, 0] + tracker.K[1, 1]) / 2.0
+    slid = Verdict(None, 0, 0.9, 0.2, False, 0.3)
+    for evidence, verdict, proposed in (
+        (SearchEvidence(0.2, 0.9, 80.0, 0.5, True), slid, True),
+        (SearchEvidence(0.2, 0.9, 80.0, 0.5, True), replace(slid, supported=True), False),
+        (SearchEvidence(0.2, 0.9, 80.0, 0.5, True), replace(slid, distance_ratio=0.9), False),
+        (SearchEvidence(0.2, 0.45, 80.0, 0.5, True), slid, False),  # below the quality gate
+        (SearchEvidence(0.2, 0.9, 80.0, 0.2, True), slid, False),  # too little overlap
+    ):
+        search.evidence, search.verdict = [evidence], verdict
+        start = search._confirmation(tracker.map, starts, found, focal)
+        assert (start is not None) == proposed
+    search.evidence, search.verdict = [SearchEvidence(0.2, 0.9, 80.0, 0.5, True)], slid
+    start = search._confirmation(tracker.map, starts, found, focal)
+    grid = search.offsets(tracker.K, tracker.map.size, stride)  # keyframe 0 is the identity
+    nearest = min(range(grid.shape[0]), key=lambda i: angle_degrees(grid[i], end[0]))
+    assert start.keyframe == 0 and torch.equal(start.rotation, grid[nearest])
+    step = math.degrees(search.spacing * stride / focal)
+    assert angle_degrees(start.rotation, end[0]) < step  # within a grid step of the end
 
 
 def test_accept_on_evidence_only_where_nothing_passed_the_checks() -> None:

@@ -17,7 +17,10 @@ on evidence when
    another alignment that did so ended within :data:`~kornia_lk.mosaic.recovery.AGREE_PIXELS` of it: several
    starts may converge to one pose, and the highest score among them is a matter of rounding). An alignment that
    slid further found a pose the grid did not rank; on unrelated photographs such slides ended where a
-   quarter of the keyframe or less was in view, and the correlation of few pixels is high by chance;
+   quarter of the keyframe or less was in view, and the correlation of few pixels is high by chance. Where this
+   is the only condition that fails, the search aligns once more from the grid point nearest the candidate's
+   end (:meth:`~kornia_lk.mosaic.search.RotationSearch.recover`): that start lies in the end's basin, and the
+   candidate is supported if LK from it ends there too;
 4. it is distinct, by Lowe's ratio test on the distance ``d = sqrt(2 (1 - score))`` between the normalised gradient
    fields (a correlation is the cosine of their angle): ``d`` is at most ``ratio`` (Lowe's 0.8 by default) times the
    distance of every other alignment of the search that ended more than two grid steps away (another basin); with
