@@ -136,11 +136,9 @@ def summary(document: dict, run: MosaicRun, panorama: Any, out: str) -> str:
     else:
         height, width = panorama.image.shape[-2:]
         covered = document.get("panorama", {}).get("coverage")
-        seen = (
-            ""
-            if covered is None
-            else (f" (covered {covered['covered']:.0%}, by two frames or more {covered['overlapped']:.0%})")
-        )
+        seen = ""
+        if covered is not None:
+            seen = f" (covered {covered['covered']:.0%}, by two frames or more {covered['overlapped']:.0%})"
         lines.append(f"panorama: {width}x{height} px -> {out}{seen}")
         if covered is not None and covered["file"] is not None:
             lines.append(f"coverage: {covered['file']} (up to {covered['max_frames']} frames over a pixel)")

@@ -168,9 +168,9 @@ class RotationSearch:
         """``attempts`` joined by the alignments from the search's starts (one batch; none when it finds none).
 
         Args:
-            align: aligns the frame to keyframe indices from ``(3, 3)`` starting rotations, as one batch (and, for
-                a search with ``inner_overlap``, judges them at a third argument, the view overlap its checks
-                require: this search's ``min_overlap``).
+            align: aligns the frame to keyframe indices from ``(3, 3)`` starting rotations, as one batch, and
+                judges them with the view overlap its third argument gives (this search's ``min_overlap``: the
+                tracker's ``min_view_overlap``, or ``search_wide_overlap`` for the second search).
             attempts: the frame's alignments so far.
             lk: as in :meth:`search`.
             keyframes: as in :meth:`search`.
@@ -182,7 +182,7 @@ class RotationSearch:
         if not starts:
             return attempts
         keys, rotations = [start.keyframe for start in starts], [start.rotation for start in starts]
-        found = align(keys, rotations) if self.inner_overlap is None else align(keys, rotations, self.min_overlap)
+        found = align(keys, rotations, self.min_overlap)
         if self.ratio is not None and self.rank == "correlation":
             focal = _mean_focal(keyframes.K)
             self.evidence = self._evidence(keyframes, starts, found, focal)
@@ -192,8 +192,9 @@ class RotationSearch:
             self.verdict = choose_on_evidence(self.evidence, found.rotations, focal, apart, *settings)
             confirm = self._confirmation(keyframes, starts, found, focal)
             if confirm is not None:  # support by construction: LK again from the grid point nearest the end
-                starts, found = [*starts, confirm], found + align([confirm.keyframe], [confirm.rotation])
-                self.evidence = self._evidence(keyframes, starts, found, focal)
+                more = align([confirm.keyframe], [confirm.rotation], self.min_overlap)
+                self.evidence += self._evidence(keyframes, [confirm], more, focal)
+                starts, found = [*starts, confirm], found + more
                 self.verdict = choose_on_evidence(self.evidence, found.rotations, focal, apart, *settings)
             self.verdict = reached_before(self.verdict, attempts, found.rotations, focal, apart)
             found = accept_on_evidence(found, self.verdict)
