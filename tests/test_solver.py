@@ -159,14 +159,8 @@ def test_border_weight_is_the_ramp_of_the_distance_to_the_nearer_edge(border, si
 
 
 def test_non_polynomial_warp_falls_back_to_dense():
-    class Cubic(Homography):
-        def jacobian(self, points):
-            jac = super().jacobian(points).clone()
-            jac[..., 0, 0] = points[:, 0] ** 3
-            return jac
-
     points, xs, ys = _grid(6, 7)
-    assert isinstance(make_assembler(Cubic(), points, xs, ys), DenseAssembler)
+    assert isinstance(make_assembler(_CubicHomography(), points, xs, ys), DenseAssembler)
 
 
 def test_blocked_residual_pass_equals_single_pass(monkeypatch):
@@ -240,6 +234,48 @@ def test_evaluation_in_groups_of_samples_equals_one_pass(channels, reference_bat
             grouped = solver.evaluate(sub, rows)
             monkeypatch.undo()
             for a, b in zip(astuple(expected), astuple(grouped), strict=True):
+                torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
+
+
+class _CubicHomography(Homography):
+    """A homography whose Jacobian is not polynomial of degree 2 (the dense assembler's case)."""
+
+    def jacobian(self, points):
+        jac = super().jacobian(points).clone()
+        jac[..., 0, 0] = points[:, 0] ** 3
+        return jac
+
+
+@pytest.mark.parametrize("channels", [1, 40])
+@pytest.mark.parametrize("robust", [None, "huber fixed", "huber automatic"])
+def test_evaluation_in_bands_of_rows_equals_one_pass(channels, robust, monkeypatch):
+    """A level evaluated in bands of template rows (the CPU's banding of large levels) gives what one pass over
+    every row gives: moment and dense assemblers, a mask, NaN reference pixels, a subset of samples, and robust
+    losses with a fixed scale; a loss with an automatic scale (a median over the whole image) is one band."""
+    from kornia_lk.robust import Huber
+
+    generator = torch.Generator().manual_seed(6)
+    template = torch.rand(1, channels, 13, 9, generator=generator, dtype=torch.float64)
+    reference = template.roll(1, dims=-2) + 0.05 * torch.rand(1, channels, 13, 9, generator=generator)
+    reference[:, :, 0, :2] = float("nan")
+    weight = torch.rand(1, 1, 13, 9, generator=generator, dtype=torch.float64)
+    options = SolverOptions()
+    if robust is not None:
+        options = SolverOptions(robust=Huber(0.2 if robust == "huber fixed" else None))
+    params = torch.randn(4, 8, generator=generator, dtype=torch.float64) * 2e-2
+    for warp in (Homography(), _CubicHomography()):
+        solver = LevelSolver(warp, template, reference, options, weight=weight)
+        for rows in (None, torch.tensor([3, 1])):
+            sub = params if rows is None else params[rows]
+            expected = solver.evaluate(sub, rows)
+            assert len(solver.cost._bands()) == 1
+            monkeypatch.setattr(cost_module, "CPU_BAND_PIXELS", 3 * 9)  # bands of 3 rows (13 = 3 + 3 + 3 + 3 + 1)
+            bands = solver.cost._bands()
+            banded = solver.evaluate(sub, rows)
+            monkeypatch.undo()
+            assert len(bands) == (1 if robust == "huber automatic" else 5)
+            assert [(band.start, band.stop) for band in bands][-1][1] == 13
+            for a, b in zip(astuple(expected), astuple(banded), strict=True):
                 torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
 
 

@@ -33,11 +33,14 @@ from kornia_lk.solver.options import SolverOptions
 from kornia_lk.solver.sampling import residual_reductions, sample
 from kornia_lk.warps.base import Warp
 
-__all__ = ["CPU_EVALUATION_ELEMENTS", "Evaluation", "LevelCost", "TemplateState", "normalized_grid"]
+__all__ = ["CPU_BAND_PIXELS", "CPU_EVALUATION_ELEMENTS", "Evaluation", "LevelCost", "TemplateState", "normalized_grid"]
 
 #: Template pixels per group of samples evaluated together on the CPU (:meth:`LevelCost.evaluate`): a batch of many
 #: starts on a large level is evaluated this many pixels' worth of samples at a time.
 CPU_EVALUATION_ELEMENTS = 1 << 18
+
+#: Template pixels per band of rows of one CPU evaluation (:meth:`LevelCost._bands`).
+CPU_BAND_PIXELS = 1 << 16
 
 
 @dataclass
@@ -229,14 +232,46 @@ class LevelCost:
 
     def _evaluate(self, matrix: Tensor, index: Tensor | None) -> Evaluation:
         """:meth:`evaluate` of ``(b, 3, 3)`` normalised matrices (template to reference level) of the samples
-        ``index``, in one pass."""
+        ``index``: one pass per band of template rows (:meth:`_bands`), whose moments add up."""
+        partial = None
+        for rows in self._bands():
+            images = self._band_images(matrix, index, rows)
+            part = self.assembler.partial(images, index, rows)
+            partial = part if partial is None else partial.add_(part)
+        hessian, vector, sums = self.assembler.finish(partial, index, images.shape[1])  # sums: weight, cost
+        total, cost_sum = sums[:, 0], sums[:, 1]
+        # The mean over no pixel is undefined: NaN, never a cost of 0 that would look like a perfect fit. A
+        # non-finite residual (features that overflow) makes the cost non-finite, which stops the sample.
+        cost = torch.where(total > 0, cost_sum / total.clamp_min(1e-12), torch.nan)
+        if self.state.mask_area is None:
+            overlap = total / (self.height * self.width)
+        else:
+            overlap = total / select_samples(self.state.mask_area, index).clamp_min(1e-12)
+        return Evaluation(cost, hessian, vector, overlap)
+
+    def _bands(self) -> list[slice]:
+        """The bands of template rows one evaluation passes over: on the CPU (without a graph, with a loss whose
+        weights do not depend on the whole image) equal bands of at most about :data:`CPU_BAND_PIXELS` pixels, so
+        that every per-pixel temporary is a cache-sized block that the allocator reuses instead of fresh pages (a
+        whole 480x640 level page-faults tens of megabytes per iteration and can run at less than half the speed);
+        one band of every row otherwise."""
+        robust = self.options.robust
+        banded = self.cpu_tiling and (isinstance(robust, L2) or robust.scale is not None)
+        count = -(-self.height * self.width // CPU_BAND_PIXELS) if banded else 1  # bands of equal height
+        step = -(-self.height // count)
+        return [slice(first, min(first + step, self.height)) for first in range(0, self.height, step)]
+
+    def _band_images(self, matrix: Tensor, index: Tensor | None, rows: slice) -> Tensor:
+        """The weighted per-pixel images ``(b, 7, N_rows)`` of the template rows ``rows``: the structure tensor
+        (3), ``sum_c g e`` (2), the weight and the cost, each times the pixel weight (and the IRLS weight)."""
         b = matrix.shape[0]
-        mapped = project_grid(matrix, self.xs, self.ys)  # (b, H, W, 3)
+        mapped = project_grid(matrix, self.xs, self.ys[rows])  # (b, h, W, 3)
         w = mapped[..., 2:]
         w = torch.where(w.abs() < 1e-12, 1e-12, w)
         # Points that map to no finite place are sent outside the image, where their border weight is 0.
-        grid = torch.nan_to_num_(mapped[..., :2] / w, nan=-4.0, posinf=-4.0, neginf=-4.0)  # (b, H, W, 2)
+        grid = torch.nan_to_num_(mapped[..., :2] / w, nan=-4.0, posinf=-4.0, neginf=-4.0)  # (b, h, W, 2)
         points = grid.view(b, -1, 2)
+        first, count = rows.start * self.width, points.shape[1]
 
         state = self.state
         if self.gathered is not None:
@@ -244,46 +279,36 @@ class LevelCost:
             squared, vector_px = self.gathered.reductions(
                 grid,
                 index if self.reference.shape[0] > 1 else None,
-                select_samples(template_rows, index),
-                select_samples(gradient_rows, index),
+                select_samples(template_rows, index).narrow(1, first, count),
+                select_samples(gradient_rows, index).narrow(2, first, count),
             )
         else:
             squared, vector_px = residual_reductions(
                 select_samples(self.reference, index),
-                select_samples(state.template, index),
-                select_samples(state.gradient, index),
+                select_samples(state.template, index)[:, :, rows],
+                select_samples(state.gradient, index)[:, :, :, rows],
                 grid,
                 self.cpu_tiling,
-            )  # (b, N), (b, 2, N)
+            )  # (b, n), (b, 2, n)
 
         mask = self._border_weight(points)
         if state.valid is not None:
-            mask = mask * select_samples(state.valid, index)
+            mask = mask * select_samples(state.valid, index).narrow(1, first, count)
         if self.reference_valid is not None:
             # A sample is valid where every reference pixel it interpolates is (the sampled validity is then 1).
-            validity = sample(select_samples(self.reference_valid, index), grid).flatten(1)  # (b, N)
+            validity = sample(select_samples(self.reference_valid, index), grid).flatten(1)  # (b, n)
             mask = mask * (validity >= 1.0 - 1e-6).to(mask.dtype)
 
         robust = self.options.robust
-        structure = select_samples(state.structure, index).expand(b, -1, -1)
-        ones = mask.new_ones(1, 1, 1).expand(b, 1, mask.shape[1])
+        structure = select_samples(state.structure, index).narrow(2, first, count).expand(b, -1, -1)
+        ones = mask.new_ones(1, 1, 1).expand(b, 1, count)
         if isinstance(robust, L2):  # rho(s) = s, weight 1: every row is weighted by the mask
-            images = torch.cat([structure, vector_px, ones, squared.unsqueeze(1)], dim=1).mul_(mask.unsqueeze(1))
-        else:
-            rho, weight = robust(squared, mask)
-            images = torch.cat([structure, vector_px, ones, rho.unsqueeze(1)], dim=1)
-            images[:, :5].mul_((mask * weight).unsqueeze(1))
-            images[:, 5:].mul_(mask.unsqueeze(1))
-        hessian, vector, sums = self.assembler.sums(images, index)  # sums: (b, 2) total weight, weighted cost
-        total, cost_sum = sums[:, 0], sums[:, 1]
-        # The mean over no pixel is undefined: NaN, never a cost of 0 that would look like a perfect fit. A
-        # non-finite residual (features that overflow) makes the cost non-finite, which stops the sample.
-        cost = torch.where(total > 0, cost_sum / total.clamp_min(1e-12), torch.nan)
-        if state.mask_area is None:
-            overlap = total / (self.height * self.width)
-        else:
-            overlap = total / select_samples(state.mask_area, index).clamp_min(1e-12)
-        return Evaluation(cost, hessian, vector, overlap)
+            return torch.cat([structure, vector_px, ones, squared.unsqueeze(1)], dim=1).mul_(mask.unsqueeze(1))
+        rho, weight = robust(squared, mask)
+        images = torch.cat([structure, vector_px, ones, rho.unsqueeze(1)], dim=1)
+        images[:, :5].mul_((mask * weight).unsqueeze(1))
+        images[:, 5:].mul_(mask.unsqueeze(1))
+        return images
 
     def template_support(self) -> Tensor:
         """``(Bt,)`` (``(B',)`` with a mask per alignment) weighted fraction of template pixels that can take part at

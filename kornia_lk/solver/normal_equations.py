@@ -38,27 +38,46 @@ class DenseAssembler:
 
     Args:
         jacobian: ``(Bk, N, 2, P)`` warp Jacobian at the template pixels.
+        width: template pixels per row (``N = H W``, row-major), for the sums of a band of rows (:meth:`partial`).
     """
 
-    def __init__(self, jacobian: Tensor) -> None:
+    def __init__(self, jacobian: Tensor, width: int = 1) -> None:
         self.jx = jacobian[:, :, 0, :].contiguous()  # (Bk, N, P)
         self.jy = jacobian[:, :, 1, :].contiguous()
+        self.width = width
 
     def __call__(self, weights: Tensor, rhs: Tensor, index: Tensor | None) -> tuple[Tensor, Tensor]:
         """``H (b, P, P)`` and ``b (b, P)`` from ``weights (b, 3, N)`` (xx, xy, yy) and ``rhs (b, 2, N)``."""
+        return self._normal(weights, rhs, index, None)
+
+    def sums(self, images: Tensor, index: Tensor | None) -> tuple[Tensor, Tensor, Tensor]:
+        """``H``, ``b`` and the plain sums ``(b, K)`` of further rows, from ``images (b, 5 + K, N)``: the weights
+        (xx, xy, yy), the right-hand sides (x, y), then ``K`` rows that are only summed."""
+        return self.finish(self.partial(images, index, None), index, images.shape[1])
+
+    def partial(self, images: Tensor, index: Tensor | None, rows: slice | None) -> Tensor:
+        """The additive part of :meth:`sums` of the template rows ``rows`` (``None``: all), from their images
+        ``(b, 5 + K, N_rows)``: ``(b, P^2 + P + K)``, to be summed over the rows' bands and given to :meth:`finish`."""
+        hessian, vector = self._normal(images[:, :3], images[:, 3:5], index, rows)
+        return torch.cat([hessian.flatten(1), vector, images[:, 5:].sum(dim=-1)], dim=1)
+
+    def finish(self, partial: Tensor, index: Tensor | None, num_rows: int) -> tuple[Tensor, Tensor, Tensor]:
+        """``H``, ``b`` and the plain sums of the summed :meth:`partial` of images with ``num_rows`` rows."""
+        p = self.jx.shape[-1]
+        return partial[:, : p * p].view(-1, p, p), partial[:, p * p : p * p + p], partial[:, p * p + p :]
+
+    def _normal(self, weights: Tensor, rhs: Tensor, index: Tensor | None, rows: slice | None) -> tuple[Tensor, Tensor]:
+        """:meth:`__call__` over the pixels of the template rows ``rows`` (``None``: all)."""
         jx, jy = select_samples(self.jx, index), select_samples(self.jy, index)
+        if rows is not None:
+            first, count = rows.start * self.width, weights.shape[-1]
+            jx, jy = jx.narrow(1, first, count), jy.narrow(1, first, count)
         wxx, wxy, wyy = weights[:, 0, :, None], weights[:, 1, :, None], weights[:, 2, :, None]
         upper = torch.addcmul(wxy * jy, wxx, jx)  # w_xx J_u + w_xy J_v, (b, N, P)
         lower = torch.addcmul(wyy * jy, wxy, jx)  # w_xy J_u + w_yy J_v
         hessian = jx.transpose(1, 2) @ upper + jy.transpose(1, 2) @ lower
         vector = (jx.transpose(1, 2) @ rhs[:, 0, :, None] + jy.transpose(1, 2) @ rhs[:, 1, :, None]).squeeze(-1)
         return hessian, vector
-
-    def sums(self, images: Tensor, index: Tensor | None) -> tuple[Tensor, Tensor, Tensor]:
-        """``H``, ``b`` and the plain sums ``(b, K)`` of further rows, from ``images (b, 5 + K, N)``: the weights
-        (xx, xy, yy), the right-hand sides (x, y), then ``K`` rows that are only summed."""
-        hessian, vector = self(images[:, :3], images[:, 3:5], index)
-        return hessian, vector, images[:, 5:].sum(dim=-1)
 
 
 class MomentAssembler:
@@ -88,17 +107,27 @@ class MomentAssembler:
         """``H``, ``b`` and the plain sums ``(b, K)`` of further rows, from ``images (b, 5 + K, N)``: the weights
         (xx, xy, yy), the right-hand sides (x, y), then ``K`` rows that are only summed (their zeroth moments, from
         the same matrix product)."""
-        batch, rows = images.shape[:2]
+        return self.finish(self.partial(images, index, None), index, images.shape[1])
+
+    def partial(self, images: Tensor, index: Tensor | None, rows: slice | None) -> Tensor:
+        """The moments ``(b, (5 + K) 25)`` of the template rows ``rows`` (``None``: all) from their images
+        ``(b, 5 + K, N_rows)``; moments add over bands of rows, and :meth:`finish` maps their sum."""
+        batch, num_rows = images.shape[:2]
+        y_powers = self.y_powers if rows is None else self.y_powers[rows]
+        height = y_powers.shape[0]
         # Sums over x first, as (5, W) @ (W, b rows H): a product with 5 output columns is several times slower
         # on the CPU than this one with 5 output rows. Then over y: (5 b rows, H) @ (H, 5).
-        over_x = self.x_powers_t @ images.reshape(batch * rows * self.height, self.width).t()  # (5, b rows H)
-        over_y = over_x.view(-1, self.height) @ self.y_powers  # (5 b rows, 5): [x power, sample-row, y power]
-        moments = over_y.view(5, batch * rows, 5).permute(1, 2, 0).reshape(batch, rows * 25)  # sum w y^i x^j
-        gathered = moments.index_select(1, self.gather_index)  # (b, 156)
+        over_x = self.x_powers_t @ images.reshape(batch * num_rows * height, self.width).t()  # (5, b rows H)
+        over_y = over_x.view(-1, height) @ y_powers  # (5 b rows, 5): [x power, sample-row, y power]
+        return over_y.view(5, batch * num_rows, 5).permute(1, 2, 0).reshape(batch, num_rows * 25)  # sum w y^i x^j
+
+    def finish(self, partial: Tensor, index: Tensor | None, num_rows: int) -> tuple[Tensor, Tensor, Tensor]:
+        """``H``, ``b`` and the plain sums of the summed :meth:`partial` moments of images with ``num_rows`` rows."""
+        gathered = partial.index_select(1, self.gather_index)  # (b, 156)
         normal = (gathered.unsqueeze(1) @ select_samples(self.normal_map, index)).squeeze(1)  # (b, P^2 + P)
         p = self.num_params
-        extra = moments.view(batch, rows, 25)[:, 5:, 0]
-        return normal[:, : p * p].view(batch, p, p), normal[:, p * p :], extra
+        extra = partial.view(partial.shape[0], num_rows, 25)[:, 5:, 0]
+        return normal[:, : p * p].view(-1, p, p), normal[:, p * p :], extra
 
 
 def moment_maps(coefficients: Tensor) -> tuple[Tensor, Tensor]:
@@ -175,5 +204,5 @@ def make_assembler(warp, points: Tensor, xs: Tensor, ys: Tensor) -> DenseAssembl
                 del _FITS[next(iter(_FITS))]
             _FITS[key] = cached
     if cached is None:
-        return DenseAssembler(warp.jacobian(points))
+        return DenseAssembler(warp.jacobian(points), xs.shape[0])
     return MomentAssembler(cached[0], xs, ys, cached[1])
