@@ -39,7 +39,7 @@ __all__ = ["CPU_BAND_PIXELS", "CPU_EVALUATION_ELEMENTS", "Evaluation", "LevelCos
 #: starts on a large level is evaluated this many pixels' worth of samples at a time.
 CPU_EVALUATION_ELEMENTS = 1 << 18
 
-#: Template pixels per band of rows of one CPU evaluation (:meth:`LevelCost._bands`).
+#: Template pixels at most per band of rows of one CPU evaluation (bands of equal height; a smaller level: one band).
 CPU_BAND_PIXELS = 1 << 16
 
 
