@@ -733,7 +733,8 @@ class TestTrackerConfig:
         assert config.motion_model in MOTION_MODELS and config.lk_options == {}
         assert (config.search, config.search_starts, config.search_rank) == (True, 4, "correlation")
         assert (config.refine, config.refine_overlap) == (True, 0.3)
-        assert (config.search_ratio, config.search_wide_overlap, len(TrackerConfig.field_names())) == (0.8, 0.15, 30)
+        assert (config.search_ratio, config.search_wide_overlap, config.search_wide_roll) == (0.8, 0.15, 20.0)
+        assert len(TrackerConfig.field_names()) == 31
 
     @pytest.mark.parametrize(
         ("field", "value"),

@@ -82,7 +82,8 @@ def test_mosaic_writes_panorama_and_poses(sequence, tmp_path, capsys):
     assert all(FRAME_KEYS <= set(entry) for entry in frames)
     assert all(entry["tracked"] for entry in frames) and frames[0]["keyframe"]
     assert {entry["found"] for entry in frames} <= {"tracked", "searched", "relocalised"}
-    assert document["search"] == {"starts": 4, "spacing": 2.0, "roll": 0.0, "ratio": 0.8, "wide_overlap": 0.15}
+    expected = {"starts": 4, "spacing": 2.0, "roll": 0.0, "ratio": 0.8, "wide_overlap": 0.15, "wide_roll": 20.0}
+    assert document["search"] == expected
     refined = document["refinement"]  # on by default: keyframe pairs aligned, edge angles before and after
     assert refined["pairs_accepted"] >= len(document["keyframes"]) - 1 and "refinement:" in stdout
     assert refined["mean_edge_degrees_after"] <= refined["mean_edge_degrees_before"] + 1e-9
@@ -203,6 +204,7 @@ def bad_inputs(sequence) -> dict:
         (["{frame}", "--fov", "40", "--keyframe-overlap", "1.5"], "--keyframe-overlap"),
         (["{frame}", "--fov", "40", "--search-starts", "0"], "--search-starts"),
         (["{frame}", "--fov", "40", "--search-roll", "90"], "--search-roll"),
+        (["{frame}", "--fov", "40", "--wide-search-roll", "-5"], "--wide-search-roll"),
         (["{frame}", "--fov", "40", "--poses", "no_dir/poses.json"], "--poses"),
         (["{frame}", "--fov", "40", "--pyramid", "vgg16", "--weights", "missing.pt"], "--weights"),
     ],
@@ -249,6 +251,9 @@ def test_search_flags_and_found(jump, tmp_path, capsys):
     assert main([*argv, "--poses", str(tmp_path / "narrow.json"), "--no-wide-search"]) == 0
     narrow = json.loads((tmp_path / "narrow.json").read_text())
     assert narrow["search"]["wide_overlap"] is None and on["search"]["wide_overlap"] == 0.15
+    assert narrow["search"]["wide_roll"] is None and on["search"]["wide_roll"] == 20.0
+    assert main([*argv, "--poses", str(tmp_path / "level.json"), "--wide-search-roll", "0"]) == 0
+    assert json.loads((tmp_path / "level.json").read_text())["search"]["wide_roll"] == 0.0
     assert [entry["found"] for entry in narrow["frames"]] == ["tracked", "searched"]  # the first search found it
 
 
@@ -258,6 +263,7 @@ def test_help_states_the_search_defaults(capsys):
     assert "--no-search" in text and "(default: search)" in text
     assert "--no-refine" in text and "(default: refine;" in text and mosaic.TrackerConfig().refine
     assert f"(default: {mosaic.TrackerConfig().search_starts})" in text
+    assert "--wide-search-roll DEG" in text and f"(default: {mosaic.TrackerConfig().search_wide_roll:g}:" in text
 
 
 def _crop(frame: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:

@@ -47,10 +47,13 @@ def angle_degrees(a: torch.Tensor, b: torch.Tensor) -> float:
     return math.degrees(math.acos(max(-1.0, min(1.0, (float(relative.trace()) - 1.0) / 2.0))))
 
 
-def views(name: str, pan: list[float], tilt: list[float]) -> tuple[torch.Tensor, torch.Tensor]:
+def views(
+    name: str, pan: list[float], tilt: list[float], roll: list[float] | None = None
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Views of a bundled image seen as a 130-degree pinhole picture (wide enough that no view leaves it)."""
     source = bundled_image(name)
-    rotations = pan_tilt_rotation(torch.deg2rad(torch.tensor(pan)), torch.deg2rad(torch.tensor(tilt)))
+    angles = [torch.deg2rad(torch.tensor(values)) for values in (pan, tilt, roll or [0.0] * len(pan))]
+    rotations = pan_tilt_rotation(*angles)
     K = intrinsics_from_fov(FOV, *SIZE)
     return render_rotation_sequence(source, intrinsics_from_fov(130.0, *source.shape[-2:]), K, rotations, SIZE)
 
@@ -115,6 +118,7 @@ def test_offsets_refuse_bad_settings(bad) -> None:
         dict(search_levels=0),
         dict(search_spacing=0.0),
         dict(search_roll=90.0),
+        dict(search_wide_roll=-1.0),
         dict(search_rank="ssd"),
         dict(search=1),
         dict(search_ratio=1.0),
@@ -185,6 +189,16 @@ def test_a_photograph_overlapping_by_a_quarter_is_registered_by_the_wider_search
     assert angle_degrees(found.rotation, rotations[1]) < TOLERANCE
     config = TrackerConfig()
     assert found.attempts <= 1 + config.recovery_budget + 2 * config.search_starts
+
+
+def test_a_rolled_photograph_overlapping_by_a_quarter_is_registered_by_the_rolls_of_the_wider_search() -> None:
+    """A view 45 degrees of pan from the keyframe and rolled 30 degrees (a photograph held at another angle,
+    overlapping by about a fifth): the second search finds it from its 20-degree rolls, not without them."""
+    frames, rotations = views(SCENE, [0.0, 45.0], [0.0, 3.0], [0.0, 30.0])
+    assert not track(frames, search_wide_roll=0.0)[1].tracked
+    found = track(frames)[1]
+    assert found.tracked and found.found == "searched", (found.found, found.quality)
+    assert angle_degrees(found.rotation, rotations[1]) < TOLERANCE
 
 
 def test_search_starts_bound_the_alignments(sparse) -> None:
@@ -353,3 +367,45 @@ def test_a_real_photograph_of_another_scene_is_not_accepted_on_evidence(keyframe
     found = [tracker.track(frame) for frame in torch.cat([first, other])][1]
     assert found.found == "lost" and not found.tracked
     assert tracker._search.verdict is not None and tracker._search.verdict.index is None
+
+
+def _attempts(overlap: list[float], quality: list[float], sound: list[bool]) -> Attempts:
+    count = len(overlap)
+    no = torch.zeros(count, dtype=torch.bool)
+    rotations = torch.eye(3).expand(count, 3, 3)
+    return Attempts(
+        [0] * count, rotations, no, no, torch.tensor(quality), torch.zeros(count), torch.zeros(count),
+        torch.tensor(overlap), torch.tensor(sound),
+    )  # fmt: skip
+
+
+def test_attempts_judged_at_a_lower_overlap() -> None:
+    """Sound alignments keeping at least the lower overlap at the quality gate pass; the rest stay refused."""
+    attempts = _attempts(
+        [0.2, 0.1, 0.25, 0.2, float("nan")], [0.8, 0.9, 0.3, 0.8, 0.9], [True, True, True, False, True]
+    )
+    judged = attempts.judged_at(0.15, 0.5)
+    assert judged.accepted.tolist() == [True, False, False, False, False]
+    assert not bool(attempts.accepted.any()), "the attempts themselves are not changed"
+    assert torch.equal(judged.quality, attempts.quality) and judged.indices == attempts.indices
+
+
+def test_the_ring_accepts_an_earlier_alignment_at_its_overlap_before_searching() -> None:
+    """An earlier alignment that ended on a view overlapping 20% at quality 0.8 (refused at 30%) is accepted by the
+    second search without a grid or a new alignment; where none passes it searches."""
+    wide = RotationSearch.wide_of(TrackerConfig())
+    assert wide is not None and wide.min_overlap == 0.15
+
+    def no_alignment(*_):
+        raise AssertionError("the ring aligned again")
+
+    earlier = _attempts([0.2, 0.5], [0.8, 0.1], [True, True])
+    found = wide.recover(no_alignment, earlier, None, None, None, [], None)
+    assert found.accepted.tolist() == [True, False]
+    K = intrinsics_from_fov(FOV, *SIZE)
+    tracker = RotationTracker(K, "gray")
+    empty = (tracker.lk, KeyframeMap(K, SIZE), torch.zeros(1, 3, *SIZE), [], None)  # a map to search: no start
+    refused = _attempts([0.1], [0.8], [True])
+    assert not bool(wide.recover(no_alignment, refused, *empty).accepted.any()), "nothing passes: it searches"
+    first = RotationSearch.of(TrackerConfig())
+    assert not bool(first.recover(no_alignment, earlier, *empty).accepted.any()), "the first search never re-judges"

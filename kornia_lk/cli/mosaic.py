@@ -164,6 +164,14 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         "tilt only)",
     )
     parser.add_argument(
+        "--wide-search-roll",
+        metavar="DEG",
+        type=_roll,
+        default=None,
+        help="largest roll the second, wider search tries, degrees in [0, 90) (default: "
+        f"{defaults['search_wide_roll']:g}: photographs held at another angle)",
+    )
+    parser.add_argument(
         "--no-refine",
         dest="refine",
         action="store_false",
@@ -251,6 +259,8 @@ def _tracker_options(args: argparse.Namespace, device: torch.device) -> dict[str
         options["search_starts"] = args.search_starts
     if args.search_roll is not None:
         options["search_roll"] = args.search_roll
+    if args.wide_search_roll is not None:
+        options["search_wide_roll"] = args.wide_search_roll
     pyramid = make_pyramid(args, vgg_levels=TRACKER_VGG16_LEVELS)
     selection = read_channels(args.channels)
     return {"pyramid": pyramid, "config": TrackerConfig(**options), "device": device, "channels": selection}

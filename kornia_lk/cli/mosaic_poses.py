@@ -84,6 +84,7 @@ def document(
         search = {"starts": config.search_starts, "spacing": config.search_spacing, "roll": config.search_roll}
         search["ratio"] = config.search_ratio  # acceptance on distinct evidence (None: off)
         search["wide_overlap"] = config.search_wide_overlap  # the second search's reach (None: none)
+        search["wide_roll"] = config.search_wide_roll if config.search_wide_overlap is not None else None
     return {
         "convention": (
             "rotation: 3x3 world-from-camera (a ray r in the camera maps to R r in the world; world = the first "

@@ -72,6 +72,8 @@ class TrackerConfig:
             its grid out to this overlap with a keyframe, the ring's alignments judged by the checks at this
             overlap instead of ``min_view_overlap`` (never on evidence): a photograph overlapping its neighbour by
             less than ``min_view_overlap``; in ``(0, min_view_overlap)``, or ``None``: no second search.
+        search_wide_roll: largest roll the second search tries, degrees in ``[0, 90)``: a photograph held at
+            another angle, found where it overlaps little; it runs only for a frame the first search missed.
         refine: after tracking, align every pair of overlapping keyframes and refine the keyframe rotations
             jointly (:func:`~kornia_lk.mosaic.consistency.refine_map`, which ``kornia-lk mosaic`` calls; tracking
             itself is the same either way); ``False`` keeps the poses as tracked.
@@ -123,6 +125,7 @@ class TrackerConfig:
     search_rank: str = "correlation"
     search_ratio: float | None = 0.8
     search_wide_overlap: float | None = 0.15
+    search_wide_roll: float = 20.0
     refine: bool = True
     refine_overlap: float = 0.3
     min_texture: float = 0.01
@@ -185,8 +188,9 @@ class TrackerConfig:
                 raise ValueError(f"{name} must be an int >= 1, got {value!r}")
         if not self.search_spacing > 0.0:
             raise ValueError(f"search_spacing must be > 0 (coarse level pixels), got {self.search_spacing}")
-        if not 0.0 <= self.search_roll < 90.0:
-            raise ValueError(f"search_roll must be in [0, 90) degrees, got {self.search_roll}")
+        for name in ("search_roll", "search_wide_roll"):
+            if not 0.0 <= getattr(self, name) < 90.0:
+                raise ValueError(f"{name} must be in [0, 90) degrees, got {getattr(self, name)}")
         if self.search_rank not in SEARCH_RANKS:
             raise ValueError(f"search_rank must be one of {SEARCH_RANKS}, got {self.search_rank!r}")
         if self.search_ratio is not None and not 0.0 < self.search_ratio < 1.0:

@@ -146,11 +146,11 @@ class RotationSearch:
     def wide_of(cls, config: TrackerConfig) -> RotationSearch | None:
         """The second, wider search of a tracker's settings: the ring out to ``search_wide_overlap`` beyond the
         first search's grid, its alignments judged by the tracker's checks at that overlap, never on evidence (with
-        little of the keyframe in view the correlation of few pixels is high by chance); ``None`` where
-        ``search_wide_overlap`` is."""
+        little of the keyframe in view the correlation of few pixels is high by chance), with rolls up to
+        ``search_wide_roll``; ``None`` where ``search_wide_overlap`` is."""
         if config.search_wide_overlap is None:
             return None
-        roll = math.radians(config.search_roll)
+        roll = math.radians(config.search_wide_roll)
         settings = (config.search_starts, config.search_spacing, config.search_levels, config.search_wide_overlap, roll)
         options = {"ratio": None, "min_quality": config.min_quality, "inner_overlap": config.min_view_overlap}
         return cls(*settings, rank=config.search_rank, **options)
@@ -165,7 +165,10 @@ class RotationSearch:
         levels: Sequence[PyramidLevel],
         last: Tensor | None,
     ) -> Attempts:
-        """``attempts`` joined by the alignments from the search's starts (one batch; none when it finds none).
+        """``attempts`` joined by the alignments from the search's starts (one batch; none when it finds none). The
+        ring (``inner_overlap``) first judges ``attempts`` at its own overlap (an earlier alignment may have ended
+        on a view overlapping less than the first search accepts): where one passes, it returns them, searching
+        nothing.
 
         Args:
             align: aligns the frame to keyframe indices from ``(3, 3)`` starting rotations, as one batch, and
@@ -178,6 +181,10 @@ class RotationSearch:
             levels: as in :meth:`search`.
             last: as in :meth:`search`.
         """
+        if self.inner_overlap is not None:  # the ring: first the alignments run so far, judged at its overlap
+            judged = attempts.judged_at(self.min_overlap, self.min_quality)
+            if bool(judged.accepted.any()):
+                return judged
         starts = self.search(lk, keyframes, frame, levels, last)
         if not starts:
             return attempts

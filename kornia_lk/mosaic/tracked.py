@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import torch
 from torch import Tensor
@@ -134,6 +134,12 @@ class Attempts:
         strong = accepted & converged & (quality >= config.keyframe_quality)
         quality = torch.nan_to_num(quality, nan=0.0)
         return cls(list(indices), rotations, accepted, strong, quality, result.cost, status, result.overlap, sound)
+
+    def judged_at(self, min_view_overlap: float, min_quality: float) -> Attempts:
+        """These alignments with those accepted too that are sound and keep at least ``min_view_overlap`` of the
+        keyframe in view at ``quality`` at least ``min_quality`` (the checks of the second, wider search)."""
+        wide = self.sound & (self.overlap >= min_view_overlap) & (self.quality >= min_quality)
+        return replace(self, accepted=self.accepted | wide)
 
     def __add__(self, other: Attempts) -> Attempts:
         return Attempts(

@@ -70,10 +70,11 @@ class RotationTracker:
        attempt of highest quality wins. If none is accepted and ``search`` is on, a grid of rotations around the
        last pose and every keyframe is scored on the coarsest level and at most ``search_starts`` full
        alignments run from the best (:class:`~kornia_lk.mosaic.search.RotationSearch`; ``found`` says
-       ``"searched"``, or ``"relocalised"`` after lost frames); if none of those is accepted either, the ring of
-       rotations beyond that grid out to ``search_wide_overlap`` is searched the same way, its alignments judged
-       at that overlap. If still none is accepted the frame is lost: it keeps the last tracked pose and is not
-       added to the map.
+       ``"searched"``, or ``"relocalised"`` after lost frames); if none of those is accepted either, the
+       alignments so far are judged at ``search_wide_overlap``, and where none passes the ring of rotations beyond
+       that grid out to that overlap (with rolls up to ``search_wide_roll``) is searched the same way, its
+       alignments judged at that overlap. If still none is accepted the frame is lost: it keeps the last tracked
+       pose and is not added to the map.
     6. A tracked frame becomes a keyframe when its overlap with every keyframe is below ``keyframe_overlap``, or
        (``refresh_ratio``) when its quality fell below ``refresh_ratio`` times the best quality any frame scored
        against the same keyframe and the alignment is strong: the scene's appearance has drifted (lighting,
