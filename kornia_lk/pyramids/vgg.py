@@ -12,6 +12,7 @@ from torch import Tensor, nn
 
 from kornia_lk.checkpoint_weights import VGG16Checkpoint, is_checkpoint
 from kornia_lk.pyramids.base import PyramidLevel, compose_geometry
+from kornia_lk.pyramids.pooling import max_pool_2x2
 from kornia_lk.pyramids.precision import (
     DEFAULT_PRECISION,
     LowPrecisionWeights,
@@ -207,7 +208,7 @@ class VGG16Pyramid(nn.Module):
         with torch.autocast(images.device.type, dtype=torch.bfloat16) if low else contextlib.nullcontext():
             for index, (name, conv) in enumerate(self.convs.items()):
                 if index > 0 and name.endswith("_1"):
-                    x = F.max_pool2d(x, kernel_size=2, stride=2)
+                    x = max_pool_2x2(x)
                     geometry = compose_geometry(geometry, _POOL)
                 if index == last and index in subsets:  # the last level: only its selected output channels
                     weight, bias = (
