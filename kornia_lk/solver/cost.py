@@ -28,7 +28,7 @@ from kornia_lk.geometry import project_grid
 from kornia_lk.robust import L2
 from kornia_lk.solver.gathered import GATHER_MIN_CHANNELS, GatheredReference, channels_last_rows
 from kornia_lk.solver.gradients import image_gradient
-from kornia_lk.solver.normal_equations import make_assembler, select_samples
+from kornia_lk.solver.normal_equations import grid_points, make_assembler, select_samples
 from kornia_lk.solver.options import SolverOptions
 from kornia_lk.solver.sampling import residual_reductions, sample
 from kornia_lk.warps.base import Warp
@@ -197,9 +197,7 @@ class LevelCost:
         height, width = state.template.shape[-2:]
         self.height, self.width = height, width
         self.xs, self.ys = normalized_grid(height, width, state.template)
-        grid_y, grid_x = torch.meshgrid(self.ys, self.xs, indexing="ij")
-        self.points = torch.stack([grid_x.reshape(-1), grid_y.reshape(-1)], dim=-1)  # (N, 2) template pixel centres
-        self.assembler = make_assembler(warp, self.points, self.xs, self.ys)
+        self.assembler = make_assembler(warp, None, self.xs, self.ys)
 
     def evaluate(self, warp: Warp, params: Tensor, index: Tensor | None = None) -> Evaluation:
         """Cost and normal equations of the warps ``params`` ``(b, P)`` of the samples ``index``.
@@ -318,7 +316,7 @@ class LevelCost:
         if state.valid is None:  # every pixel finite: is there a pixel inside the ramp? (no pass over the image)
             inside = self.options.border == 0 or min(self.height, self.width) >= 3
             return state.template.new_full((state.template.shape[0],), 1.0 if inside else 0.0)
-        inside = self._border_weight(self.points[None], self.height, self.width)
+        inside = self._border_weight(grid_points(self.xs, self.ys)[None], self.height, self.width)
         return (state.valid * inside).mean(dim=1)
 
     def _border_weight(self, points: Tensor, height: int | None = None, width: int | None = None) -> Tensor:

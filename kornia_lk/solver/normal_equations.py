@@ -20,7 +20,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-__all__ = ["DenseAssembler", "MomentAssembler", "make_assembler", "moment_maps", "select_samples"]
+__all__ = ["DenseAssembler", "MomentAssembler", "grid_points", "make_assembler", "moment_maps", "select_samples"]
 
 #: Monomials ``x^a y^b`` of degree <= 2, in the order of the fitted coefficients.
 _EXPONENTS = ((0, 0), (1, 0), (0, 1), (2, 0), (1, 1), (0, 2))
@@ -183,26 +183,33 @@ def _fit_polynomial(jacobian_fn, like: Tensor) -> Tensor | None:
     return coefficients.to(like.dtype).contiguous()
 
 
-def make_assembler(warp, points: Tensor, xs: Tensor, ys: Tensor) -> DenseAssembler | MomentAssembler:
+def make_assembler(warp, points: Tensor | None, xs: Tensor, ys: Tensor) -> DenseAssembler | MomentAssembler:
     """The fastest assembler for ``warp`` (a model in the solver's normalised frame) on a pixel grid.
 
     Args:
         warp: the warp model.
-        points: ``(N, 2)`` template points, row-major over the ``ys x xs`` grid.
+        points: ``(N, 2)`` template points, row-major over the ``ys x xs`` grid, or ``None``: made from ``xs`` and
+            ``ys`` where the dense assembler needs them (the moment assembler does not).
         xs: ``(W,)`` normalised column coordinates.
         ys: ``(H,)`` normalised row coordinates.
     """
     state = warp.jacobian_key()  # None: not known to equal another model's, fitted anew
-    key = None if state is None else (type(warp), state, points.dtype, points.device)
+    key = None if state is None else (type(warp), state, xs.dtype, xs.device)
     if key is not None and key in _FITS:
         cached = _FITS[key]
     else:
-        coefficients = _fit_polynomial(warp.to(dtype=torch.float64).jacobian, points)
+        coefficients = _fit_polynomial(warp.to(dtype=torch.float64).jacobian, xs)
         cached = None if coefficients is None else (coefficients, moment_maps(coefficients))
         if key is not None:
             if len(_FITS) >= _FIT_CACHE_SIZE:
                 del _FITS[next(iter(_FITS))]
             _FITS[key] = cached
     if cached is None:
-        return DenseAssembler(warp.jacobian(points), xs.shape[0])
+        return DenseAssembler(warp.jacobian(grid_points(xs, ys) if points is None else points), xs.shape[0])
     return MomentAssembler(cached[0], xs, ys, cached[1])
+
+
+def grid_points(xs: Tensor, ys: Tensor) -> Tensor:
+    """The ``(H W, 2)`` points ``(x, y)`` of the ``ys x xs`` grid, row-major."""
+    grid_y, grid_x = torch.meshgrid(ys, xs, indexing="ij")
+    return torch.stack([grid_x.reshape(-1), grid_y.reshape(-1)], dim=-1)
