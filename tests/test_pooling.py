@@ -55,3 +55,35 @@ def test_vgg16_levels_are_those_of_max_pool2d(monkeypatch) -> None:
     assert len(fast) == len(plain) == len(pyramid.levels)
     for a, b in zip(fast, plain, strict=True):
         assert torch.equal(a.features, b.features) and a.stride == b.stride
+
+
+def test_torchvision_pyramid_pools_through_the_traced_graph(monkeypatch) -> None:
+    """A torchvision VGG's 2x2 pools become :func:`max_pool_2x2` calls in the pyramid's traced graph (the same
+    levels, the model itself untouched); a ResNet's 3x3 pool at stride 2 with padding stays ``nn.MaxPool2d``."""
+    import torchvision
+
+    import kornia_lk.pyramids.backbone as backbone_module
+    from kornia_lk.pyramids import TorchvisionPyramid
+    from kornia_lk.pyramids.pooling import strided_pools
+
+    torch.manual_seed(0)
+    model = torchvision.models.vgg11(weights=None).eval()
+    nodes = ["features.1", "features.4", "features.9"]
+    images = torch.rand(1, 3, 40, 48, generator=torch.Generator().manual_seed(1))
+    with torch.no_grad():
+        expected = model.features[:10]((images - 0.45) / 0.226)  # the model's own forward to features.9
+    pyramid = TorchvisionPyramid(model, nodes, input_transform=lambda x: (x - 0.45) / 0.226)
+    calls = [node.target for node in pyramid.extractor.graph.nodes if node.op == "call_function"]
+    assert calls.count(max_pool_2x2) == 2, "the two pools before features.9"
+    assert all(type(model.features[i]) is torch.nn.MaxPool2d for i in (2, 5)), "the model keeps its modules"
+    monkeypatch.setattr(backbone_module, "strided_pools", lambda graph_module: 0)
+    plain = TorchvisionPyramid(model, nodes, input_transform=lambda x: (x - 0.45) / 0.226)
+    with torch.no_grad():
+        fast, slow = pyramid(images), plain(images)
+    for a, b in zip(fast, slow, strict=True):
+        assert torch.equal(a.features, b.features)
+    assert torch.equal(fast[-1].features, expected)
+    resnet = torchvision.models.resnet18(weights=None).eval()
+    traced = TorchvisionPyramid(resnet, ["layer1", "layer2"]).extractor
+    assert strided_pools(traced) == 0
+    assert [n for n in traced.graph.nodes if n.op == "call_module" and n.target == "maxpool"]

@@ -14,6 +14,7 @@ from torch import Tensor, nn
 from torchvision.models.feature_extraction import create_feature_extractor
 
 from kornia_lk.pyramids.base import PyramidLevel
+from kornia_lk.pyramids.pooling import strided_pools
 from kornia_lk.pyramids.precision import check_precision, low_precision, to_contiguous
 
 __all__ = ["IMAGENET_MEAN", "IMAGENET_STD", "TorchvisionPyramid", "imagenet_normalize"]
@@ -144,6 +145,7 @@ class TorchvisionPyramid(nn.Module):
             self.extractor = create_feature_extractor(model, return_nodes=dict(nodes))
         except (ValueError, KeyError) as error:
             raise ValueError(f"return_nodes: {error}") from error
+        strided_pools(self.extractor)
         self.names = [name for _, name in nodes]
         self.input_transform = input_transform if input_transform is not None else imagenet_normalize
         if not (isinstance(probe_size, Sequence) and len(probe_size) == 2 and all(int(s) > 0 for s in probe_size)):
