@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import contextlib
+import functools
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+from torch.nn.utils import skip_init
 
 from kornia_lk.checkpoint_weights import VGG16Checkpoint, is_checkpoint
 from kornia_lk.pyramids.base import PyramidLevel, compose_geometry
@@ -135,9 +137,12 @@ class VGG16Pyramid(nn.Module):
         self.weights_name = weights if weights is None or weights in ("hed", "imagenet") else str(weights)
 
         count = self.levels[-1] + 1
+        loaded = checkpoint is not None or weights is not None
+        # Weights about to be loaded skip the random initialisation of the convolutions (a waste of 20-40 ms).
+        conv = functools.partial(skip_init, nn.Conv2d) if loaded else nn.Conv2d
         self.convs = nn.ModuleDict(
             {
-                name: nn.Conv2d(_IN_CHANNELS[i], VGG16_CHANNELS[i], kernel_size=3, padding=1)
+                name: conv(_IN_CHANNELS[i], VGG16_CHANNELS[i], kernel_size=3, padding=1)
                 for i, name in enumerate(VGG16_LAYER_NAMES[:count])
             }
         )
