@@ -25,8 +25,9 @@ __all__ = ["GATHER_MIN_CHANNELS", "GatheredReference", "channels_last_rows"]
 #: Channels from which the CPU path gathers channels-last rows instead of sampling channel planes.
 GATHER_MIN_CHANNELS = 32
 
-#: Values per block of gathered rows (a few hundred kilobytes: the block's temporaries stay in cache).
-GATHER_BLOCK_ELEMENTS = 1 << 17
+#: Values per block of gathered rows (a megabyte of float32 per row block: large enough that the per-block operator
+#: overhead stays small, 5-14% faster than half of it on an AVX2 CPU, and small enough for the caches).
+GATHER_BLOCK_ELEMENTS = 1 << 18
 
 
 def channels_last_rows(features: Tensor) -> Tensor:
