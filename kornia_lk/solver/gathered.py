@@ -26,7 +26,7 @@ __all__ = ["GATHER_MIN_CHANNELS", "GatheredReference", "channels_last_rows"]
 GATHER_MIN_CHANNELS = 32
 
 #: Values per block of gathered rows (a megabyte of float32 per row block: large enough that the per-block operator
-#: overhead stays small, 5-14% faster than half of it on an AVX2 CPU, and small enough for the caches).
+#: overhead stays small, 1-14% faster than half of it on an AVX2 CPU, and small enough for the caches).
 GATHER_BLOCK_ELEMENTS = 1 << 18
 
 
