@@ -187,6 +187,8 @@ class LevelCost:
             self.reference_valid = finite.to(reference.dtype)
             reference = torch.nan_to_num(reference, nan=0.0, posinf=0.0, neginf=0.0)
         self.reference = reference
+        self._reference_border = _border_constants(*reference.shape[-2:], state.template)
+        self._one = state.template.new_ones(1, 1, 1)  # the pixel count's row, expanded per band
         self.options = options
         # Tiles of a volume that autograd tracks would each cost a full-size zero gradient in the backward pass
         # (a slice's backward), so a pass that builds a graph samples the whole volume at once.
@@ -299,7 +301,7 @@ class LevelCost:
 
         robust = self.options.robust
         structure = select_samples(state.structure, index).narrow(2, first, count).expand(b, -1, -1)
-        ones = mask.new_ones(1, 1, 1).expand(b, 1, count)
+        ones = self._one.to(mask.dtype).expand(b, 1, count)
         if isinstance(robust, L2):  # rho(s) = s, weight 1: every row is weighted by the mask
             return torch.cat([structure, vector_px, ones, squared.unsqueeze(1)], dim=1).mul_(mask.unsqueeze(1))
         rho, weight = robust(squared, mask)
@@ -329,10 +331,19 @@ class LevelCost:
         """
         height = self.reference.shape[-2] if height is None else height
         width = self.reference.shape[-1] if width is None else width
-        centre = points.new_tensor([(width - 1) / 2.0, (height - 1) / 2.0])
-        scale = points.new_tensor([max(width - 1, 1) / 2.0, max(height - 1, 1) / 2.0])
+        if (height, width) == self.reference.shape[-2:]:
+            centre, scale = self._reference_border  # made once per level
+        else:
+            centre, scale = _border_constants(height, width, points)
         border = self.options.border
         if border == 0:  # inside up to a rounding error of the warp (1e-4 pixels) beyond the outermost centres
             return (points.abs().mul_(scale) <= centre + 1e-4).all(dim=-1).to(points.dtype)
         ramp = torch.addcmul(centre / border, points.abs(), -scale / border).clamp_(0.0, 1.0)
         return ramp[..., 0] * ramp[..., 1]
+
+
+def _border_constants(height: int, width: int, like: Tensor) -> tuple[Tensor, Tensor]:
+    """The ``(2,)`` centre ``(x, y)`` of an ``height x width`` image and its pixels per normalised unit, in ``like``'s
+    dtype and device."""
+    centre = like.new_tensor([(width - 1) / 2.0, (height - 1) / 2.0])
+    return centre, like.new_tensor([max(width - 1, 1) / 2.0, max(height - 1, 1) / 2.0])
