@@ -235,10 +235,9 @@ class LevelCost:
         ``index``: one pass per band of template rows (:meth:`_bands`), whose moments add up."""
         partial = None
         for rows in self._bands():
-            images = self._band_images(matrix, index, rows)
-            part = self.assembler.partial(images, index, rows)
+            part = self.assembler.partial(self._band_images(matrix, index, rows), index, rows)
             partial = part if partial is None else partial.add_(part)
-        hessian, vector, sums = self.assembler.finish(partial, index, images.shape[1])  # sums: weight, cost
+        hessian, vector, sums = self.assembler.finish(partial, index)  # sums: (b, 2) weight, cost
         total, cost_sum = sums[:, 0], sums[:, 1]
         # The mean over no pixel is undefined: NaN, never a cost of 0 that would look like a perfect fit. A
         # non-finite residual (features that overflow) makes the cost non-finite, which stops the sample.

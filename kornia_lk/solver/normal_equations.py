@@ -53,7 +53,7 @@ class DenseAssembler:
     def sums(self, images: Tensor, index: Tensor | None) -> tuple[Tensor, Tensor, Tensor]:
         """``H``, ``b`` and the plain sums ``(b, K)`` of further rows, from ``images (b, 5 + K, N)``: the weights
         (xx, xy, yy), the right-hand sides (x, y), then ``K`` rows that are only summed."""
-        return self.finish(self.partial(images, index, None), index, images.shape[1])
+        return self.finish(self.partial(images, index, None), index)
 
     def partial(self, images: Tensor, index: Tensor | None, rows: slice | None) -> Tensor:
         """The additive part of :meth:`sums` of the template rows ``rows`` (``None``: all), from their images
@@ -61,8 +61,8 @@ class DenseAssembler:
         hessian, vector = self._normal(images[:, :3], images[:, 3:5], index, rows)
         return torch.cat([hessian.flatten(1), vector, images[:, 5:].sum(dim=-1)], dim=1)
 
-    def finish(self, partial: Tensor, index: Tensor | None, num_rows: int) -> tuple[Tensor, Tensor, Tensor]:
-        """``H``, ``b`` and the plain sums of the summed :meth:`partial` of images with ``num_rows`` rows."""
+    def finish(self, partial: Tensor, index: Tensor | None) -> tuple[Tensor, Tensor, Tensor]:
+        """``H``, ``b`` and the plain sums of the summed :meth:`partial` (``index``: unused, as in the moment path)."""
         p = self.jx.shape[-1]
         return partial[:, : p * p].view(-1, p, p), partial[:, p * p : p * p + p], partial[:, p * p + p :]
 
@@ -107,7 +107,7 @@ class MomentAssembler:
         """``H``, ``b`` and the plain sums ``(b, K)`` of further rows, from ``images (b, 5 + K, N)``: the weights
         (xx, xy, yy), the right-hand sides (x, y), then ``K`` rows that are only summed (their zeroth moments, from
         the same matrix product)."""
-        return self.finish(self.partial(images, index, None), index, images.shape[1])
+        return self.finish(self.partial(images, index, None), index)
 
     def partial(self, images: Tensor, index: Tensor | None, rows: slice | None) -> Tensor:
         """The moments ``(b, (5 + K) 25)`` of the template rows ``rows`` (``None``: all) from their images
@@ -121,12 +121,12 @@ class MomentAssembler:
         over_y = over_x.view(-1, height) @ y_powers  # (5 b rows, 5): [x power, sample-row, y power]
         return over_y.view(5, batch * num_rows, 5).permute(1, 2, 0).reshape(batch, num_rows * 25)  # sum w y^i x^j
 
-    def finish(self, partial: Tensor, index: Tensor | None, num_rows: int) -> tuple[Tensor, Tensor, Tensor]:
-        """``H``, ``b`` and the plain sums of the summed :meth:`partial` moments of images with ``num_rows`` rows."""
+    def finish(self, partial: Tensor, index: Tensor | None) -> tuple[Tensor, Tensor, Tensor]:
+        """``H``, ``b`` and the plain sums of the summed :meth:`partial` moments (25 per image row)."""
         gathered = partial.index_select(1, self.gather_index)  # (b, 156)
         normal = (gathered.unsqueeze(1) @ select_samples(self.normal_map, index)).squeeze(1)  # (b, P^2 + P)
         p = self.num_params
-        extra = partial.view(partial.shape[0], num_rows, 25)[:, 5:, 0]
+        extra = partial.view(partial.shape[0], -1, 25)[:, 5:, 0]
         return normal[:, : p * p].view(-1, p, p), normal[:, p * p :], extra
 
 
