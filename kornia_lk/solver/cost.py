@@ -317,23 +317,19 @@ class LevelCost:
         if state.valid is None:  # every pixel finite: is there a pixel inside the ramp? (no pass over the image)
             inside = self.options.border == 0 or min(self.height, self.width) >= 3
             return state.template.new_full((state.template.shape[0],), 1.0 if inside else 0.0)
-        inside = self._border_weight(grid_points(self.xs, self.ys)[None], self.height, self.width)
+        points = grid_points(self.xs, self.ys)[None]
+        inside = self._border_weight(points, _border_constants(self.height, self.width, points))
         return (state.valid * inside).mean(dim=1)
 
-    def _border_weight(self, points: Tensor, height: int | None = None, width: int | None = None) -> Tensor:
-        """Soft validity ``(b, N)`` of samples at normalised ``(b, N, 2)`` points ``(x, y)`` of an image of
-        ``height x width`` pixels (default: the reference): 1 inside, a ramp of ``border`` pixels down to 0 at the
-        outermost pixel centres.
+    def _border_weight(self, points: Tensor, image: tuple[Tensor, Tensor] | None = None) -> Tensor:
+        """Soft validity ``(b, N)`` of samples at normalised ``(b, N, 2)`` points ``(x, y)`` of an image whose
+        :func:`_border_constants` are ``image`` (default: the reference's, made once per level): 1 inside, a ramp
+        of ``border`` pixels down to 0 at the outermost pixel centres.
 
         A point's distance to the nearer edge along an axis of ``n`` pixels is ``(n - 1) / 2 - |u| h`` pixels, with
         ``u`` its normalised coordinate and ``h = max(n - 1, 1) / 2`` pixels per normalised unit.
         """
-        height = self.reference.shape[-2] if height is None else height
-        width = self.reference.shape[-1] if width is None else width
-        if (height, width) == self.reference.shape[-2:]:
-            centre, scale = self._reference_border  # made once per level
-        else:
-            centre, scale = _border_constants(height, width, points)
+        centre, scale = self._reference_border if image is None else image
         border = self.options.border
         if border == 0:  # inside up to a rounding error of the warp (1e-4 pixels) beyond the outermost centres
             return (points.abs().mul_(scale) <= centre + 1e-4).all(dim=-1).to(points.dtype)
