@@ -161,6 +161,8 @@ def test_border_weight_is_the_ramp_of_the_distance_to_the_nearer_edge(border, si
 def test_non_polynomial_warp_falls_back_to_dense():
     points, xs, ys = _grid(6, 7)
     assert isinstance(make_assembler(_CubicHomography(), points, xs, ys), DenseAssembler)
+    with pytest.raises(ValueError, match="width"):  # a band of rows needs the pixels per row
+        DenseAssembler(_CubicHomography().jacobian(points)).partial(torch.zeros(1, 7, 7), None, slice(0, 1))
 
 
 def test_blocked_residual_pass_equals_single_pass(monkeypatch):

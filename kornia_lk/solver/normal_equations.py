@@ -38,10 +38,11 @@ class DenseAssembler:
 
     Args:
         jacobian: ``(Bk, N, 2, P)`` warp Jacobian at the template pixels.
-        width: template pixels per row (``N = H W``, row-major), for the sums of a band of rows (:meth:`partial`).
+        width: template pixels per row (``N = H W``, row-major), needed for the sums of a band of rows
+            (:meth:`partial`); ``None``: whole images only.
     """
 
-    def __init__(self, jacobian: Tensor, width: int = 1) -> None:
+    def __init__(self, jacobian: Tensor, width: int | None = None) -> None:
         self.jx = jacobian[:, :, 0, :].contiguous()  # (Bk, N, P)
         self.jy = jacobian[:, :, 1, :].contiguous()
         self.width = width
@@ -70,6 +71,8 @@ class DenseAssembler:
         """:meth:`__call__` over the pixels of the template rows ``rows`` (``None``: all)."""
         jx, jy = select_samples(self.jx, index), select_samples(self.jy, index)
         if rows is not None:
+            if self.width is None:
+                raise ValueError("the sums of a band of rows need the assembler's width (pixels per row)")
             first, count = rows.start * self.width, weights.shape[-1]
             jx, jy = jx.narrow(1, first, count), jy.narrow(1, first, count)
         wxx, wxy, wyy = weights[:, 0, :, None], weights[:, 1, :, None], weights[:, 2, :, None]
